@@ -1,0 +1,51 @@
+"""`tcu-hil` entry point: one module per subcommand (cantools style).
+
+Each subcommand module defines ``add_parser(subparsers)`` which registers its parser and
+sets ``func`` to a callable taking the parsed args and returning an exit code.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# Subcommand modules, in help order. A module that fails to import is a bug, not a user error.
+SUBCOMMANDS = ["sim", "busload"]
+
+
+class UserError(Exception):
+    """Bad input from the user: printed as one line, no traceback (unless --debug)."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="tcu-hil", description=__doc__.splitlines()[0])
+    parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name in SUBCOMMANDS:
+        importlib.import_module(f"hil_scripts.cmd_{name}").add_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print("tcu-hil: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # one clear line for the user; traceback only on request
+        if args.debug or not _is_user_error(exc):
+            raise
+        print(f"tcu-hil {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _is_user_error(exc: BaseException) -> bool:
+    # Errors raised on bad input across the packages all derive from ValueError/OSError
+    # with a message that already names the item; anything else is a bug and keeps its traceback.
+    return isinstance(exc, (UserError, ValueError, OSError))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
