@@ -1,0 +1,221 @@
+"""TCU calibration: gains, tables, limits and durations as frozen dataclasses.
+
+Loaded once from a TOML file (``calibration/default.toml`` ships with the package). Every
+field carries its unit in its name. A calibration file may give any subset of keys; the
+rest keep the shipped defaults. Unknown sections/keys and wrong types are errors that
+name the file and the key.
+"""
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .tables import Table1D
+
+DEFAULT_CALIBRATION_PATH = Path(__file__).parent / "calibration" / "default.toml"
+
+
+class CalibrationError(ValueError):
+    pass
+
+
+@dataclass(frozen=True)
+class DesignModelCal:
+    """Nominal driveline the controller was designed on (rigid shaft, no tire slip)."""
+
+    gamma: float = 0.5  # sun/ring teeth ratio
+    input_inertia_kg_m2: float = 0.065  # turbine + sun
+    ring_inertia_kg_m2: float = 0.015
+    carrier_inertia_kg_m2: float = 0.02
+    final_drive_ratio: float = 4.0
+    wheel_radius_m: float = 0.30
+    vehicle_mass_kg: float = 1500.0
+    wheel_inertia_kg_m2: float = 2.4  # both driven wheels + half shafts
+    rolling_resistance: float = 0.012
+    drag_area_m2: float = 0.66  # Cd*A
+    air_density_kg_m3: float = 1.2
+    gravity_m_s2: float = 9.81
+
+
+@dataclass(frozen=True)
+class ClutchCal:
+    radius_m: float
+    surfaces: int
+    piston_area_m2: float
+    spring_force_n: float
+    mu_slip_rad_s: tuple[float, ...] = (0.0, 100.0, 200.0, 300.0, 400.0)
+    mu: tuple[float, ...] = (0.110, 0.1175, 0.125, 0.1325, 0.140)
+    mu_static: float = 0.13
+
+    @property
+    def mu_table(self) -> Table1D:
+        return Table1D(self.mu_slip_rad_s, self.mu, "mu")
+
+    @property
+    def kiss_pressure_kpa(self) -> float:
+        return self.spring_force_n / self.piston_area_m2 / 1000.0
+
+    def torque_per_kpa_nm(self, mu: float) -> float:
+        return mu * self.radius_m * self.surfaces * self.piston_area_m2 * 1000.0
+
+
+@dataclass(frozen=True)
+class ValveCal:
+    tau_cv_s: float = 0.020
+    gain_kpa_per_a: float = 1500.0
+    current_min_a: float = 0.0
+    current_max_a: float = 1.0
+    line_pressure_kpa: float = 1500.0
+
+
+@dataclass(frozen=True)
+class TorqueConverterCal:
+    speed_ratio: tuple[float, ...] = (0.0, 0.2, 0.4, 0.6, 0.8, 0.9, 0.94, 0.97, 1.0)
+    k_factor_rad_s_per_sqrt_nm: tuple[float, ...] = (16.5, 16.8, 17.5, 19.0, 22.5, 26.5, 30.0, 45.0, 300.0)
+    torque_ratio: tuple[float, ...] = (2.23, 1.95, 1.67, 1.40, 1.15, 1.04, 1.0, 1.0, 1.0)
+
+
+@dataclass(frozen=True)
+class ObserverCal:
+    l1: float = -1607.0
+    l2: float = -2689.0
+
+
+@dataclass(frozen=True)
+class SlipControllerCal:
+    kappa1_per_s: float = 82.0
+    kappa2_per_s: float = 15.0
+    h_per_s2: float = 1000.0
+    tau2_s: float = 0.004  # dynamic-surface filter (eq. 15)
+    mu_min: float = 0.05  # floor in the division of eq. (9)
+    pressure_des_max_kpa: float = 1500.0
+
+
+@dataclass(frozen=True)
+class ReferenceCal:
+    duration_s: float = 0.40
+
+
+@dataclass(frozen=True)
+class ShiftCal:
+    # Shift map: upshift line (vehicle speed at which 1->2 is requested) vs throttle.
+    upshift_throttle_pct: tuple[float, ...] = (0.0, 20.0, 50.0, 90.0, 100.0)
+    upshift_speed_kmh: tuple[float, ...] = (15.0, 18.0, 28.0, 40.0, 42.0)
+    hold_a_current_a: float = 1.0  # brake A fully applied in 1st gear
+    fast_fill_current_a: float = 0.5
+    fast_fill_s: float = 0.05
+    fill_s: float = 0.15  # fast fill + hold at kiss point
+    fill_hold_margin_kpa: float = 15.0  # above nominal kiss point while filling
+    torque_phase_s: float = 0.12
+    a_release_margin: float = 1.3  # brake A capacity kept this much above its reaction torque
+    lockup_slip_rad_s: float = 2.0
+    lockup_ramp_s: float = 0.10
+    inertia_timeout_s: float = 1.0  # no lock-up by then -> finish by open-loop ramp
+
+
+@dataclass(frozen=True)
+class TimingCal:
+    sample_s: float = 0.001
+    actuation_delay_samples: int = 1  # command computed at tick k acts from tick k+1 (bus)
+
+
+@dataclass(frozen=True)
+class Calibration:
+    design_model: DesignModelCal = field(default_factory=DesignModelCal)
+    clutch_b: ClutchCal = field(default_factory=lambda: ClutchCal(0.075, 8, 0.0095, 600.0))
+    brake_a: ClutchCal = field(default_factory=lambda: ClutchCal(0.085, 8, 0.011, 700.0))
+    valve: ValveCal = field(default_factory=ValveCal)
+    torque_converter: TorqueConverterCal = field(default_factory=TorqueConverterCal)
+    observer: ObserverCal = field(default_factory=ObserverCal)
+    slip_controller: SlipControllerCal = field(default_factory=SlipControllerCal)
+    reference: ReferenceCal = field(default_factory=ReferenceCal)
+    shift: ShiftCal = field(default_factory=ShiftCal)
+    timing: TimingCal = field(default_factory=TimingCal)
+    source: str = "built-in defaults"
+
+    def replace(self, **sections: dict[str, Any]) -> "Calibration":
+        """Copy with some fields changed, e.g. ``cal.replace(observer={"l1": -100})``."""
+        return _apply(self, sections, "replace()")
+
+
+def load_calibration(path: str | Path | None = None) -> Calibration:
+    path = Path(path) if path is not None else DEFAULT_CALIBRATION_PATH
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise CalibrationError(f"calibration {path}: no such file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise CalibrationError(f"calibration {path}: not valid TOML: {exc}") from None
+    cal = _apply(Calibration(), data, str(path))
+    return dataclasses.replace(cal, source=str(path))
+
+
+def _apply(cal: Calibration, data: dict[str, Any], source: str) -> Calibration:
+    sections = {f.name for f in dataclasses.fields(Calibration) if f.name != "source"}
+    changes = {}
+    for sec, values in data.items():
+        if sec not in sections:
+            raise CalibrationError(f"calibration {source}: unknown section [{sec}] (known: {', '.join(sorted(sections))})")
+        if not isinstance(values, dict):
+            raise CalibrationError(f"calibration {source}: [{sec}] must be a table, got {type(values).__name__}")
+        current = getattr(cal, sec)
+        changes[sec] = _replace_section(current, values, f"{source}", sec)
+    return dataclasses.replace(cal, **changes)
+
+
+def _replace_section(obj, values: dict[str, Any], source: str, sec: str):
+    fields = {f.name: f for f in dataclasses.fields(obj)}
+    kw = {}
+    for key, val in values.items():
+        if key not in fields:
+            raise CalibrationError(
+                f"calibration {source}: unknown key '{sec}.{key}' (known in [{sec}]: {', '.join(fields)})")
+        kw[key] = _coerce(getattr(obj, key), val, f"{source}: '{sec}.{key}'")
+    new = dataclasses.replace(obj, **kw)
+    _validate(new, source, sec)
+    return new
+
+
+def _coerce(default, val, where):
+    if isinstance(default, bool):
+        if not isinstance(val, bool):
+            raise CalibrationError(f"calibration {where} must be true/false, got {val!r}")
+        return val
+    if isinstance(default, int):
+        if isinstance(val, bool) or not isinstance(val, int):
+            raise CalibrationError(f"calibration {where} must be an integer, got {val!r}")
+        return val
+    if isinstance(default, float):
+        if isinstance(val, bool) or not isinstance(val, (int, float)):
+            raise CalibrationError(f"calibration {where} must be a number, got {val!r}")
+        return float(val)
+    if isinstance(default, tuple):
+        if not isinstance(val, list) or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in val):
+            raise CalibrationError(f"calibration {where} must be an array of numbers, got {val!r}")
+        return tuple(float(v) for v in val)
+    raise CalibrationError(f"calibration {where}: cannot be set from a file")
+
+
+def _validate(obj, source: str, sec: str) -> None:
+    # Tables: equal lengths and increasing breakpoints; checked by building them.
+    if isinstance(obj, ClutchCal):
+        pairs = [("mu_slip_rad_s", "mu")]
+    elif isinstance(obj, TorqueConverterCal):
+        pairs = [("speed_ratio", "k_factor_rad_s_per_sqrt_nm"), ("speed_ratio", "torque_ratio")]
+    elif isinstance(obj, ShiftCal):
+        pairs = [("upshift_throttle_pct", "upshift_speed_kmh")]
+    else:
+        pairs = []
+    for xn, yn in pairs:
+        try:
+            Table1D(getattr(obj, xn), getattr(obj, yn), f"{sec}.{yn}")
+        except ValueError as exc:
+            raise CalibrationError(f"calibration {source}: {exc}") from None
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        positive = f.name.endswith(("_s", "_kg_m2", "_m", "_m2", "_kg", "_per_s")) and "min" not in f.name
+        if positive and isinstance(v, float) and not v > 0.0:
+            raise CalibrationError(f"calibration {source}: '{sec}.{f.name}' must be > 0, got {v}")

@@ -1,0 +1,33 @@
+"""Shift phases and controller kinds; the integer values are the DBC value table."""
+from __future__ import annotations
+
+from enum import IntEnum
+
+
+class ShiftPhase(IntEnum):
+    IDLE = 0  # in gear, no shift in progress
+    FILL = 1  # clutch B fast fill + hold at the kiss point
+    TORQUE = 2  # torque hand-over from brake A to clutch B
+    INERTIA = 3  # closed-loop slip control (the paper's controller)
+    LOCKUP = 4  # clutch B locked, ramp to full pressure
+    FAULT = 5  # sensor fault outside a shift: hold gear, inhibit shifts
+    ABORT_RAMP = 6  # sensor fault during the inertia phase: finish engagement open loop
+    ABORT_RETURN = 7  # sensor fault before the inertia phase: return to 1st
+
+
+class ControllerKind(IntEnum):
+    SF = 0  # state feedback on the true pressure (emulator only: needs PLANT_Truth)
+    OFB = 1  # observer-based output feedback, no integral
+    OFB_INT = 2  # observer-based output feedback with integral action
+
+    @classmethod
+    def parse(cls, text: str) -> "ControllerKind":
+        key = text.strip().lower().replace("-", "_")
+        for k in cls:
+            if k.name.lower() == key:
+                return k
+        raise ValueError(f"controller {text!r}: expected one of sf, ofb, ofb-int")
+
+    @property
+    def label(self) -> str:
+        return self.name.lower().replace("_", "-")
