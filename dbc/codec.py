@@ -1,0 +1,204 @@
+"""Encode/decode of the tcu-hil messages by name, through cantools and the DBC only.
+
+No I/O and no clock: ``decode`` takes the receive time as an argument. One ``Codec`` per
+process holds the E2E state (a protector per protected message it sends, a monitor per
+protected message it receives) and the error counts.
+
+Robustness rules for the 1 ms loop:
+
+* ``encode`` clips a value outside its signal's DBC range [minimum, maximum] to that range and
+  counts it (``clipped_values``, per signal in ``clipped_by_signal``) instead of raising: a
+  saturated command is better than a dead loop. A missing or unknown signal name, or a
+  non-finite value, is a programming error and raises ValueError naming it.
+* ``decode`` never raises on bus input: an unknown ID returns None (``unknown_frames``); a
+  frame of the wrong length or one cantools cannot decode returns None
+  (``malformed_frames``). For a protected message the result carries the E2E verdict;
+  frames that fail it still carry their signals (for review) but ``valid`` is False and the
+  caller must drop them.
+"""
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import can
+from cantools.database.can import Database, Message
+
+from . import load_database
+from .e2e import E2EMonitor, E2EProtector, E2EStatus, data_id_of
+
+__all__ = ["Codec", "Decoded", "crc_signal", "counter_signal"]
+
+
+def crc_signal(message_name: str) -> str:
+    return f"{message_name}_CRC"
+
+
+def counter_signal(message_name: str) -> str:
+    return f"{message_name}_Counter"
+
+
+@dataclass(frozen=True)
+class Decoded:
+    """One decoded frame: physical signal values and the E2E verdict (None: not protected)."""
+
+    name: str
+    signals: dict[str, Any]
+    e2e: E2EStatus | None = None
+
+    @property
+    def valid(self) -> bool:
+        """True if the frame may be used (unprotected, or E2E check passed)."""
+        return self.e2e is None or self.e2e is E2EStatus.OK
+
+
+@dataclass(frozen=True)
+class _Spec:
+    message: Message
+    data_id: int | None
+    limits: dict[str, tuple[float | None, float | None]]  # user signals -> (min, max)
+    e2e_signals: tuple[str, ...] = field(default=())
+
+
+class Codec:
+    """Encode by message name, decode by arbitration ID, with E2E profile 2 and counts."""
+
+    def __init__(self, db: Database | None = None, *, timeout_periods: int = 3,
+                 start_s: float | None = None, decode_choices: bool = False) -> None:
+        self.db = db if db is not None else load_database()
+        self.decode_choices = decode_choices
+        self.unknown_frames = 0
+        self.malformed_frames = 0
+        self.clipped_values = 0
+        self.clipped_by_signal: Counter[str] = Counter()
+        self._specs: dict[str, _Spec] = {}
+        self._by_id: dict[int, _Spec] = {}
+        self.protectors: dict[str, E2EProtector] = {}
+        self.monitors: dict[str, E2EMonitor] = {}
+        for message in self.db.messages:
+            data_id = data_id_of(message)
+            e2e = (crc_signal(message.name), counter_signal(message.name)) if data_id is not None else ()
+            names = {s.name for s in message.signals}
+            missing = [n for n in e2e if n not in names]
+            if missing:
+                raise ValueError(f"message {message.name}: E2E protected but has no signal {missing[0]}")
+            limits = {s.name: (s.minimum, s.maximum) for s in message.signals if s.name not in e2e}
+            spec = _Spec(message, data_id, limits, e2e)
+            self._specs[message.name] = spec
+            if not message.is_extended_frame:
+                self._by_id[message.frame_id] = spec
+            if data_id is not None:
+                self.protectors[message.name] = E2EProtector(data_id, name=message.name)
+                self.monitors[message.name] = E2EMonitor.for_message(message, timeout_periods, start_s)
+
+    # --- lookup -------------------------------------------------------------------------
+    def message(self, name: str) -> Message:
+        try:
+            return self._specs[name].message
+        except KeyError:
+            raise ValueError(f"message {name!r}: not in the DBC (known: {', '.join(self._specs)})") from None
+
+    def frame_id(self, name: str) -> int:
+        return self.message(name).frame_id
+
+    # --- encode -------------------------------------------------------------------------
+    def encode(self, name: str, signals: Mapping[str, Any]) -> bytes:
+        """Payload for message `name` from physical values; E2E counter and CRC filled in."""
+        self.message(name)  # clear error for an unknown name
+        spec = self._specs[name]
+        unknown = [k for k in signals if k not in spec.limits and k not in spec.e2e_signals]
+        if unknown:
+            raise ValueError(f"message {name}: unknown signal {unknown[0]!r} "
+                             f"(expected {', '.join(spec.limits)})")
+        data: dict[str, Any] = {}
+        for sig, (lo, hi) in spec.limits.items():
+            try:
+                value = signals[sig]
+            except KeyError:
+                raise ValueError(f"message {name}: signal {sig} missing") from None
+            data[sig] = self._clip(name, sig, value, lo, hi)
+        protector = self.protectors.get(name)
+        if protector is not None:
+            data[spec.e2e_signals[0]] = 0
+            data[spec.e2e_signals[1]] = protector.counter
+        try:
+            # Ranges were enforced above; strict=False skips cantools' second range check.
+            payload = spec.message.encode(data, scaling=True, padding=False, strict=False)
+        except Exception as exc:  # e.g. an unknown choice name
+            raise ValueError(f"message {name}: cannot encode: {exc}") from exc
+        return protector.protect(payload) if protector is not None else bytes(payload)
+
+    def frame(self, name: str, signals: Mapping[str, Any]) -> can.Message:
+        """A classic 11-bit python-can frame for `name` (timestamp left to the bus)."""
+        return can.Message(arbitration_id=self.frame_id(name), data=self.encode(name, signals),
+                           is_extended_id=False, is_fd=False)
+
+    def _clip(self, name: str, sig: str, value: Any, lo: float | None, hi: float | None) -> Any:
+        if isinstance(value, str) or not isinstance(value, (int, float)) and hasattr(value, "name"):
+            return value  # a choice name; cantools validates it
+        try:
+            number = float(value)
+        except (TypeError, ValueError):
+            raise ValueError(f"message {name}: signal {sig}: expected a number, got {value!r}") from None
+        if not math.isfinite(number):
+            raise ValueError(f"message {name}: signal {sig}: expected a finite number, got {value!r}")
+        if lo is not None and number < lo:
+            value = lo
+        elif hi is not None and number > hi:
+            value = hi
+        else:
+            return value
+        self.clipped_values += 1
+        self.clipped_by_signal[sig] += 1
+        return value
+
+    # --- decode -------------------------------------------------------------------------
+    def decode(self, arbitration_id: int, data: bytes, now_s: float) -> Decoded | None:
+        """Decode one received 11-bit frame at time now_s; None if unknown or malformed."""
+        spec = self._by_id.get(arbitration_id)
+        if spec is None:
+            self.unknown_frames += 1
+            return None
+        message = spec.message
+        if len(data) != message.length:
+            self.malformed_frames += 1
+            return None
+        data = bytes(data)
+        try:
+            values = message.decode(data, decode_choices=self.decode_choices, scaling=True)
+        except Exception:  # never let bus input raise in the loop
+            self.malformed_frames += 1
+            return None
+        monitor = self.monitors.get(message.name)
+        verdict = monitor.check(data, now_s) if monitor is not None else None
+        return Decoded(message.name, dict(values), verdict)
+
+    def decode_frame(self, frame: can.Message, now_s: float) -> Decoded | None:
+        """Like decode() for a python-can frame; extended, remote, error and FD frames are not ours."""
+        if frame.is_extended_id or frame.is_fd:
+            self.unknown_frames += 1
+            return None
+        if frame.is_remote_frame or frame.is_error_frame:
+            self.malformed_frames += 1
+            return None
+        return self.decode(frame.arbitration_id, frame.data, now_s)
+
+    # --- E2E state ----------------------------------------------------------------------
+    def is_timed_out(self, name: str, now_s: float) -> bool:
+        """Timeout of a protected message received by this process (see dbc.e2e)."""
+        self.message(name)
+        try:
+            return self.monitors[name].is_timed_out(now_s)
+        except KeyError:
+            raise ValueError(f"message {name}: not E2E protected, no timeout monitor") from None
+
+    def counts(self) -> dict[str, Any]:
+        """All counts, e.g. for a status line or the end-of-run summary."""
+        return {
+            "unknown_frames": self.unknown_frames,
+            "malformed_frames": self.malformed_frames,
+            "clipped_values": self.clipped_values,
+            "e2e": {name: mon.counts() for name, mon in self.monitors.items()},
+        }

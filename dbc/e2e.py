@@ -1,0 +1,206 @@
+"""AUTOSAR E2E profile 2 as used on this bus (DESIGN.md §4).
+
+Layout: byte 0 = CRC-8/AUTOSAR (poly 0x2F) over bytes 1..n-1 followed by the one-byte data ID,
+exactly ``cantools.autosar.compute_profile2_crc(payload, data_id)``; byte 1 low nibble = alive
+counter 0..15. Each message has a single data ID, the DBC message attribute ``E2EDataID``
+(cantools only fills ``Message.autosar.e2e`` from ARXML, so the DBC attribute is read here).
+
+Receiver policy (``E2EMonitor``), decided here and relied on by tcu/ and plant_emulator/:
+
+* A frame with a bad CRC is dropped and counted (``crc_errors``). Its counter is not trusted,
+  but it is assumed to have used one counter slot, so the next intact frame (counter + 2) is
+  not dropped as well.
+* The first intact frame ever is accepted: there is no reference to judge a jump against.
+* An intact frame whose counter is not ``reference + frames seen since`` (mod 16) — a lost,
+  repeated or reordered frame — is dropped and counted (``counter_errors``), and the monitor
+  resynchronizes on it: the next frame in sequence after it is accepted.
+* Timeout: no accepted frame for more than ``timeout_periods`` cycle times (strictly greater,
+  so a frame exactly N periods late is still in time; 1 ns tolerance for float time). Time is always passed in. Before the
+  first accepted frame the deadline runs from ``start_s``; if that is None too, the monitor
+  reports timed out (no data yet) without counting a timeout. ``timeouts`` counts transitions
+  into the timed-out state; a timeout does not reset the counter reference, so the first
+  frame after a gap is judged like any other (a jump is dropped, the next one accepted).
+"""
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+from cantools.autosar import compute_profile2_crc
+from cantools.database.can import Message
+
+E2E_ATTRIBUTE = "E2EDataID"
+COUNTER_MODULO = 16
+# Times are floats summed from 1 ms steps; 1 ns keeps "exactly N periods late" in time.
+_TIME_EPS_S = 1e-9
+
+__all__ = [
+    "COUNTER_MODULO",
+    "E2E_ATTRIBUTE",
+    "E2EMonitor",
+    "E2EProtector",
+    "E2EStatus",
+    "data_id_of",
+    "is_protected",
+]
+
+
+class E2EStatus(str, enum.Enum):
+    """Verdict on one received frame. Only OK frames may be used."""
+
+    OK = "ok"
+    CRC_ERROR = "crc_error"
+    COUNTER_ERROR = "counter_error"
+
+
+def data_id_of(message: Message) -> int | None:
+    """The message's E2E data ID from the DBC attribute, or None if it is not protected."""
+    attributes = message.dbc.attributes if message.dbc is not None else {}
+    attribute = attributes.get(E2E_ATTRIBUTE)
+    if attribute is None:
+        return None
+    value = attribute.value
+    if not isinstance(value, int) or not 0 <= value <= 255:
+        raise ValueError(
+            f"message {message.name}: {E2E_ATTRIBUTE} must be an integer 0..255, got {value!r}")
+    return value
+
+
+def is_protected(message: Message) -> bool:
+    return data_id_of(message) is not None
+
+
+def _check_data_id(data_id: int) -> int:
+    if isinstance(data_id, bool) or not isinstance(data_id, int) or not 0 <= data_id <= 255:
+        raise ValueError(f"E2E data ID: expected an integer 0..255, got {data_id!r}")
+    return data_id
+
+
+class E2EProtector:
+    """Sender side for one message: writes counter and CRC, then advances the counter."""
+
+    def __init__(self, data_id: int, counter: int = 0, name: str = "") -> None:
+        self.data_id = _check_data_id(data_id)
+        if not isinstance(counter, int) or not 0 <= counter < COUNTER_MODULO:
+            raise ValueError(f"E2E alive counter: expected 0..15, got {counter!r}")
+        self.counter = counter
+        self.name = name
+
+    @classmethod
+    def for_message(cls, message: Message) -> "E2EProtector":
+        data_id = data_id_of(message)
+        if data_id is None:
+            raise ValueError(f"message {message.name}: not E2E protected (no {E2E_ATTRIBUTE})")
+        return cls(data_id, name=message.name)
+
+    def protect(self, payload: bytes) -> bytes:
+        """Return payload with the current counter in byte 1's low nibble and the CRC in byte 0."""
+        if len(payload) < 2:
+            raise ValueError(
+                f"E2E protect {self.name or 'payload'}: expected at least 2 bytes, got {len(payload)}")
+        data = bytearray(payload)
+        data[1] = (data[1] & 0xF0) | self.counter
+        data[0] = compute_profile2_crc(bytes(data), self.data_id)
+        self.counter = (self.counter + 1) % COUNTER_MODULO
+        return bytes(data)
+
+
+@dataclass
+class _Counts:
+    received: int = 0
+    valid: int = 0
+    crc_errors: int = 0
+    counter_errors: int = 0
+    timeouts: int = 0
+
+
+class E2EMonitor:
+    """Receiver side for one message: CRC, alive counter and timeout (policy in module doc)."""
+
+    def __init__(self, data_id: int, cycle_time_s: float, timeout_periods: int = 3,
+                 start_s: float | None = None, name: str = "") -> None:
+        self.data_id = _check_data_id(data_id)
+        if not (isinstance(cycle_time_s, (int, float)) and math.isfinite(cycle_time_s)
+                and cycle_time_s > 0):
+            raise ValueError(f"E2E monitor {name}: cycle time must be > 0 s, got {cycle_time_s!r}")
+        if isinstance(timeout_periods, bool) or not isinstance(timeout_periods, int) \
+                or timeout_periods < 1:
+            raise ValueError(
+                f"E2E monitor {name}: timeout_periods must be an integer >= 1, got {timeout_periods!r}")
+        self.name = name
+        self.cycle_time_s = float(cycle_time_s)
+        self.timeout_periods = timeout_periods
+        self.timeout_s = timeout_periods * self.cycle_time_s
+        self._counts = _Counts()
+        self.reset(start_s)
+
+    @classmethod
+    def for_message(cls, message: Message, timeout_periods: int = 3,
+                    start_s: float | None = None) -> "E2EMonitor":
+        data_id = data_id_of(message)
+        if data_id is None:
+            raise ValueError(f"message {message.name}: not E2E protected (no {E2E_ATTRIBUTE})")
+        if not message.cycle_time:
+            raise ValueError(f"message {message.name}: needs GenMsgCycleTime for a timeout, got none")
+        return cls(data_id, message.cycle_time / 1000.0, timeout_periods, start_s, message.name)
+
+    def reset(self, start_s: float | None = None) -> None:
+        """Forget counter reference and last frame time (counts are kept)."""
+        self._reference: int | None = None  # counter of the last intact frame
+        self._since_reference = 0           # frames (incl. bad CRC) seen after it
+        self._last_valid_s: float | None = None
+        self._start_s = start_s
+        self._timed_out = False
+
+    # counts, read-only
+    received = property(lambda self: self._counts.received)
+    valid = property(lambda self: self._counts.valid)
+    crc_errors = property(lambda self: self._counts.crc_errors)
+    counter_errors = property(lambda self: self._counts.counter_errors)
+    timeouts = property(lambda self: self._counts.timeouts)
+
+    @property
+    def last_valid_s(self) -> float | None:
+        return self._last_valid_s
+
+    def counts(self) -> dict[str, int]:
+        return dict(vars(self._counts))
+
+    def check(self, payload: bytes, now_s: float) -> E2EStatus:
+        """Judge one received frame at time now_s; only E2EStatus.OK frames may be used."""
+        self._update_timeout(now_s)
+        c = self._counts
+        c.received += 1
+        crc = compute_profile2_crc(bytes(payload), self.data_id)
+        if crc is None or crc != payload[0]:
+            c.crc_errors += 1
+            self._since_reference += 1
+            return E2EStatus.CRC_ERROR
+        counter = payload[1] & 0x0F
+        expected = None if self._reference is None else \
+            (self._reference + self._since_reference + 1) % COUNTER_MODULO
+        self._reference = counter
+        self._since_reference = 0
+        if expected is not None and counter != expected:
+            c.counter_errors += 1  # resynchronized on this frame, but it is dropped
+            return E2EStatus.COUNTER_ERROR
+        c.valid += 1
+        self._last_valid_s = now_s
+        self._timed_out = False
+        return E2EStatus.OK
+
+    def is_timed_out(self, now_s: float) -> bool:
+        self._update_timeout(now_s)
+        return self._timed_out or self._deadline_base() is None
+
+    def _deadline_base(self) -> float | None:
+        return self._last_valid_s if self._last_valid_s is not None else self._start_s
+
+    def _update_timeout(self, now_s: float) -> None:
+        base = self._deadline_base()
+        if base is None or self._timed_out:
+            return
+        if now_s - base > self.timeout_s + _TIME_EPS_S:
+            self._timed_out = True
+            self._counts.timeouts += 1
