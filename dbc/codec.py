@@ -60,6 +60,7 @@ class _Spec:
     data_id: int | None
     limits: dict[str, tuple[float | None, float | None]]  # user signals -> (min, max)
     e2e_signals: tuple[str, ...] = field(default=())
+    choices: dict[str, frozenset[str]] = field(default_factory=dict)  # signal -> value names
 
 
 class Codec:
@@ -85,7 +86,9 @@ class Codec:
             if missing:
                 raise ValueError(f"message {message.name}: E2E protected but has no signal {missing[0]}")
             limits = {s.name: (s.minimum, s.maximum) for s in message.signals if s.name not in e2e}
-            spec = _Spec(message, data_id, limits, e2e)
+            choices = {s.name: frozenset(map(str, s.choices.values()))
+                       for s in message.signals if s.choices}
+            spec = _Spec(message, data_id, limits, e2e, choices)
             self._specs[message.name] = spec
             if not message.is_extended_frame:
                 self._by_id[message.frame_id] = spec
@@ -118,6 +121,12 @@ class Codec:
                 value = signals[sig]
             except KeyError:
                 raise ValueError(f"message {name}: signal {sig} missing") from None
+            if isinstance(value, str) or hasattr(value, "name") and not isinstance(value, (int, float)):
+                if str(value) not in spec.choices.get(sig, ()):
+                    raise ValueError(f"message {name}: signal {sig}: expected one of "
+                                     f"{sorted(spec.choices.get(sig, ()))}, got {str(value)!r}")
+                data[sig] = value  # a value name; cantools maps it to the number
+                continue
             data[sig] = self._clip(name, sig, value, lo, hi)
         protector = self.protectors.get(name)
         if protector is not None:
@@ -136,8 +145,6 @@ class Codec:
                            is_extended_id=False, is_fd=False)
 
     def _clip(self, name: str, sig: str, value: Any, lo: float | None, hi: float | None) -> Any:
-        if isinstance(value, str) or not isinstance(value, (int, float)) and hasattr(value, "name"):
-            return value  # a choice name; cantools validates it
         try:
             number = float(value)
         except (TypeError, ValueError):
