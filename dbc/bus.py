@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any, Mapping, NamedTuple
 
 import can
+from can.interfaces.udp_multicast import UdpMulticastBus
 from cantools.database.can import Database
 
 from . import load_database
@@ -119,7 +120,7 @@ def _check_int(name: str, value: Any, lo: int, hi: int) -> None:
 
 def _env_group(default_group: UdpGroup | tuple[str, int] | None) -> tuple[str, int]:
     group, port = default_group if default_group is not None else \
-        (can.interfaces.udp_multicast.UdpMulticastBus.DEFAULT_GROUP_IPv4, 43113)
+        (UdpMulticastBus.DEFAULT_GROUP_IPv4, 43113)
     group = os.environ.get(ENV_UDP_GROUP) or group
     env_port = os.environ.get(ENV_UDP_PORT)
     if env_port:
@@ -175,12 +176,12 @@ def open_bus(args_or_kwargs: argparse.Namespace | Mapping[str, Any] | None = Non
     if opts["bitrate"] is not None:
         kwargs["bitrate"] = opts["bitrate"]
     if kwargs.get("interface") == UDP:
-        group, port = _env_group(default_group)
-        kwargs.setdefault("channel", group)
+        if "channel" not in kwargs or "port" not in kwargs and opts["udp_port"] is None:
+            group, port = _env_group(default_group)
+            kwargs.setdefault("channel", group)
+            kwargs.setdefault("port", port)
         if opts["udp_port"] is not None:
             kwargs["port"] = opts["udp_port"]
-        else:
-            kwargs.setdefault("port", port)
         kwargs["hop_limit"] = opts["udp_hop_limit"]
         kwargs["fd"] = False
     if node is not None:
