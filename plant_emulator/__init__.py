@@ -1,0 +1,9 @@
+"""Plant emulator: a powertrain model richer than the TCU's design model (the role AMESim
+had in the paper).  See plant_emulator.physics for the model and DESIGN.md section 5."""
+from .params import PlantParams
+from .plant import (BatchPlant, BatchPlantOutputs, EnergyLedger, Plant, PlantOutputs,
+                    ValveCommand)
+from .scenario import ScenarioError, list_scenarios, load_scenario
+
+__all__ = ["Plant", "BatchPlant", "ValveCommand", "PlantOutputs", "BatchPlantOutputs",
+           "EnergyLedger", "PlantParams", "load_scenario", "list_scenarios", "ScenarioError"]
