@@ -96,7 +96,8 @@ class FrictionElementParams:
     the piston strokes, the chamber pressure sits on the return-spring line
     p = p_kiss*(preload + (1-preload)*s), p_kiss = F_s*scale/A; beyond the kiss point (s > 1)
     the plates are in contact and p = p_kiss + (s-1)*K_c rises with chamber stiffness.
-    ds/dt = (p_valve - p(s)) / (1 MPa * fill_time_s_at_1mpa): fill takes ~fill_time at
+    At s = 0 (empty, piston on its stop) the chamber pressure is the valve pressure up to
+    the preload.  ds/dt = (p_valve - p(s)) / (1 MPa * fill_time_s_at_1mpa): fill takes ~fill_time at
     1 MPa over-pressure, pressure above the kiss point follows the valve with chamber_tau_s,
     and the element drains back to s = 0 (spring pushes the oil out) when released."""
     radius_m: float = _f(0.075)

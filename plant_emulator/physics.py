@@ -235,8 +235,11 @@ def evaluate(o, K, S):
     # friction elements: chamber pressure from fill state
     sA = S.sA
     sB = S.sB
-    pA = W(sA <= 1.0, K.ppreA + K.dpkA * sA, K.pkA + (sA - 1.0) * K.KcA)
-    pB = W(sB <= 1.0, K.ppreB + K.dpkB * sB, K.pkB + (sB - 1.0) * K.KcB)
+    # empty chamber (piston on its stop, s = 0): the valve pressure up to the preload
+    pA = W(sA <= 1.0, W(sA <= 0.0, mn(S.pvA, K.ppreA), K.ppreA + K.dpkA * sA),
+           K.pkA + (sA - 1.0) * K.KcA)
+    pB = W(sB <= 1.0, W(sB <= 0.0, mn(S.pvB, K.ppreB), K.ppreB + K.dpkB * sB),
+           K.pkB + (sB - 1.0) * K.KcB)
     S.pA = pA
     S.pB = pB
     capA = K.rnA * mx(K.areaA * pA - K.fsA, 0.0)
