@@ -33,7 +33,7 @@ class DesignModelCal:
     final_drive_ratio: float = 4.0
     wheel_radius_m: float = 0.30
     vehicle_mass_kg: float = 1500.0
-    wheel_inertia_kg_m2: float = 2.4  # both driven wheels + half shafts
+    wheel_inertia_kg_m2: float = 1.8  # both driven wheels + half shafts
     rolling_resistance: float = 0.012
     drag_area_m2: float = 0.66  # Cd*A
     air_density_kg_m3: float = 1.2
@@ -46,8 +46,8 @@ class ClutchCal:
     surfaces: int
     piston_area_m2: float
     spring_force_n: float
-    mu_slip_rad_s: tuple[float, ...] = (0.0, 100.0, 200.0, 300.0, 400.0)
-    mu: tuple[float, ...] = (0.110, 0.1175, 0.125, 0.1325, 0.140)
+    mu_slip_rad_s: tuple[float, ...] = (0.0, 50.0, 100.0, 200.0, 300.0, 400.0)
+    mu: tuple[float, ...] = (0.110, 0.117, 0.123, 0.131, 0.136, 0.140)
     mu_static: float = 0.13
 
     @property
@@ -73,9 +73,13 @@ class ValveCal:
 
 @dataclass(frozen=True)
 class TorqueConverterCal:
-    speed_ratio: tuple[float, ...] = (0.0, 0.2, 0.4, 0.6, 0.8, 0.9, 0.94, 0.97, 1.0)
-    k_factor_rad_s_per_sqrt_nm: tuple[float, ...] = (16.5, 16.8, 17.5, 19.0, 22.5, 26.5, 30.0, 45.0, 300.0)
-    torque_ratio: tuple[float, ...] = (2.23, 1.95, 1.67, 1.40, 1.15, 1.04, 1.0, 1.0, 1.0)
+    # K rises toward coupling (SR 1, no torque); beyond 0.94 the points follow the
+    # capacity factor 1/K^2 falling linearly to zero at SR = 1.
+    speed_ratio: tuple[float, ...] = (0.0, 0.2, 0.4, 0.6, 0.7, 0.8, 0.85, 0.9, 0.94, 0.96, 0.98, 0.99, 0.995, 1.0)
+    k_factor_rad_s_per_sqrt_nm: tuple[float, ...] = (16.5, 16.6, 16.9, 17.6, 18.4, 19.9, 21.3, 24.3, 30.0, 36.7,
+                                                     52.0, 73.5, 103.9, 1000.0)
+    torque_ratio_sr: tuple[float, ...] = (0.0, 0.2, 0.4, 0.6, 0.8, 0.86)
+    torque_ratio: tuple[float, ...] = (2.23, 1.95, 1.67, 1.39, 1.11, 1.0)
 
 
 @dataclass(frozen=True)
@@ -105,11 +109,12 @@ class ShiftCal:
     upshift_throttle_pct: tuple[float, ...] = (0.0, 20.0, 50.0, 90.0, 100.0)
     upshift_speed_kmh: tuple[float, ...] = (15.0, 18.0, 28.0, 40.0, 42.0)
     hold_a_current_a: float = 1.0  # brake A fully applied in 1st gear
-    fast_fill_current_a: float = 0.5
-    fast_fill_s: float = 0.05
+    fast_fill_current_a: float = 0.8
+    fast_fill_s: float = 0.045
     fill_s: float = 0.15  # fast fill + hold at kiss point
-    fill_hold_margin_kpa: float = 15.0  # above nominal kiss point while filling
+    fill_hold_margin_kpa: float = 60.0  # above nominal kiss point while filling
     torque_phase_s: float = 0.12
+    b_torque_overlap: float = 1.05  # clutch B takes this much of the turbine torque by the end of the torque phase
     a_release_margin: float = 1.3  # brake A capacity kept this much above its reaction torque
     lockup_slip_rad_s: float = 2.0
     lockup_ramp_s: float = 0.10
@@ -204,7 +209,7 @@ def _validate(obj, source: str, sec: str) -> None:
     if isinstance(obj, ClutchCal):
         pairs = [("mu_slip_rad_s", "mu")]
     elif isinstance(obj, TorqueConverterCal):
-        pairs = [("speed_ratio", "k_factor_rad_s_per_sqrt_nm"), ("speed_ratio", "torque_ratio")]
+        pairs = [("speed_ratio", "k_factor_rad_s_per_sqrt_nm"), ("torque_ratio_sr", "torque_ratio")]
     elif isinstance(obj, ShiftCal):
         pairs = [("upshift_throttle_pct", "upshift_speed_kmh")]
     else:

@@ -66,7 +66,7 @@ class DesignModel:
             mu=cb.mu_table,
             mu_min=cal.slip_controller.mu_min,
             k_factor=Table1D(tc.speed_ratio, tc.k_factor_rad_s_per_sqrt_nm, "k_factor"),
-            torque_ratio=Table1D(tc.speed_ratio, tc.torque_ratio, "torque_ratio"),
+            torque_ratio=Table1D(tc.torque_ratio_sr, tc.torque_ratio, "torque_ratio"),
             final_drive_ratio=d.final_drive_ratio,
             wheel_radius_m=d.wheel_radius_m,
             road_force_const_n=d.rolling_resistance * d.vehicle_mass_kg * d.gravity_m_s2,

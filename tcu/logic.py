@@ -166,10 +166,10 @@ class TcuLogic:
 
         if self.phase is ShiftPhase.TORQUE:
             r = min(s / sh.torque_phase_s, 1.0)
-            tb = r * tt
+            tb = r * sh.b_torque_overlap * tt
             u_b = self._current_for_kpa(max(self._b_pressure_for_torque(tb, mu),
                                             cal.clutch_b.kiss_pressure_kpa + sh.fill_hold_margin_kpa))
-            ta = sh.a_release_margin * (tt - tb) / cal.design_model.gamma
+            ta = sh.a_release_margin * max(tt - tb, 0.0) / cal.design_model.gamma
             u_a = self._current_for_kpa(self._a_pressure_for_torque(ta)) if r < 1.0 else 0.0
             if r >= 1.0:
                 self._start_inertia(t, x1, z_hat)
