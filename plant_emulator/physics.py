@@ -328,12 +328,18 @@ def advance(o, K, S, pcA, pcB, h):
     """One explicit sub-step of length h with the torques from the last evaluate()."""
     W = o.where
     mx = o.maximum
+    mn = o.minimum
     hh = 0.5 * h
     # valves: dead time then first-order lag; chambers: fill state
     pvA = S.pvA + (S.delA.push(pcA) - S.pvA) * K.alphaA
     pvB = S.pvB + (S.delB.push(pcB) - S.pvB) * K.alphaB
-    S.sA = mx(S.sA + h * (pvA - S.pA) * K.invRA, 0.0)
-    S.sB = mx(S.sB + h * (pvB - S.pB) * K.invRB, 0.0)
+    # (sub-step mean valve pressure: second order in the fill, which sets the kiss time)
+    pmA = 0.5 * (pvA + S.pvA)
+    pmB = 0.5 * (pvB + S.pvB)
+    sA = S.sA
+    sB = S.sB
+    S.sA = mx(sA + h * (pmA - W(sA <= 0.0, mn(pmA, K.ppreA), S.pA)) * K.invRA, 0.0)
+    S.sB = mx(sB + h * (pmB - W(sB <= 0.0, mn(pmB, K.ppreB), S.pB)) * K.invRB, 0.0)
     S.pvA = pvA
     S.pvB = pvB
     # idle governor integral (clamped)

@@ -160,8 +160,10 @@ class Plant:
         pa, pb = physics.valve_commands(SCALAR, K, cmd.valve_a_current_a, cmd.valve_b_current_a)
         adv = physics.advance
         o = SCALAR
+        t_end = S.t + dt_s     # one rounding per step: time does not depend on substeps
         for _ in range(n):
             adv(o, K, S, pa, pb, h)
+        S.t = t_end
         if abs(h - self._h_nom) > 1e-12 * self._h_nom:
             _set_lag(K, self.params, self._h_nom, self._alpha_cache)
         return self.outputs()
@@ -210,8 +212,10 @@ class BatchPlant:
         ia = np.broadcast_to(np.asarray(valve_a_current_a, dtype=float), (self.n,))
         ib = np.broadcast_to(np.asarray(valve_b_current_a, dtype=float), (self.n,))
         pa, pb = physics.valve_commands(ARRAY, K, ia, ib)
+        t_end = S.t + dt_s
         for _ in range(n):
             physics.advance(ARRAY, K, S, pa, pb, h)
+        S.t = t_end
         if off_nominal:
             _set_lag(K, self.params_list, self._h_nom, None)
         return self.outputs()
