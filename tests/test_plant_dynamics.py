@@ -229,3 +229,32 @@ def test_convergence_substeps_10_vs_40():
                    ("output_torque_nm", 1.5), ("pressure_b_kpa", 2.0)):
         d = max(abs(getattr(a[i], f) - getattr(b[i], f)) for i in far)
         assert d < tol, (f, d)
+
+
+def test_tie_up_both_locked_holds_gearbox():
+    """Apply B fully while A stays at line pressure at low speed in 1st: the gearbox ties
+    up, both elements lock (constraint torques within static capacity), turbine and output
+    stop exactly, the vehicle is braked; releasing A lets it go again."""
+    p = _with(load_scenario("nominal"), driver=DriverParams(throttle_pct=0.0))
+    plant = Plant(p)
+    # push the car: start it rolling by a short throttle-free creep on a 1st gear
+    plant._S.v = 3.0
+    plant._S.ww = 3.0 / p.vehicle.wheel_radius_m
+    plant._S.wc = plant._S.ww * p.driveline.final_drive_ratio
+    plant._S.wt = plant._S.wc * 3.0
+    from plant_emulator import physics
+    from plant_emulator._ops import SCALAR
+    physics.evaluate(SCALAR, plant._K, plant._S)
+    ke0 = plant.outputs().energy.kinetic_energy_j
+    outs = _run(plant, ValveCommand(1.0, 1.0), 1.5)
+    both = [o for o in outs if o.brake_a_locked and o.clutch_b_locked]
+    assert both, "never tied up"
+    for o in both:
+        assert o.turbine_speed_rad_s == 0.0 and o.output_speed_rad_s == 0.0
+    assert outs[-1].vehicle_speed_m_s < 0.2
+    # violent shaft wind-up: the explicit shaft-spring update's O(h^2) energy error shows
+    # (about 0.1 % of the energy turned over); still well under 1 %
+    e = outs[-1].energy
+    assert abs(ledger_residual(e, ke0)) < 2e-3 * (ke0 + e.engine_work_j)
+    rel = _run(plant, ValveCommand(0.0, 1.0), 0.5)
+    assert not rel[-1].brake_a_locked

@@ -1,0 +1,200 @@
+"""`plant-emulator`: the plant process. Steps the plant at 1 ms, sends PLANT_Time,
+PLANT_Powertrain (every 10th step), PLANT_Truth and PLANT_Speeds (last) for every step,
+and applies TCU_ValveCmd.
+
+It starts stepping when the TCU's first valid TCU_ValveCmd (the power-on command) arrives.
+
+* ``realtime``: free-running 1 ms loop on absolute deadlines (tcu.rt). Each tick: publish the
+  state, drain the receive queue, step 1 ms with the latest valid command; command timed out
+  (no valid frame for 3 periods) -> valves de-energized (0 A), reported in PLANT_Truth.
+* ``lockstep``: after publishing step k it waits for the TCU's command for step k, then steps
+  with the command it held from step k-1 (the one-sample bus delay of `tcu-hil sim`) and keeps
+  the new one. Timeouts run on virtual time (a frame per step), so an invalid command frame
+  still advances the plant (with the held command) and three in a row de-energize.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import fields
+from pathlib import Path
+
+import numpy as np
+
+from dbc.bus import add_bus_arguments, open_bus
+from plant_emulator import Plant, load_scenario
+from plant_emulator.plant import PlantOutputs, ValveCommand
+from tcu.can_io import SAMPLE_S, VALVE_CMD, PlantCanIO
+from tcu.rt import LoopStats, RtLoop, format_stats, harden
+from tcu.runner import StopFlag, set_parent_death_signal
+
+PROG = "plant-emulator"
+_SKIP = {"energy"}
+Y_FIELDS = tuple(f.name for f in fields(PlantOutputs) if f.name not in _SKIP)
+LOG_COLUMNS = ("step", "wall_s", "cmd_a_a", "cmd_b_a", "deenergized") + Y_FIELDS
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
+    p.add_argument("--scenario", default="nominal", help="scenario name (nominal, heavy, light) or TOML file")
+    p.add_argument("--mode", default="realtime", choices=("realtime", "lockstep"))
+    p.add_argument("--max-duration", type=float, default=60.0, help="stop after this many simulated seconds")
+    p.add_argument("--log", type=Path, help="write the per-step log here (.npz)")
+    p.add_argument("--stats", type=Path, help="write loop statistics and frame counters here (.json)")
+    p.add_argument("--ready-file", type=Path, help="create this file once the bus is open")
+    p.add_argument("--start-timeout", type=float, default=30.0, help="give up if no TCU_ValveCmd within this (s)")
+    p.add_argument("--lockstep-timeout", type=float, default=10.0, help="lockstep: give up after this long without a command (s)")
+    p.add_argument("--no-rt", action="store_true", help="do not request SCHED_FIFO/affinity/mlockall")
+    p.add_argument("--cpu", type=int, help="pin the loop to this CPU (default: CPU 0)")
+    p.add_argument("--timeout-periods", type=int, default=3)
+    p.add_argument("--debug", action="store_true")
+    add_bus_arguments(p)
+    return p
+
+
+class PlantProcess:
+    def __init__(self, args, bus, params) -> None:
+        self.args, self.bus = args, bus
+        self.plant = Plant(params)
+        self.io = PlantCanIO(timeout_periods=args.timeout_periods)
+        self.stats = LoopStats()
+        self.rows = {c: [] for c in LOG_COLUMNS}
+        self.flag = StopFlag()
+        self.cmd_id = self.io.side.codec.frame_id(VALVE_CMD)
+        self.n_max = int(round(args.max_duration / SAMPLE_S))
+        self.end_reason = "running"
+
+    def publish(self, y: PlantOutputs, step: int, applied: ValveCommand, deen: bool) -> None:
+        for f in self.io.frames(y, step, deen):
+            self.bus.send(f)
+        r = self.rows
+        r["step"].append(step)
+        r["wall_s"].append(time.time())
+        r["cmd_a_a"].append(applied.valve_a_current_a)
+        r["cmd_b_a"].append(applied.valve_b_current_a)
+        r["deenergized"].append(deen)
+        for name in Y_FIELDS:
+            r[name].append(getattr(y, name))
+
+    def wait_power_on(self, now_fn) -> ValveCommand | None:
+        t_end = time.monotonic() + self.args.start_timeout
+        while not self.flag.stop:
+            left = t_end - time.monotonic()
+            if left <= 0:
+                raise TimeoutError(f"no valid TCU_ValveCmd within {self.args.start_timeout:g} s of start "
+                                   "(is the TCU running on this bus?)")
+            frame = self.bus.recv(min(left, 0.2))
+            if frame is not None and (cmd := self.io.receive(frame, now_fn())) is not None:
+                return cmd
+        return None
+
+    def run_lockstep(self) -> None:
+        held = self.wait_power_on(lambda: 0.0)
+        if held is None:
+            self.end_reason = f"signal {self.flag.signal}"
+            return
+        k = 0
+        self.publish(self.plant.outputs(), 0, held, False)
+        last = time.monotonic()
+        while not self.flag.stop and k < self.n_max:
+            frame = self.bus.recv(0.2)
+            if frame is None:
+                if time.monotonic() - last > self.args.lockstep_timeout:
+                    raise TimeoutError(f"lockstep: no TCU_ValveCmd for step {k} within {self.args.lockstep_timeout:g} s")
+                continue
+            last = time.monotonic()
+            now = (k + 1) * SAMPLE_S
+            cmd = self.io.receive(frame, now)
+            if frame.arbitration_id != self.cmd_id or frame.is_extended_id:
+                continue
+            t0 = time.perf_counter_ns()
+            self.stats.ticks += 1
+            deen = self.io.timed_out(now)
+            applied = ValveCommand(0.0, 0.0) if deen else held
+            y = self.plant.step(applied, SAMPLE_S)
+            k += 1
+            if cmd is not None:
+                held = cmd
+            self.publish(y, k, applied, deen)
+            self.stats.compute_ns.append(time.perf_counter_ns() - t0)
+        self.end_reason = f"signal {self.flag.signal}" if self.flag.stop else "max duration"
+
+    def run_realtime(self) -> None:
+        if self.wait_power_on(time.monotonic) is None:
+            self.end_reason = f"signal {self.flag.signal}"
+            return
+        loop = RtLoop(SAMPLE_S, stats=self.stats)
+        loop.start()
+        recv, io, plant = self.bus.recv, self.io, self.plant
+        y, step = plant.outputs(), 0
+        applied, deen = io.command(time.monotonic())
+        while not self.flag.stop and step < self.n_max:
+            k = loop.wait()
+            if k > step:  # ticks were skipped: catch the physics up (not the bus)
+                y = plant.step(applied, (k - step) * SAMPLE_S)
+                step = k
+            self.publish(y, step, applied, deen)
+            now = time.monotonic()
+            while (frame := recv(0)) is not None:
+                io.receive(frame, now)
+            applied, deen = io.command(now)
+            y = plant.step(applied, SAMPLE_S)
+            step += 1
+            loop.done()
+        self.end_reason = f"signal {self.flag.signal}" if self.flag.stop else "max duration"
+
+    def write(self, rt: dict) -> None:
+        loop = self.stats.summary(SAMPLE_S if self.args.mode == "realtime" else None)
+        loop["mode"] = self.args.mode
+        loop["rt"] = {k: v for k, v in rt.items() if not k.startswith("_")}
+        rep = {"loop": loop, "frames": self.io.report(), "end_reason": self.end_reason}
+        if self.args.log:
+            n = min(len(v) for v in self.rows.values())
+            np.savez(self.args.log, **{c: np.asarray(v[:n], dtype=float) for c, v in self.rows.items()})
+        if self.args.stats:
+            self.args.stats.write_text(json.dumps(rep, indent=2) + "\n")
+        print(format_stats(PROG, loop), file=sys.stderr, flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    set_parent_death_signal()
+    try:
+        return _main(args)
+    except KeyboardInterrupt:
+        return 130
+    except (ValueError, OSError, TimeoutError) as exc:
+        if args.debug:
+            raise
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _main(args) -> int:
+    params = load_scenario(args.scenario)
+    bus, desc = open_bus(args, node="PLANT")
+    print(f"{PROG}: bus {desc}; scenario {params.name}; mode {args.mode}", file=sys.stderr, flush=True)
+    proc = PlantProcess(args, bus, params)
+    rt = {}
+    try:
+        if args.mode == "realtime" and not args.no_rt:
+            rt = harden(PROG, fifo_priority=70, cpu=args.cpu if args.cpu is not None else 0)
+        else:
+            rt = harden(PROG, fifo_priority=None, lock_memory=False, dma_latency=False)
+        if args.ready_file:
+            args.ready_file.touch()
+        if args.mode == "lockstep":
+            proc.run_lockstep()
+        else:
+            proc.run_realtime()
+    finally:
+        proc.write(rt)
+        bus.shutdown()
+    print(f"{PROG}: end: {proc.end_reason}", file=sys.stderr, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
