@@ -67,11 +67,11 @@ class PlantProcess:
         self.end_reason = "running"
 
     def publish(self, y: PlantOutputs, step: int, applied: ValveCommand, deen: bool) -> None:
+        r = self.rows
+        r["wall_s"].append(time.time())  # sample time of this step's sensor frames
         for f in self.io.frames(y, step, deen):
             self.bus.send(f)
-        r = self.rows
         r["step"].append(step)
-        r["wall_s"].append(time.time())
         r["cmd_a_a"].append(applied.valve_a_current_a)
         r["cmd_b_a"].append(applied.valve_b_current_a)
         r["deenergized"].append(deen)

@@ -1,0 +1,381 @@
+"""`tcu-hil run`: the virtual HIL run. Starts the plant emulator, the TCU and a recorder as
+separate processes talking only over CAN, runs the drive-away 1->2 upshift and writes
+DIR/trace.log (candump -L), DIR/summary.json (schema of `tcu-hil sim` + mode, loop, frames)
+and DIR/shift.png.
+
+Bus: --interface/--channel (or python-can's config) are used as named. Otherwise socketcan
+vcan0 if it exists, else udp_multicast (hop_limit 0) on a group/port chosen for this run and,
+when this process may create one (root, `unshare -n`), all three processes in one private
+network namespace, so nothing leaves the host.
+
+Lockstep: the plant advances one 1 ms step only when the TCU's command for the previous step
+arrived; the result reproduces `tcu-hil sim` up to the DBC's quantization of the signals.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from dbc.bus import UDP, VCAN0, _python_can_config, add_bus_arguments, choose_udp_group, open_bus, udp_env
+from dbc.netns import netns_command, netns_unavailable_reason
+from plant_emulator import load_scenario
+from tcu.calibration import load_calibration
+from tcu.phases import ControllerKind
+
+from .cli import UserError
+from .metrics import summarize
+from .record import COLUMNS, RunRecord
+
+CONTROLLERS = ("sf", "ofb", "ofb-int")
+SAMPLE_S = 0.001
+_BUS_KEYS = ("interface", "channel", "bitrate", "udp_hop_limit", "udp_port")
+
+
+class ProcessFailed(UserError):
+    """A child process failed: one line naming it (exit code non-zero)."""
+
+
+def add_parser(sub):
+    p = sub.add_parser("run", help="virtual HIL run: plant, TCU and recorder processes over CAN",
+                       description=__doc__)
+    add_run_arguments(p)
+    p.set_defaults(func=run)
+
+
+def add_run_arguments(p):
+    p.add_argument("--scenario", default="nominal", help="shipped scenario name (nominal, heavy, light) or a TOML file")
+    p.add_argument("--controller", default="ofb-int", choices=CONTROLLERS)
+    p.add_argument("--mode", default="lockstep", choices=("realtime", "lockstep"))
+    p.add_argument("--calibration", help="TCU calibration TOML (default: the shipped one)")
+    p.add_argument("--out", type=Path, default=Path("runs/hil"), help="output directory")
+    p.add_argument("--max-duration", type=float, default=12.0, help="give up after this many seconds of run time")
+    p.add_argument("--after-shift", type=float, default=0.6, help="keep running this long after lock-up (s)")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--no-netns", action="store_true", help="never create a private network namespace")
+    p.add_argument("--no-rt", action="store_true", help="no SCHED_FIFO/affinity/mlockall in the processes")
+    p.add_argument("--inside-netns", action="store_true", help=argparse_suppress())
+    add_bus_arguments(p)
+
+
+def argparse_suppress():
+    import argparse
+    return argparse.SUPPRESS
+
+
+# --- bus choice --------------------------------------------------------------------------
+def choose_bus(args) -> tuple[str, dict[str, str], list[str], bool]:
+    """(description, env for children, bus argv for children, needs_netns)."""
+    bus_argv = []
+    for key in _BUS_KEYS:
+        v = getattr(args, key, None)
+        if v is not None and not (key == "udp_hop_limit" and v == 0):
+            bus_argv += [f"--{key.replace('_', '-')}", str(v)]
+    if args.interface or args.channel:
+        return "bus as named on the command line", {}, bus_argv, False
+    if _python_can_config() is not None:
+        return "bus from python-can's configuration", {}, bus_argv, False
+    if VCAN0.exists() and not args.inside_netns:
+        return "socketcan vcan0 (default: vcan0 present)", {}, ["--interface", "socketcan", "--channel", "vcan0"] + bus_argv, False
+    env = {k: os.environ[k] for k in ("CAN_HIL_UDP_GROUP", "CAN_HIL_UDP_PORT") if os.environ.get(k)}
+    if not env:
+        env = udp_env(choose_udp_group())
+    desc = (f"udp_multicast group {env.get('CAN_HIL_UDP_GROUP')} port {env.get('CAN_HIL_UDP_PORT')} "
+            f"hop_limit {args.udp_hop_limit} (default: no vcan0)")
+    return desc, env, ["--interface", UDP] + bus_argv, True
+
+
+def _self_argv(args) -> list[str]:
+    argv = [sys.executable, "-m", "hil_scripts.cli"] + (["--debug"] if getattr(args, "debug", False) else [])
+    argv += ["run", "--scenario", str(args.scenario), "--controller", args.controller, "--mode", args.mode,
+             "--out", str(Path(args.out).resolve()), "--max-duration", str(args.max_duration),
+             "--after-shift", str(args.after_shift), "--inside-netns"]
+    if args.calibration:
+        argv += ["--calibration", str(Path(args.calibration).resolve())]
+    for flag in ("no_plots", "no_rt"):
+        if getattr(args, flag):
+            argv.append("--" + flag.replace("_", "-"))
+    if args.udp_hop_limit:
+        argv += ["--udp-hop-limit", str(args.udp_hop_limit)]
+    return argv
+
+
+def run(args) -> int:
+    _validate(args)
+    desc, env, bus_argv, wants_netns = choose_bus(args)
+    if wants_netns and not args.inside_netns and not args.no_netns:
+        reason = "not root" if os.geteuid() != 0 else netns_unavailable_reason()
+        if reason is None:
+            return _run_in_netns(args, env)  # the inner run says which bus
+        print(f"tcu-hil run: no private network namespace ({reason}); udp_multicast hop_limit 0 keeps frames on this host",
+              file=sys.stderr)
+    where = ", in a private network namespace" if args.inside_netns else ""
+    print(f"tcu-hil run: bus: {desc}{where}", flush=True)
+    os.environ.update(env)
+    return HilRun(args, bus_argv, desc).execute()
+
+
+def _validate(args) -> None:
+    load_scenario(args.scenario)  # ValueError naming the scenario
+    load_calibration(args.calibration)
+    ControllerKind.parse(args.controller)
+    if not args.max_duration > 0:
+        raise ValueError(f"--max-duration: expected > 0 s, got {args.max_duration}")
+
+
+def _run_in_netns(args, env) -> int:
+    child = subprocess.Popen(netns_command(_self_argv(args)), env={**os.environ, **env})
+    forward = lambda signum, _f: child.send_signal(signum)  # noqa: E731
+    old = {s: signal.signal(s, forward) for s in (signal.SIGTERM, signal.SIGHUP)}
+    try:
+        while True:
+            try:
+                return child.wait()
+            except KeyboardInterrupt:  # the child got SIGINT too (same process group); let it finish
+                continue
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        if child.poll() is None:
+            child.kill()
+
+
+# --- the run -----------------------------------------------------------------------------
+class HilRun:
+    def __init__(self, args, bus_argv: list[str], bus_desc: str) -> None:
+        self.args, self.bus_argv, self.bus_desc = args, bus_argv, bus_desc
+        self.out = Path(args.out)
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.logs: dict[str, object] = {}
+
+    def _spawn(self, name: str, module: str, argv: list[str]) -> subprocess.Popen:
+        ready = self.out / f".{name}.ready"
+        ready.unlink(missing_ok=True)
+        log = open(self.out / f"{name}.log", "w")
+        self.logs[name] = log
+        p = subprocess.Popen([sys.executable, "-m", module, *argv, "--ready-file", str(ready), *self.bus_argv],
+                             stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        self.procs[name] = p
+        t_end = time.monotonic() + 30.0
+        while not ready.exists():
+            if p.poll() is not None:
+                raise ProcessFailed(f"{name} exited with code {p.returncode} at start: {self._tail(name)}")
+            if time.monotonic() > t_end:
+                raise ProcessFailed(f"{name} not ready within 30 s")
+            time.sleep(0.01)
+        ready.unlink(missing_ok=True)
+        return p
+
+    def _tail(self, name: str) -> str:
+        try:
+            lines = (self.out / f"{name}.log").read_text().strip().splitlines()
+        except OSError:
+            return "(no log)"
+        errs = [ln for ln in lines if "error" in ln.lower()]
+        return (errs or lines or ["(empty log)"])[-1]
+
+    def _stop(self, name: str, grace_s: float = 5.0) -> int | None:
+        p = self.procs.get(name)
+        if p is None:
+            return None
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+            try:
+                p.wait(grace_s)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        return p.returncode
+
+    def execute(self) -> int:
+        a, out = self.args, self.out
+        out.mkdir(parents=True, exist_ok=True)
+        for f in ("trace.log", "summary.json", "tcu.npz", "plant.npz", "tcu.json", "plant.json", "recorder.json"):
+            (out / f).unlink(missing_ok=True)
+        # Check the bus once here: one clear error line instead of three failing children.
+        bus, _ = open_bus({k: v for k, v in _bus_opts(self.bus_argv).items()})
+        bus.shutdown()
+        lock = a.mode == "lockstep"
+        rt = ["--no-rt"] if a.no_rt else []
+        t_wall = time.monotonic()
+        interrupted = False
+        rcs: dict[str, int | None] = {}
+        try:
+            self._spawn("recorder", "hil_scripts.recorder",
+                        ["--out", str(out / "trace.log"), "--counts", str(out / "recorder.json"),
+                         "--timestamps", "virtual" if lock else "wall"])
+            self._spawn("plant", "plant_emulator.runner",
+                        ["--scenario", str(a.scenario), "--mode", a.mode, "--log", str(out / "plant.npz"),
+                         "--stats", str(out / "plant.json"), "--max-duration", str(a.max_duration + 5.0), *rt])
+            cal = ["--calibration", str(a.calibration)] if a.calibration else []
+            self._spawn("tcu", "tcu.runner",
+                        ["--controller", a.controller, "--mode", a.mode, "--log", str(out / "tcu.npz"),
+                         "--stats", str(out / "tcu.json"), "--max-duration", str(a.max_duration),
+                         "--after-shift", str(a.after_shift), *cal, *rt])
+            limit = (a.max_duration + 5.0) * (30.0 if lock else 2.0) + 30.0
+            while self.procs["tcu"].poll() is None:
+                for name in ("plant", "recorder"):
+                    if self.procs[name].poll() is not None:
+                        raise ProcessFailed(f"{name} exited early with code {self.procs[name].returncode}: "
+                                            f"{self._tail(name)}")
+                if time.monotonic() - t_wall > limit:
+                    raise ProcessFailed(f"run did not finish within {limit:.0f} s wall time")
+                time.sleep(0.02)
+            time.sleep(0.3)  # let the last frames reach the recorder
+        except KeyboardInterrupt:
+            interrupted = True
+        finally:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)  # finish the clean-up even on a second Ctrl-C
+            try:
+                for name in ("tcu", "plant"):
+                    rcs[name] = self._stop(name)
+                time.sleep(0.2)
+                rcs["recorder"] = self._stop("recorder")
+            finally:
+                for log in self.logs.values():
+                    log.close()
+                signal.signal(signal.SIGINT, signal.default_int_handler)
+        wall = time.monotonic() - t_wall
+        if interrupted:
+            print("tcu-hil run: interrupted; processes stopped, trace flushed", file=sys.stderr)
+            return 130
+        failed = {n: rc for n, rc in rcs.items() if rc not in (0, None)}
+        if failed:
+            n, rc = next(iter(failed.items()))
+            raise ProcessFailed(f"{n} failed with exit code {rc}: {self._tail(n)}")
+        summary, rec = build_summary(out, a, self.bus_desc, wall)
+        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        if not a.no_plots:
+            from .plots import plot_shift
+            first = summary["shifts"][0] if summary["shifts"] else None
+            plot_shift(rec, first, out / "shift.png", f"{summary['scenario']} / {a.controller} ({a.mode}, CAN)")
+        print_summary(summary, out)
+        return 0 if summary["shift_completed"] else 1
+
+
+def _bus_opts(bus_argv: list[str]) -> dict:
+    opts = {}
+    it = iter(bus_argv)
+    for key in it:
+        val = next(it)
+        k = key[2:].replace("-", "_")
+        opts[k] = int(val) if k in ("bitrate", "udp_hop_limit", "udp_port") else val
+    return opts
+
+
+# --- results -----------------------------------------------------------------------------
+def load_npz(path: Path) -> dict[str, np.ndarray]:
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
+
+
+def build_record(tcu: dict, plant: dict, meta: dict) -> RunRecord:
+    """One row per TCU step: the TCU's outputs with the plant state of the sample it used."""
+    idx = tcu["sample_step"].astype(int)
+    steps = plant["step"].astype(int)
+    pos = np.clip(np.searchsorted(steps, idx), 0, len(steps) - 1)
+    ok = (steps[pos] == idx) & (idx >= 0)
+
+    def P(name):
+        v = plant[name][pos].astype(float)
+        v[~ok] = np.nan
+        return v
+    cols = {
+        "t_s": tcu["t_s"], "throttle_pct": P("throttle_pct"), "engine_speed_rad_s": P("engine_speed_rad_s"),
+        "engine_torque_nm": P("engine_torque_nm"), "turbine_speed_rad_s": P("turbine_speed_rad_s"),
+        "output_speed_rad_s": P("output_speed_rad_s"), "slip_rad_s": P("clutch_b_slip_rad_s"),
+        "pressure_a_kpa": P("pressure_a_kpa"), "pressure_b_kpa": P("pressure_b_kpa"),
+        "output_torque_nm": P("output_torque_nm"), "vehicle_accel_m_s2": P("vehicle_accel_m_s2"),
+        "vehicle_speed_m_s": P("vehicle_speed_m_s"), "clutch_b_power_w": P("clutch_b_power_w"),
+    }
+    for c in ("valve_a_current_a", "valve_b_current_a", "phase", "gear", "target_gear", "slip_ref_rad_s",
+              "slip_error_rad_s", "pressure_b_est_kpa", "pressure_b_des_kpa", "integral_state"):
+        cols[c] = tcu[c].astype(float)
+    return RunRecord({c: np.asarray(cols[c], dtype=float) for c in COLUMNS}, meta)
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def sensor_to_command_us(tcu: dict, plant: dict) -> dict:
+    """TCU command send time minus the plant's send time of the speeds sample it used (µs)."""
+    from tcu.rt import percentiles_us
+    idx = tcu["sample_step"].astype(int)
+    steps = plant["step"].astype(int)
+    pos = np.clip(np.searchsorted(steps, idx), 0, len(steps) - 1)
+    ok = (steps[pos] == idx) & (idx >= 0) & np.isfinite(tcu["cmd_wall_s"])
+    lat = (tcu["cmd_wall_s"][ok] - plant["wall_s"][pos[ok]]) * 1e9
+    return percentiles_us(lat, (50, 99, 99.9))
+
+
+def build_summary(out: Path, a, bus_desc: str, wall_s: float) -> tuple[dict, RunRecord]:
+    tcu, plant = load_npz(out / "tcu.npz"), load_npz(out / "plant.npz")
+    tstats, pstats, rcounts = _read_json(out / "tcu.json"), _read_json(out / "plant.json"), _read_json(out / "recorder.json")
+    params = load_scenario(a.scenario)
+    rec = build_record(tcu, plant, {"scenario": params.name, "controller": ControllerKind.parse(a.controller).label,
+                                    "mode": a.mode})
+    summary = summarize(rec)
+    summary["mode"] = a.mode
+    summary["shift_completed"] = bool(summary["shift_completed"] and tstats.get("shift_completed"))
+    summary["calibration"] = tstats.get("calibration")
+    summary["wall_time_s"] = round(wall_s, 3)
+    summary["bus"] = bus_desc
+    loop = dict(tstats.get("loop", {}))
+    loop["sensor_to_command_us"] = sensor_to_command_us(tcu, plant)
+    loop["plant"] = pstats.get("loop")
+    summary["loop"] = loop
+    summary["frames"] = frames_table(tstats.get("frames", {}), pstats.get("frames", {}), rcounts)
+    summary["end_reason"] = tstats.get("end_reason")
+    return summary, rec
+
+
+def frames_table(tframes: dict, pframes: dict, rcounts: dict) -> dict:
+    """Per message: sent (by its sender), received / e2e_rejected / timeouts (at its receiver),
+    in_trace (recorder)."""
+    table: dict[str, dict] = {}
+    for side in (tframes.get("messages", {}), pframes.get("messages", {})):
+        for name, c in side.items():
+            row = table.setdefault(name, {"sent": 0, "received": 0, "e2e_rejected": 0, "timeouts": 0})
+            for k in row:
+                row[k] += int(c.get(k, 0))
+    for name, n in rcounts.items():
+        table.setdefault(name, {"sent": 0, "received": 0, "e2e_rejected": 0, "timeouts": 0})["in_trace"] = int(n)
+    for row in table.values():
+        row.setdefault("in_trace", 0)
+    table = dict(sorted(table.items()))
+    table["_tcu"] = {k: tframes.get(k) for k in ("unknown_frames", "malformed_frames", "clipped_values")}
+    table["_plant"] = {k: pframes.get(k) for k in ("unknown_frames", "malformed_frames", "clipped_values")}
+    return table
+
+
+def _fmt(v, nd=2):
+    return "-" if v is None else f"{v:.{nd}f}"
+
+
+def print_summary(s: dict, out: Path) -> None:
+    lp = s.get("loop", {})
+    print(f"scenario {s['scenario']}  controller {s['controller']}  mode {s['mode']}")
+    print(f"  shift completed       {s['shift_completed']}")
+    print(f"  inertia phase         {_fmt(s['inertia_phase_s'], 3)} s")
+    print(f"  max |slip error|      {_fmt(s['max_abs_slip_error_rad_s'])} rad/s")
+    print(f"  RMS slip error        {_fmt(s['rms_slip_error_rad_s'])} rad/s")
+    print(f"  lock-up jerk max      {_fmt(s['lockup_jerk_max_m_s3'], 1)} m/s^3")
+    wl, cp = lp.get("wake_lateness_us") or {}, lp.get("compute_us") or {}
+    print(f"  TCU loop              ticks {lp.get('ticks')} overruns {lp.get('overruns')} "
+          f"lateness p50/p99/max {wl.get('p50')}/{wl.get('p99')}/{wl.get('max')} us  "
+          f"compute p50/p99/max {cp.get('p50')}/{cp.get('p99')}/{cp.get('max')} us")
+    sc = lp.get("sensor_to_command_us") or {}
+    print(f"  sensor->command       p50 {sc.get('p50')} p99 {sc.get('p99')} max {sc.get('max')} us")
+    rej = sum(r.get("e2e_rejected", 0) for n, r in s["frames"].items() if not n.startswith("_"))
+    print(f"  E2E rejected frames   {rej}")
+    print(f"  written to {out}/trace.log, summary.json, shift.png")

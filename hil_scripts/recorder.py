@@ -1,0 +1,99 @@
+"""Recorder process: every frame on the bus into a candump ``-L`` log (python-can's
+CanutilsLogWriter), plus per-ID counts as JSON.
+
+Timestamps: ``wall`` keeps the bus receive timestamps (epoch seconds, as candump); ``virtual``
+(lockstep runs) writes the plant's simulation time: each PLANT_Time frame sets the time to its
+SimTime and every frame after it, up to the next PLANT_Time, gets +1 µs so that the order
+survives sorting by time. Stops on SIGINT/SIGTERM, drains what is queued, flushes and closes.
+
+    python -m hil_scripts.recorder --out trace.log [--timestamps wall|virtual] [bus options]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import can
+
+from dbc import load_database
+from dbc.bus import add_bus_arguments, open_bus
+
+PROG = "recorder"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
+    p.add_argument("--out", type=Path, required=True, help="candump -L log file to write")
+    p.add_argument("--counts", type=Path, help="write frame counts per message here (.json)")
+    p.add_argument("--timestamps", choices=("wall", "virtual"), default="wall")
+    p.add_argument("--label", default="vcan0", help="interface name written in the log (default vcan0)")
+    p.add_argument("--ready-file", type=Path, help="create this file once the bus is open")
+    p.add_argument("--debug", action="store_true")
+    add_bus_arguments(p)
+    return p
+
+
+class VirtualClock:
+    def __init__(self) -> None:
+        msg = load_database().get_message_by_name("PLANT_Time")
+        self.time_id, self.msg = msg.frame_id, msg
+        self.base, self.j = 0.0, 0
+
+    def stamp(self, frame: can.Message) -> float:
+        if frame.arbitration_id == self.time_id and not frame.is_extended_id and len(frame.data) == self.msg.length:
+            try:
+                self.base, self.j = float(self.msg.decode(bytes(frame.data))["SimTime"]), 0
+            except Exception:  # a bad frame must not stop the recording
+                pass
+        ts = self.base + self.j * 1e-6
+        self.j += 1
+        return ts
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from tcu.runner import StopFlag, set_parent_death_signal
+    set_parent_death_signal()
+    flag = StopFlag()
+    try:
+        bus, desc = open_bus(args)
+    except (ValueError, OSError) as exc:
+        if args.debug:
+            raise
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"{PROG}: bus {desc}; writing {args.out}", file=sys.stderr, flush=True)
+    db = load_database()
+    names = {m.frame_id: m.name for m in db.messages}
+    counts: Counter[str] = Counter()
+    clock = VirtualClock() if args.timestamps == "virtual" else None
+    writer = can.CanutilsLogWriter(args.out, channel=args.label)
+    try:
+        if args.ready_file:
+            args.ready_file.touch()
+        while True:
+            frame = bus.recv(0.0 if flag.stop else 0.2)
+            if frame is None:
+                if flag.stop:
+                    break  # queue drained after the stop request
+                continue
+            counts[names.get(frame.arbitration_id, f"0x{frame.arbitration_id:X}")] += 1
+            frame.channel = None  # the log names the bus by --label
+            if clock is not None:
+                frame.timestamp = clock.stamp(frame)
+            writer.on_message_received(frame)
+    finally:
+        writer.stop()
+        bus.shutdown()
+        if args.counts:
+            args.counts.write_text(json.dumps(dict(sorted(counts.items())), indent=2) + "\n")
+    print(f"{PROG}: {sum(counts.values())} frames written to {args.out}", file=sys.stderr, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

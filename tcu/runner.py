@@ -1,0 +1,274 @@
+"""`tcu`: the TCU process. Reads PLANT_* frames, runs TcuLogic, sends TCU_ValveCmd + TCU_Debug
+every step and TCU_Status every 10th.
+
+Modes:
+* ``realtime``: fixed 1 ms loop on absolute deadlines (tcu.rt). Each tick: drain the receive
+  queue (E2E check, counters), timeouts, step the logic at t = tick * 1 ms, send.
+* ``lockstep``: virtual time. One step per received PLANT_Speeds frame (valid or not), at
+  t = k * 1 ms with k counted here; E2E timeouts run on that virtual clock. The plant does the
+  rest of the handshake (it waits for our command before advancing).
+
+At start the TCU sends one power-on TCU_ValveCmd (brake A held, clutch B empty: the logic's
+initial state); the plant starts stepping when it arrives. The run ends after the shift
+(``--after-shift`` s in 2nd gear, as `tcu-hil sim`), at ``--max-duration``, or on
+SIGINT/SIGTERM; the per-step log (npz) and statistics (json) are written on every exit path.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from dbc.bus import BusError, add_bus_arguments, open_bus
+from tcu.calibration import load_calibration
+from tcu.can_io import SAMPLE_S, SPEEDS, TcuCanIO
+from tcu.logic import TcuLogic
+from tcu.phases import ControllerKind, ShiftPhase
+from tcu.rt import LoopStats, RtLoop, format_stats, harden
+
+PROG = "tcu"
+LOG_COLUMNS = ("t_s", "sample_step", "cmd_wall_s", "valve_a_current_a", "valve_b_current_a", "phase", "gear",
+               "target_gear", "slip_ref_rad_s", "slip_error_rad_s", "pressure_b_est_kpa", "pressure_b_des_kpa",
+               "integral_state", "speeds_valid", "in_slip_rad_s", "in_turbine_speed_rad_s")
+
+
+def set_parent_death_signal(sig: int = signal.SIGTERM) -> None:
+    """Linux: get `sig` when the parent dies (no orphans if the launcher is killed)."""
+    try:
+        import ctypes
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(sig))  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+class StopFlag:
+    def __init__(self) -> None:
+        self.stop = False
+        self.signal: int | None = None
+        for s in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(s, self._handler)
+
+    def _handler(self, signum, _frame) -> None:
+        self.stop = True
+        self.signal = signum
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
+    p.add_argument("--controller", default="ofb-int", choices=("sf", "ofb", "ofb-int"))
+    p.add_argument("--calibration", help="TCU calibration TOML (default: the shipped one)")
+    p.add_argument("--mode", default="realtime", choices=("realtime", "lockstep"))
+    p.add_argument("--max-duration", type=float, default=12.0, help="stop after this many seconds of TCU time")
+    p.add_argument("--after-shift", type=float, default=0.6,
+                   help="stop this long after the shift completed (negative: run to --max-duration)")
+    p.add_argument("--log", type=Path, help="write the per-step log here (.npz)")
+    p.add_argument("--stats", type=Path, help="write loop statistics and frame counters here (.json)")
+    p.add_argument("--ready-file", type=Path, help="create this file once the bus is open")
+    p.add_argument("--start-timeout", type=float, default=30.0, help="give up if no PLANT_Speeds within this (s)")
+    p.add_argument("--lockstep-timeout", type=float, default=10.0, help="lockstep: give up after this long without frames (s)")
+    p.add_argument("--no-rt", action="store_true", help="do not request SCHED_FIFO/affinity/mlockall/cpu_dma_latency")
+    p.add_argument("--cpu", type=int, help="pin the loop to this CPU (default: the last one)")
+    p.add_argument("--timeout-periods", type=int, default=3, help="E2E timeout in cycle times (default 3)")
+    p.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    add_bus_arguments(p)
+    return p
+
+
+class Tcu:
+    def __init__(self, args, bus, cal) -> None:
+        self.args, self.bus, self.cal = args, bus, cal
+        self.kind = ControllerKind.parse(args.controller)
+        self.logic = TcuLogic(cal, self.kind)
+        start = 0.0 if args.mode == "lockstep" else time.monotonic()
+        self.io = TcuCanIO(self.kind, timeout_periods=args.timeout_periods, start_s=start,
+                           valve_max_a=cal.valve.current_max_a, valve_min_a=cal.valve.current_min_a)
+        self.stats = LoopStats()
+        self.rows = {c: [] for c in LOG_COLUMNS}
+        self.done_at: int | None = None
+        self.shift_completed = False
+        self.end_reason = "running"
+        self.flag = StopFlag()
+        self.speeds_id = self.io.side.codec.frame_id(SPEEDS)
+        self.n_after = None if args.after_shift < 0 else int(round(args.after_shift / SAMPLE_S))
+        self.n_max = int(round(args.max_duration / SAMPLE_S))
+        self._tmax_ns = 0
+
+    def send(self, frames) -> None:
+        for f in frames:
+            self.bus.send(f)
+
+    def power_on(self) -> None:
+        self.send([self.io.command_frame(self.cal.shift.hold_a_current_a, 0.0)])
+
+    def step(self, k: int, now_s: float, overruns: int = 0) -> bool:
+        """One control step at t = k ms; returns False when the run is over (nothing sent)."""
+        io = self.io
+        inp = io.inputs(k * SAMPLE_S, now_s)
+        out = self.logic.step(inp)
+        if io.latest.speeds_rx_ts:
+            self.stats.sensor_age_ns.append(int((time.time() - io.latest.speeds_rx_ts) * 1e9))
+        r = self.rows
+        r["t_s"].append(k * SAMPLE_S)
+        r["sample_step"].append(k if self.args.mode == "lockstep" else io.latest.speeds_step)
+        r["valve_a_current_a"].append(out.valve_a_current_a)
+        r["valve_b_current_a"].append(out.valve_b_current_a)
+        r["phase"].append(int(out.shift_phase))
+        r["gear"].append(out.current_gear)
+        r["target_gear"].append(out.target_gear)
+        r["slip_ref_rad_s"].append(out.slip_ref_rad_s)
+        r["slip_error_rad_s"].append(out.slip_error_rad_s)
+        r["pressure_b_est_kpa"].append(out.pressure_b_est_kpa)
+        r["pressure_b_des_kpa"].append(out.pressure_b_des_kpa)
+        r["integral_state"].append(out.integral_state)
+        r["speeds_valid"].append(inp.speeds_valid)
+        r["in_slip_rad_s"].append(inp.clutch_b_slip_rad_s)
+        r["in_turbine_speed_rad_s"].append(inp.turbine_speed_rad_s)
+        if self.done_at is None and out.current_gear == 2 and out.shift_phase is ShiftPhase.IDLE:
+            self.done_at = k
+            self.shift_completed = True
+        if self.n_after is not None and self.done_at is not None and k - self.done_at >= self.n_after:
+            r["cmd_wall_s"].append(float("nan"))
+            self.end_reason = "shift completed"
+            return False
+        if k >= self.n_max:
+            r["cmd_wall_s"].append(float("nan"))
+            self.end_reason = "max duration"
+            return False
+        tmax_us = self._tmax_ns / 1000.0
+        frames = io.output_frames(out, k, now_s, loop_overruns=overruns, loop_time_max_us=tmax_us)
+        if len(frames) > 2:
+            self._tmax_ns = 0
+        self.send(frames)
+        r["cmd_wall_s"].append(time.time())
+        return True
+
+    def run_lockstep(self) -> None:
+        k, last = 0, time.monotonic()
+        while not self.flag.stop:
+            frame = self.bus.recv(0.2)
+            if frame is None:
+                if time.monotonic() - last > self.args.lockstep_timeout:
+                    raise TimeoutError(f"lockstep: no frame from the plant for {self.args.lockstep_timeout:g} s "
+                                       f"(waiting for PLANT_Speeds of step {k})")
+                continue
+            last = time.monotonic()
+            now = k * SAMPLE_S
+            self.io.receive(frame, now)
+            if frame.arbitration_id != self.speeds_id or frame.is_extended_id:
+                continue
+            t0 = time.perf_counter_ns()
+            self.stats.ticks += 1
+            go = self.step(k, now)
+            dt = time.perf_counter_ns() - t0
+            self.stats.compute_ns.append(dt)
+            self._tmax_ns = max(self._tmax_ns, dt)
+            if not go:
+                return
+            k += 1
+        self.end_reason = f"signal {self.flag.signal}"
+
+    def wait_first_speeds(self) -> bool:
+        t_end = time.monotonic() + self.args.start_timeout
+        while not self.flag.stop:
+            left = t_end - time.monotonic()
+            if left <= 0:
+                raise TimeoutError(f"no valid PLANT_Speeds within {self.args.start_timeout:g} s of start "
+                                   "(is the plant running on this bus?)")
+            frame = self.bus.recv(min(left, 0.2))
+            if frame is not None and self.io.receive(frame, time.monotonic()) == SPEEDS:
+                return True
+        return False
+
+    def run_realtime(self) -> None:
+        if not self.wait_first_speeds():
+            self.end_reason = f"signal {self.flag.signal}"
+            return
+        loop = RtLoop(SAMPLE_S, stats=self.stats)
+        loop.start()
+        recv, io = self.bus.recv, self.io
+        while not self.flag.stop:
+            k = loop.wait()
+            now = time.monotonic()
+            while (frame := recv(0)) is not None:
+                io.receive(frame, now)
+            go = self.step(k, now, loop.stats.overruns)
+            dt = loop.done()
+            self._tmax_ns = max(self._tmax_ns, dt)
+            if not go:
+                return
+        self.end_reason = f"signal {self.flag.signal}"
+
+    def report(self, rt_applied: dict) -> dict:
+        loop = self.stats.summary(SAMPLE_S if self.args.mode == "realtime" else None)
+        loop["mode"] = self.args.mode
+        loop["rt"] = {k: v for k, v in rt_applied.items() if not k.startswith("_")}
+        return {"loop": loop, "frames": self.io.report(), "shift_completed": self.shift_completed,
+                "end_reason": self.end_reason, "controller": self.kind.label,
+                "calibration": self.cal.source}
+
+    def write(self, rt_applied: dict) -> dict:
+        rep = self.report(rt_applied)
+        if self.args.log:
+            n = min(len(v) for v in self.rows.values())
+            np.savez(self.args.log, **{c: np.asarray(v[:n], dtype=float) for c, v in self.rows.items()})
+        if self.args.stats:
+            self.args.stats.write_text(json.dumps(rep, indent=2) + "\n")
+        print(format_stats(PROG, rep["loop"]), file=sys.stderr, flush=True)
+        return rep
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    set_parent_death_signal()
+    try:
+        return _main(args)
+    except KeyboardInterrupt:
+        return 130
+    except (ValueError, OSError, TimeoutError) as exc:
+        if args.debug:
+            raise
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _main(args) -> int:
+    cal = load_calibration(args.calibration)
+    bus, desc = open_bus(args, node="TCU")
+    print(f"{PROG}: bus {desc}; controller {args.controller}; mode {args.mode}", file=sys.stderr, flush=True)
+    tcu = Tcu(args, bus, cal)
+    rt = {}
+    try:
+        if args.mode == "realtime" and not args.no_rt:
+            ncpu = len(os_cpus()) if os_cpus() else 1
+            rt = harden(PROG, fifo_priority=80, cpu=args.cpu if args.cpu is not None else max(ncpu - 1, 0))
+        else:
+            rt = harden(PROG, fifo_priority=None, lock_memory=False, dma_latency=False)
+        if args.ready_file:
+            args.ready_file.touch()
+        tcu.power_on()
+        if args.mode == "lockstep":
+            tcu.run_lockstep()
+        else:
+            tcu.run_realtime()
+    finally:
+        tcu.write(rt)
+        bus.shutdown()
+    print(f"{PROG}: end: {tcu.end_reason}; shift completed: {tcu.shift_completed}", file=sys.stderr, flush=True)
+    return 0
+
+
+def os_cpus():
+    import os
+    try:
+        return sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return []
+
+
+if __name__ == "__main__":
+    sys.exit(main())
