@@ -142,7 +142,6 @@ class Plant:
         d = physics.derive(params, self._h_nom)
         self._K = physics.build_constants(SCALAR, [d])
         self._S = physics.initial_state(SCALAR, self._K, [d])
-        self._alpha_cache = {}
 
     @property
     def t_s(self) -> float:
@@ -156,7 +155,7 @@ class Plant:
         K, S = self._K, self._S
         n, h = self._nsub(dt_s)
         if abs(h - self._h_nom) > 1e-12 * self._h_nom:
-            _set_lag(K, self.params, h, self._alpha_cache)
+            _set_lag(K, self.params, h)
         pa, pb = physics.valve_commands(SCALAR, K, cmd.valve_a_current_a, cmd.valve_b_current_a)
         adv = physics.advance
         o = SCALAR
@@ -165,14 +164,19 @@ class Plant:
             adv(o, K, S, pa, pb, h)
         S.t = t_end
         if abs(h - self._h_nom) > 1e-12 * self._h_nom:
-            _set_lag(K, self.params, self._h_nom, self._alpha_cache)
+            _set_lag(K, self.params, self._h_nom)
         return self.outputs()
 
     def outputs(self) -> PlantOutputs:
-        return PlantOutputs(**_collect(self._K, self._S, bool, float))
+        d = _collect(self._K, self._S, bool, float)
+        # fast construction of the frozen dataclass (its generated __init__ costs ~10 us,
+        # a twentieth of the 1 ms step budget); fields are exactly the dataclass fields
+        o = object.__new__(PlantOutputs)
+        o.__dict__.update(d)
+        return o
 
 
-def _set_lag(K, params_or_list, h, cache):
+def _set_lag(K, params_or_list, h):
     """Valve lag coefficients for a non-nominal sub-step (dead time stays in samples of the
     nominal sub-step)."""
     import math
@@ -208,7 +212,7 @@ class BatchPlant:
         h = dt_s / n
         off_nominal = abs(h - self._h_nom) > 1e-12 * self._h_nom
         if off_nominal:
-            _set_lag(K, self.params_list, h, None)
+            _set_lag(K, self.params_list, h)
         ia = np.broadcast_to(np.asarray(valve_a_current_a, dtype=float), (self.n,))
         ib = np.broadcast_to(np.asarray(valve_b_current_a, dtype=float), (self.n,))
         pa, pb = physics.valve_commands(ARRAY, K, ia, ib)
@@ -217,7 +221,7 @@ class BatchPlant:
             physics.advance(ARRAY, K, S, pa, pb, h)
         S.t = t_end
         if off_nominal:
-            _set_lag(K, self.params_list, self._h_nom, None)
+            _set_lag(K, self.params_list, self._h_nom)
         return self.outputs()
 
     def outputs(self) -> BatchPlantOutputs:

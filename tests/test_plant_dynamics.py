@@ -8,10 +8,9 @@ import math
 import numpy as np
 import pytest
 
-import plant_emulator as pe
 from plant_emulator import Plant, ValveCommand, load_scenario
 from plant_emulator.openloop import UpshiftScript, run_open_loop
-from plant_emulator.params import DriverParams, IntegrationParams, PlantParams
+from plant_emulator.params import DriverParams, IntegrationParams
 
 RPM = math.pi / 30
 FIRST = ValveCommand(1.0, 0.0)
