@@ -209,7 +209,7 @@ class HilRun:
         try:
             self._spawn("recorder", "hil_scripts.recorder",
                         ["--out", str(out / "trace.log"), "--counts", str(out / "recorder.json"),
-                         "--timestamps", "virtual" if lock else "wall"])
+                         "--timestamps", "virtual" if lock else "wall", *([] if lock or a.no_rt else ["--rt"])])
             self._spawn("plant", "plant_emulator.runner",
                         ["--scenario", str(a.scenario), "--mode", a.mode, "--log", str(out / "plant.npz"),
                          "--stats", str(out / "plant.json"), "--max-duration", str(a.max_duration + 5.0), *rt])

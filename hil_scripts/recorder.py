@@ -32,6 +32,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--timestamps", choices=("wall", "virtual"), default="wall")
     p.add_argument("--label", default="vcan0", help="interface name written in the log (default vcan0)")
     p.add_argument("--ready-file", type=Path, help="create this file once the bus is open")
+    p.add_argument("--rt", action="store_true", help="request SCHED_FIFO 50 (below the TCU and plant)")
     p.add_argument("--debug", action="store_true")
     add_bus_arguments(p)
     return p
@@ -66,7 +67,11 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
-    print(f"{PROG}: bus {desc}; writing {args.out}", file=sys.stderr, flush=True)
+    from tcu.rt import enlarge_receive_buffer, harden
+    rcvbuf = enlarge_receive_buffer(bus)
+    if args.rt:
+        harden(PROG, fifo_priority=50, lock_memory=False, dma_latency=False)
+    print(f"{PROG}: bus {desc}; receive buffer {rcvbuf} B; writing {args.out}", file=sys.stderr, flush=True)
     db = load_database()
     names = {m.frame_id: m.name for m in db.messages}
     counts: Counter[str] = Counter()

@@ -27,7 +27,7 @@ from dbc.bus import add_bus_arguments, open_bus
 from plant_emulator import Plant, load_scenario
 from plant_emulator.plant import PlantOutputs, ValveCommand
 from tcu.can_io import SAMPLE_S, VALVE_CMD, PlantCanIO
-from tcu.rt import LoopStats, RtLoop, format_stats, harden
+from tcu.rt import LoopStats, RtLoop, drain, enlarge_receive_buffer, format_stats, harden
 from tcu.runner import StopFlag, set_parent_death_signal
 
 PROG = "plant-emulator"
@@ -127,7 +127,7 @@ class PlantProcess:
             return
         loop = RtLoop(SAMPLE_S, stats=self.stats)
         loop.start()
-        recv, io, plant = self.bus.recv, self.io, self.plant
+        io, plant = self.io, self.plant
         y, step = plant.outputs(), 0
         applied, deen = io.command(time.monotonic())
         while not self.flag.stop and step < self.n_max:
@@ -137,8 +137,7 @@ class PlantProcess:
                 step = k
             self.publish(y, step, applied, deen)
             now = time.monotonic()
-            while (frame := recv(0)) is not None:
-                io.receive(frame, now)
+            drain(self.bus, lambda f: io.receive(f, now))
             applied, deen = io.command(now)
             y = plant.step(applied, SAMPLE_S)
             step += 1
@@ -175,6 +174,7 @@ def main(argv: list[str] | None = None) -> int:
 def _main(args) -> int:
     params = load_scenario(args.scenario)
     bus, desc = open_bus(args, node="PLANT")
+    enlarge_receive_buffer(bus)
     print(f"{PROG}: bus {desc}; scenario {params.name}; mode {args.mode}", file=sys.stderr, flush=True)
     proc = PlantProcess(args, bus, params)
     rt = {}

@@ -177,3 +177,53 @@ class RtLoop:
     def now_s(self) -> float:
         """Seconds since start() on the monotonic clock (for E2E timeouts)."""
         return (time.monotonic_ns() - self.t0_ns) / 1e9
+
+
+def drain(bus, handle) -> int:
+    """Hand every frame already queued on `bus` to handle(frame); never block.
+
+    ``bus.recv(0)`` alone stops at the first frame the bus's software filters drop (on
+    udp_multicast a node's own frames come back and are filtered), leaving the rest queued;
+    with a pollable file descriptor the socket itself is asked whether more is waiting."""
+    import select
+    n = 0
+    fd = -1
+    try:
+        fd = bus.fileno()
+    except (NotImplementedError, AttributeError, OSError):
+        fd = -1
+    if fd is None or fd < 0:
+        while (frame := bus.recv(0)) is not None:
+            handle(frame)
+            n += 1
+        return n
+    poll = select.poll()
+    poll.register(fd, select.POLLIN)
+    while poll.poll(0):
+        frame = bus.recv(0)
+        if frame is not None:
+            handle(frame)
+            n += 1
+    return n
+
+
+def enlarge_receive_buffer(bus, nbytes: int = 4 << 20) -> int | None:
+    """Ask for a larger socket receive buffer (SO_RCVBUFFORCE as root, else SO_RCVBUF up to
+    rmem_max) so a reader stalled for tens of ms (VM pauses) loses no frames. Returns the size
+    granted, or None if the bus has no socket we know."""
+    import socket
+    sock = getattr(getattr(bus, "_multicast", None), "_socket", None) or getattr(bus, "socket", None)
+    if not isinstance(sock, socket.socket):
+        return None
+    for opt in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
+        if opt is None:
+            continue
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, opt, nbytes)
+            break
+        except OSError:
+            continue
+    try:
+        return sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+    except OSError:
+        return None

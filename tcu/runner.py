@@ -29,7 +29,7 @@ from tcu.calibration import load_calibration
 from tcu.can_io import SAMPLE_S, SPEEDS, TcuCanIO
 from tcu.logic import TcuLogic
 from tcu.phases import ControllerKind, ShiftPhase
-from tcu.rt import LoopStats, RtLoop, format_stats, harden
+from tcu.rt import LoopStats, RtLoop, drain, enlarge_receive_buffer, format_stats, harden
 
 PROG = "tcu"
 LOG_COLUMNS = ("t_s", "sample_step", "cmd_wall_s", "valve_a_current_a", "valve_b_current_a", "phase", "gear",
@@ -73,6 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lockstep-timeout", type=float, default=10.0, help="lockstep: give up after this long without frames (s)")
     p.add_argument("--no-rt", action="store_true", help="do not request SCHED_FIFO/affinity/mlockall/cpu_dma_latency")
     p.add_argument("--cpu", type=int, help="pin the loop to this CPU (default: the last one)")
+    p.add_argument("--phase-us", type=float, default=300.0,
+                   help="realtime: tick this long after the plant's sample is sent (default 300 us)")
     p.add_argument("--timeout-periods", type=int, default=3, help="E2E timeout in cycle times (default 3)")
     p.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     add_bus_arguments(p)
@@ -84,7 +86,7 @@ class Tcu:
         self.args, self.bus, self.cal = args, bus, cal
         self.kind = ControllerKind.parse(args.controller)
         self.logic = TcuLogic(cal, self.kind)
-        start = 0.0 if args.mode == "lockstep" else time.monotonic()
+        start = 0.0 if args.mode == "lockstep" else None  # realtime: waits for the first frame
         self.io = TcuCanIO(self.kind, timeout_periods=args.timeout_periods, start_s=start,
                            valve_max_a=cal.valve.current_max_a, valve_min_a=cal.valve.current_min_a)
         self.stats = LoopStats()
@@ -181,21 +183,26 @@ class Tcu:
                                    "(is the plant running on this bus?)")
             frame = self.bus.recv(min(left, 0.2))
             if frame is not None and self.io.receive(frame, time.monotonic()) == SPEEDS:
-                return True
-        return False
+                return frame
+        return None
 
     def run_realtime(self) -> None:
-        if not self.wait_first_speeds():
+        first = self.wait_first_speeds()
+        if first is None:
             self.end_reason = f"signal {self.flag.signal}"
             return
         loop = RtLoop(SAMPLE_S, stats=self.stats)
-        loop.start()
-        recv, io = self.bus.recv, self.io
+        # Phase: tick `--phase-us` after the plant publishes (its frames go out at its
+        # deadlines). The command then reaches the plant before its next tick, which applies
+        # it from the next step: the one-sample delay of `tcu-hil sim`. Without a phase the
+        # two free-running loops may tick on the same edge and see samples twice or not at all.
+        age_ns = int((time.time() - first.timestamp) * 1e9) if first.timestamp else 0
+        loop.start(time.monotonic_ns() - max(age_ns, 0) + int(self.args.phase_us * 1000))
+        io = self.io
         while not self.flag.stop:
             k = loop.wait()
             now = time.monotonic()
-            while (frame := recv(0)) is not None:
-                io.receive(frame, now)
+            drain(self.bus, lambda f: io.receive(f, now))
             go = self.step(k, now, loop.stats.overruns)
             dt = loop.done()
             self._tmax_ns = max(self._tmax_ns, dt)
@@ -239,6 +246,7 @@ def main(argv: list[str] | None = None) -> int:
 def _main(args) -> int:
     cal = load_calibration(args.calibration)
     bus, desc = open_bus(args, node="TCU")
+    enlarge_receive_buffer(bus)
     print(f"{PROG}: bus {desc}; controller {args.controller}; mode {args.mode}", file=sys.stderr, flush=True)
     tcu = Tcu(args, bus, cal)
     rt = {}
