@@ -141,10 +141,16 @@ class Tcu:
             r["cmd_wall_s"].append(float("nan"))
             self.end_reason = "max duration"
             return False
-        tmax_us = self._tmax_ns / 1000.0
+        # Lockstep: LoopTimeMax is wall time, the one thing that would differ between two
+        # runs; it is sent as 0 there (the figures are in the statistics).
+        tmax_us = 0.0 if self.args.mode == "lockstep" else self._tmax_ns / 1000.0
         frames = io.output_frames(out, k, now_s, loop_overruns=overruns, loop_time_max_us=tmax_us)
         if len(frames) > 2:
             self._tmax_ns = 0
+        if self.args.mode == "lockstep":
+            # TCU_ValveCmd last: it releases the plant's next step, so every frame of this step
+            # is on the bus before any of the next one (a reproducible frame order).
+            frames = [*frames[1:], frames[0]]
         self.send(frames)
         r["cmd_wall_s"].append(time.time())
         return True
