@@ -66,14 +66,18 @@ class BatchResult:
         return done / self.wall_s if self.wall_s > 0 else float("nan")
 
 
-def simulate_batch(params_list: list[PlantParams], cal: Calibration, controller: ControllerKind | str,
+def simulate_batch(params_list: list[PlantParams], cal: Calibration | list[Calibration], controller: ControllerKind | str,
                    options: SimOptions = SimOptions(), *, record: bool = True) -> BatchResult:
+    """N variants at once; ``cal`` may be one calibration or one per variant (gain sweeps)."""
     n = len(params_list)
+    cals = list(cal) if isinstance(cal, (list, tuple)) else [cal] * n
+    if len(cals) != n:
+        raise ValueError(f"simulate_batch: {n} plant variants but {len(cals)} calibrations")
     plant = BatchPlant(params_list)
-    tcus = [TcuLogic(cal, controller) for _ in range(n)]
+    tcus = [TcuLogic(c, controller) for c in cals]
     recs = [RecordBuilder() for _ in range(n)] if record else None
     delay = options.bus_delay_samples
-    pend_a = [np.full(n, cal.shift.hold_a_current_a)] * delay
+    pend_a = [np.array([c.shift.hold_a_current_a for c in cals])] * delay
     pend_b = [np.zeros(n)] * delay
     y = plant.outputs()
     held = None

@@ -42,7 +42,7 @@ def run(args) -> int:
     if args.compare:
         return _compare(args, cal, opts)
     params = load_scenario(args.scenario)
-    summary = run_one(params, cal, args.controller, opts, args.out)
+    summary, _ = run_one(params, cal, args.controller, opts, args.out)
     _print_summary(summary, args.out)
     return 0 if summary["shift_completed"] else 1
 

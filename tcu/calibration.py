@@ -90,12 +90,19 @@ class ObserverCal:
 
 @dataclass(frozen=True)
 class SlipControllerCal:
+    # kappa1 is the paper's. kappa2 and h are raised from the paper's 15 and 1000: with the
+    # plant's valve dead time and slower lag, kappa2 = 15 leaves the pressure loop slower
+    # than the valve itself (1/tau = 50 1/s) and the Fig. 4-6 figures out of reach (see
+    # paper_gains.toml to reproduce those runs).
     kappa1_per_s: float = 82.0
-    kappa2_per_s: float = 15.0
-    h_per_s2: float = 1000.0
-    tau2_s: float = 0.004  # dynamic-surface filter (eq. 15)
+    kappa2_per_s: float = 200.0
+    h_per_s2: float = 5000.0
+    tau2_s: float = 0.006  # dynamic-surface filter (eq. 15)
     mu_min: float = 0.05  # floor in the division of eq. (9)
     pressure_des_max_kpa: float = 1500.0
+    # Control the state the command will meet: predict slip and pressure over the known
+    # bus delay (timing.actuation_delay_samples) with the design model before the law.
+    predict_bus_delay: bool = True
 
 
 @dataclass(frozen=True)
@@ -115,10 +122,17 @@ class ShiftCal:
     fill_hold_margin_kpa: float = 60.0  # above nominal kiss point while filling
     torque_phase_s: float = 0.12
     b_torque_overlap: float = 1.05  # clutch B takes this much of the turbine torque by the end of the torque phase
+    # Torque hand-over estimate: the engine's reported torque (PLANT_Powertrain.EngineTorque)
+    # times the converter torque ratio, rather than the converter tables alone, which are
+    # off by the converter/engine characteristic scatter (+-15 % in the heavy/light cases).
+    handover_uses_engine_torque: bool = True
+    b_torque_overlap: float = 1.12  # clutch B takes this much of the turbine torque by the end of the torque phase
     a_release_margin: float = 1.3  # brake A capacity kept this much above its reaction torque
     lockup_slip_rad_s: float = 2.0
     lockup_ramp_s: float = 0.10
-    inertia_timeout_s: float = 1.0  # no lock-up by then -> finish by open-loop ramp
+    # No lock-up this long after the reference reached zero -> finish by the lock-up ramp
+    # (a TCU bounds its shift time; the summary reports the slip left at lock-up).
+    inertia_overrun_s: float = 0.04
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,7 @@
 """Unit tests of the TCU's pure pieces: tables, reference, observer, control law, calibration."""
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -106,8 +107,11 @@ def test_naive_euler_observer_would_diverge():
     assert abs(1.0 - lam * 0.001) > 10.0
 
 
+PAPER_GAINS = Path(__file__).resolve().parents[1] / "tcu" / "calibration" / "paper_gains.toml"
+
+
 def test_gain_conditions_report_paper_inconsistency():
-    conds = {c.name: c for c in check_gain_conditions(CAL)}
+    conds = {c.name: c for c in check_gain_conditions(load_calibration(PAPER_GAINS))}
     assert not conds["kappa5 = kappa2 - kappa1 > 0"].holds  # kappa5 = 15 - 82 < 0
     assert not conds["offset bound (a2+k2)^2/(4 k1 (k2-k1)) >= 0"].holds
     assert conds["observer pole A22 - L G(y) < 0 (max over mu table)"].holds
@@ -150,8 +154,11 @@ def test_lyapunov_decreases_with_derived_law():
     v = _lyapunov_run(_derived)
     # After the DSC filter's first few time constants (its x2d' is an approximation),
     # V never increases by more than rounding and ends well below its start.
-    dv = np.diff(v[20:])
-    assert np.all(dv <= 1e-9 * v[20:-1] + 1e-12), dv.max()
+    # Until V has fallen five orders of magnitude (below that the DSC approximation and
+    # the 0.1 ms sampling set a floor).
+    live = v[20:][v[20:] > 1e-5 * v[20]]
+    dv = np.diff(live)
+    assert len(live) > 100 and np.all(dv <= 1e-9 * live[:-1]), dv.max()
     assert v[-1] < 0.05 * v[20]
 
 
@@ -161,17 +168,22 @@ def test_printed_eq27_does_not_converge():
 
 
 # --- calibration files ------------------------------------------------------------------
-def test_shipped_calibration_loads_with_paper_gains():
+def test_shipped_calibrations_load():
     cal = load_calibration()
-    assert (cal.slip_controller.kappa1_per_s, cal.slip_controller.kappa2_per_s, cal.slip_controller.h_per_s2) == (82.0, 15.0, 1000.0)
-    assert (cal.observer.l1, cal.observer.l2) == (-1607.0, -2689.0)
+    assert cal.slip_controller.kappa1_per_s == 82.0 and (cal.observer.l1, cal.observer.l2) == (-1607.0, -2689.0)
+    assert dataclasses.replace(cal, source="") == dataclasses.replace(Calibration(), source="")  # file == dataclass defaults
+    paper = load_calibration(PAPER_GAINS)
+    assert (paper.slip_controller.kappa1_per_s, paper.slip_controller.kappa2_per_s, paper.slip_controller.h_per_s2) == (82.0, 15.0, 1000.0)
+    # the shipped gains satisfy the conditions the paper's own choice violates
+    assert all(c.holds for c in check_gain_conditions(cal))
 
 
 @pytest.mark.parametrize("text, match", [
     ("[observer]\nl3 = 1.0\n", r"unknown key 'observer.l3'"),
     ("[observers]\nl1 = 1.0\n", r"unknown section \[observers\]"),
     ("[slip_controller]\nkappa1_per_s = 'fast'\n", r"'slip_controller.kappa1_per_s' must be a number, got 'fast'"),
-    ("[clutch_b]\nmu_slip_rad_s = [0.0, 200.0, 100.0, 300.0, 400.0]\n", "strictly increasing"),
+    ("[clutch_b]\nmu_slip_rad_s = [0.0, 50.0, 200.0, 100.0, 300.0, 400.0]\n", "strictly increasing"),
+    ("[clutch_b]\nmu_slip_rad_s = [0.0, 100.0, 200.0, 300.0, 400.0]\n", "5 breakpoints but 6 values"),
     ("[reference]\nduration_s = -0.4\n", r"'reference.duration_s' must be > 0"),
     ("[reference\nduration_s = 0.4\n", "not valid TOML"),
 ])
@@ -192,5 +204,6 @@ def test_partial_calibration_keeps_defaults(tmp_path):
     p = tmp_path / "cal.toml"
     p.write_text("[slip_controller]\nkappa1_per_s = 60\n")
     cal = load_calibration(p)
-    assert cal.slip_controller.kappa1_per_s == 60.0 and cal.slip_controller.kappa2_per_s == 15.0
+    assert cal.slip_controller.kappa1_per_s == 60.0
+    assert cal.slip_controller.kappa2_per_s == Calibration().slip_controller.kappa2_per_s
     assert math.isclose(cal.valve.tau_cv_s, 0.02)
