@@ -10,7 +10,7 @@ Sequence of the power-on 1->2 upshift:
 In FILL clutch B is fast-filled then held just above its kiss point while brake A is
 lowered to a margin above the torque it must react. In TORQUE clutch B's torque is
 ramped up to the turbine torque while brake A's capacity follows the reaction torque
-that remains, 2(T_t - T_B)/... kept `a_release_margin` above it, so A lets go exactly when
+that remains, (T_t - T_B)/gamma, kept `a_release_margin` above it, so A lets go exactly when
 B has taken the torque over: no flare, no tie-up. In INERTIA the selected controller
 tracks the no-lurch reference down to lock-up.
 
@@ -23,6 +23,7 @@ Sensor faults (``speeds_valid`` false: missing/invalid speed frames for the time
 """
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 
@@ -94,6 +95,8 @@ class TcuLogic:
         self._u_b_hist = deque([0.0] * (cal.timing.actuation_delay_samples + 1),
                                maxlen=cal.timing.actuation_delay_samples + 1)
         self._slip_hist = deque(maxlen=_SLIP_RATE_WINDOW + 1)
+        self._delay = cal.timing.actuation_delay_samples
+        self._valve_phi = math.exp(-self.T / cal.valve.tau_cv_s)
         self._lock_count = 0
         self._ramp_from_a = 0.0
         self._ref = (0.0, 0.0)
@@ -154,8 +157,10 @@ class TcuLogic:
             else:
                 u_a, u_b = 0.0, cal.valve.current_max_a
 
+        if self.phase in (ShiftPhase.FILL, ShiftPhase.TORQUE):
+            tt_ho = self._handover_torque(inp, tt)
         if self.phase is ShiftPhase.FILL:
-            u_a = self._current_for_kpa(self._a_pressure_for_torque(sh.a_release_margin * 2.0 * tt))
+            u_a = self._current_for_kpa(self._a_pressure_for_torque(sh.a_release_margin * tt_ho / cal.design_model.gamma))
             if s < sh.fast_fill_s:
                 u_b = sh.fast_fill_current_a
             else:
@@ -166,10 +171,10 @@ class TcuLogic:
 
         if self.phase is ShiftPhase.TORQUE:
             r = min(s / sh.torque_phase_s, 1.0)
-            tb = r * sh.b_torque_overlap * tt
+            tb = r * sh.b_torque_overlap * tt_ho
             u_b = self._current_for_kpa(max(self._b_pressure_for_torque(tb, mu),
                                             cal.clutch_b.kiss_pressure_kpa + sh.fill_hold_margin_kpa))
-            ta = sh.a_release_margin * max(tt - tb, 0.0) / cal.design_model.gamma
+            ta = sh.a_release_margin * max(tt_ho - tb, 0.0) / cal.design_model.gamma
             u_a = self._current_for_kpa(self._a_pressure_for_torque(ta)) if r < 1.0 else 0.0
             if r >= 1.0:
                 self._start_inertia(t, x1, z_hat)
@@ -182,10 +187,14 @@ class TcuLogic:
             x2 = inp.pressure_b_kpa if self.kind is ControllerKind.SF else z_hat
             if x2 is None:
                 raise ValueError("controller sf needs the true clutch-B pressure (PLANT_Truth.PressureB), got none")
-            u_b = self.slip_ctl.step(x1, ref, ref_dot, mu, f2, x2)
+            x1c, x2c, ref_c, ref_dot_c = x1, x2, ref, ref_dot
+            if cal.slip_controller.predict_bus_delay and self._delay:
+                x1c, x2c = self._predict(x1, x2, mu, f2)
+                ref_c, ref_dot_c, _ = self.reference.evaluate(s + self._delay * self.T)
+            u_b = self.slip_ctl.step(x1c, ref_c, ref_dot_c, mu, f2, x2c)
             x2d = self.slip_ctl.terms.x2d_kpa
-            self._lock_count = self._lock_count + 1 if x1 <= sh.lockup_slip_rad_s else 0
-            if self._lock_count >= 3 or s >= cal.reference.duration_s + sh.inertia_timeout_s:
+            self._lock_count = self._lock_count + 1 if inp.clutch_b_slip_rad_s <= sh.lockup_slip_rad_s else 0
+            if self._lock_count >= 3 or s >= cal.reference.duration_s + sh.inertia_overrun_s:
                 self.slip_ctl.freeze_integral()
                 self._ramp_from_a = u_b
                 self.gear = 2
@@ -223,6 +232,26 @@ class TcuLogic:
             pressure_b_des_kpa=x2d if in_inertia else 0.0, integral_state=terms.chi if in_inertia else 0.0,
             fault_speed=not inp.speeds_valid, shift_inhibit=self.phase in (ShiftPhase.FAULT, ShiftPhase.ABORT_RETURN),
             shift_aborted=self.shift_aborted)
+
+    def _handover_torque(self, inp: TcuInputs, tt_tables: float) -> float:
+        """Turbine torque for the A-to-B hand-over (see ShiftCal.handover_uses_engine_torque)."""
+        if not self.cal.shift.handover_uses_engine_torque:
+            return tt_tables
+        we = max(inp.engine_speed_rad_s, 1.0)
+        sr = min(max(inp.turbine_speed_rad_s / we, 0.0), 1.0)
+        return self.model.torque_ratio(sr) * max(inp.engine_torque_nm, 0.0)
+
+    def _predict(self, x1, x2, mu, f2):
+        """Slip and pressure when the command computed now starts to act: the commands
+        already in flight drive the nominal valve model, the slip follows eq. (7a)."""
+        m, T = self.model, self.T
+        phi = self._valve_phi
+        p, x1p = x2, x1
+        for u in list(self._u_b_hist)[-self._delay:]:
+            p_next = phi * p + (1.0 - phi) * self.cal.valve.gain_kpa_per_a * u
+            x1p += T * (m.a1 * mu * 0.5 * (p + p_next) + f2)
+            p = p_next
+        return x1p, p
 
     def _start_inertia(self, t: float, x1: float, z_hat: float):
         hist = self._slip_hist

@@ -122,9 +122,10 @@ def test_gain_conditions_report_paper_inconsistency():
 def _lyapunov_run(law, steps=3000, T=1e-4):
     """Hold a constant reference from an initial error; return V = h chi^2/2 + e1^2/2 + e2^2/2."""
     plant = _design_plant(slip=140.0)
-    sc = CAL.slip_controller
-    ctl = SlipController(a1=MODEL.a1, a2_per_s=MODEL.a22_per_s, b22=MODEL.b2_kpa_per_a_s, kappa1_per_s=sc.kappa1_per_s,
-                         kappa2_per_s=sc.kappa2_per_s, h_per_s2=sc.h_per_s2, tau2_s=2e-4, sample_s=T,
+    # The paper's gains; the argument holds for any positive ones, but the DSC filter's
+    # approximation of x2d' must stay small against kappa2 for V to fall monotonically.
+    ctl = SlipController(a1=MODEL.a1, a2_per_s=MODEL.a22_per_s, b22=MODEL.b2_kpa_per_a_s, kappa1_per_s=82.0,
+                         kappa2_per_s=15.0, h_per_s2=1000.0, tau2_s=2e-4, sample_s=T,
                          u_min_a=-10.0, u_max_a=10.0, x2_max_kpa=5000.0, integral=True)
     x1d = 120.0
     vs = []
