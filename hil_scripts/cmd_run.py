@@ -29,7 +29,6 @@ from plant_emulator import load_scenario
 from tcu.calibration import load_calibration
 from tcu.phases import ControllerKind
 
-from .cli import UserError
 from .metrics import summarize
 from .record import COLUMNS, RunRecord
 
@@ -38,7 +37,7 @@ SAMPLE_S = 0.001
 _BUS_KEYS = ("interface", "channel", "bitrate", "udp_hop_limit", "udp_port")
 
 
-class ProcessFailed(UserError):
+class ProcessFailed(ChildProcessError):
     """A child process failed: one line naming it (exit code non-zero)."""
 
 

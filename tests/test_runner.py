@@ -1,0 +1,47 @@
+"""tcu.rt loop statistics and the runners' bad-input handling (no timing asserted)."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+from tcu.rt import LoopStats, RtLoop, format_stats, percentiles_us
+
+
+def test_percentiles_and_empty():
+    p = percentiles_us([1000, 2000, 3000, 1_000_000])
+    assert p["max"] == 1000.0 and p["p50"] == 2.5
+    assert percentiles_us([])["max"] is None
+
+
+def test_loop_counts_ticks_and_never_catches_up():
+    loop = RtLoop(0.001, spin_s=0.0)
+    loop.start(t0_ns=0)  # deadlines long past: the first wait skips to the latest one
+    k = loop.wait()
+    assert k > 1000 and loop.stats.skipped == k and loop.stats.ticks == 1
+    loop.done()
+    s = loop.stats.summary(0.001)
+    assert s["ticks"] == 1 and s["wake_lateness_us"]["p50"] is not None
+    assert "ticks=1" in format_stats("tcu", s)
+
+
+def test_loop_stats_summary_keys():
+    s = LoopStats(ticks=3, overruns=1, lateness_ns=[1, 2, 3], compute_ns=[10, 20, 30], sensor_age_ns=[5]).summary(0.001)
+    assert set(s["wake_lateness_us"]) == {"p50", "p99", "p99_9", "max"}
+    assert set(s["compute_us"]) == {"p50", "p99", "max"}
+
+
+def _run(args):
+    return subprocess.run([sys.executable, "-m", *args], capture_output=True, text=True, timeout=60)
+
+
+def test_bad_bus_is_one_line():
+    r = _run(["tcu.runner", "--interface", "nosuchbus", "--channel", "x"])
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert r.stderr.strip().count("\n") == 0 and "nosuchbus" in r.stderr
+
+
+def test_bad_scenario_is_one_line():
+    r = _run(["hil_scripts.cli", "run", "--scenario", "no_such_scenario", "--out", "/tmp/x-none"])
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "no_such_scenario" in r.stderr
+    r = _run(["plant_emulator.runner", "--scenario", "no_such_scenario"])
+    assert r.returncode == 2 and "Traceback" not in r.stderr
