@@ -74,7 +74,7 @@ def shift_metrics(rec: RunRecord, seg: ShiftSegment) -> dict:
     inertia = np.flatnonzero(phase == ShiftPhase.INERTIA)
     keys = ("inertia_phase_s", "max_abs_slip_error_rad_s", "rms_slip_error_rad_s",
             "max_abs_pressure_est_error_kpa", "lockup_jerk_max_m_s3", "inertia_start_s", "lockup_s",
-            "slip_at_inertia_start_rad_s")
+            "slip_at_inertia_start_rad_s", "slip_at_lockup_rad_s")
     out.update({k: None for k in keys})
     if len(inertia):
         i0 = seg.start + int(inertia[0])
@@ -85,6 +85,8 @@ def shift_metrics(rec: RunRecord, seg: ShiftSegment) -> dict:
         out["slip_at_inertia_start_rad_s"] = float(rec["slip_rad_s"][i0])
         if i1 < len(t):
             out["lockup_s"] = float(t[i1])
+            # > lock-up threshold when the inertia phase ended on its time limit
+            out["slip_at_lockup_rad_s"] = float(rec["slip_rad_s"][i1])
             out["inertia_phase_s"] = float(t[i1] - t[i0])
         out["max_abs_slip_error_rad_s"] = float(np.max(np.abs(err)))
         out["rms_slip_error_rad_s"] = float(np.sqrt(np.mean(err * err)))

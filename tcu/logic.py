@@ -196,6 +196,7 @@ class TcuLogic:
             self._lock_count = self._lock_count + 1 if inp.clutch_b_slip_rad_s <= sh.lockup_slip_rad_s else 0
             if self._lock_count >= 3 or s >= cal.reference.duration_s + sh.inertia_overrun_s:
                 self.slip_ctl.freeze_integral()
+                self.observer.reset(z_hat)  # locked: the slip model no longer holds; valve model from here
                 self._ramp_from_a = u_b
                 self.gear = 2
                 self._enter(ShiftPhase.LOCKUP, t)
