@@ -135,7 +135,8 @@ def _run_in_netns(args, env) -> int:
     try:
         while True:
             try:
-                return child.wait()
+                rc = child.wait()
+                return 128 - rc if rc < 0 else rc  # killed by a signal: 128 + signal number
             except KeyboardInterrupt:  # the child got SIGINT too (same process group); let it finish
                 continue
     finally:
@@ -204,6 +205,10 @@ class HilRun:
         rt = ["--no-rt"] if a.no_rt else []
         t_wall = time.monotonic()
         interrupted = False
+
+        def _on_term(_signum, _frame):
+            raise KeyboardInterrupt  # SIGTERM: the same clean stop as Ctrl-C
+        signal.signal(signal.SIGTERM, _on_term)
         rcs: dict[str, int | None] = {}
         try:
             self._spawn("recorder", "hil_scripts.recorder",
