@@ -35,11 +35,9 @@ SAMPLE_S = 0.001
 
 
 def phase_choice(phase: ShiftPhase) -> str:
-    """DBC ShiftPhase value name for a logic phase. The DBC table has no separate value for
-    ABORT_RETURN (fault before the inertia phase, back to 1st): it is sent as ``fault``, with
-    Fault_ShiftAborted and ShiftInhibit set."""
-    name = phase.name.lower()
-    return "fault" if phase is ShiftPhase.ABORT_RETURN else name
+    """DBC ShiftPhase value name for a logic phase (the DBC value table uses the same
+    integers and lower-case names, checked by a test)."""
+    return phase.name.lower()
 
 
 class FrameCounters:

@@ -10,8 +10,8 @@ class ShiftPhase(IntEnum):
     TORQUE = 2  # torque hand-over from brake A to clutch B
     INERTIA = 3  # closed-loop slip control (the paper's controller)
     LOCKUP = 4  # clutch B locked, ramp to full pressure
-    FAULT = 5  # sensor fault outside a shift: hold gear, inhibit shifts
-    ABORT_RAMP = 6  # sensor fault during the inertia phase: finish engagement open loop
+    ABORT_RAMP = 5  # sensor fault during the inertia phase: finish engagement open loop
+    FAULT = 6  # sensor fault outside a shift: hold gear, inhibit shifts
     ABORT_RETURN = 7  # sensor fault before the inertia phase: return to 1st
 
 

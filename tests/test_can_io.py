@@ -100,7 +100,7 @@ def test_status_flags_and_phase_names():
     rx = TcuCanIO("ofb-int")
     out = TcuOutputs(0.0, 1.0, 1, 1, ShiftPhase.ABORT_RETURN, 0, 0, 0, 0, 0, True, True, True)
     sig = rx.status_signals(out, 1.0)
-    assert sig["ShiftPhase"] == "fault" and sig["ShiftInhibit"] == 1 and sig["Fault_ShiftAborted"] == 1
+    assert sig["ShiftPhase"] == "abort_return" and sig["ShiftInhibit"] == 1 and sig["Fault_ShiftAborted"] == 1
     assert sig["Fault_SpeedTimeout"] == 1  # nothing received: timed out
     for p in ShiftPhase:
         Codec().encode("TCU_Status", {**sig, "ShiftPhase": phase_choice(p)})  # every phase encodable

@@ -129,7 +129,7 @@ def test_simtime_covers_minutes_finely(db):
 def test_value_tables(db):
     status = db.get_message_by_name("TCU_Status")
     phases = set(map(str, status.get_signal_by_name("ShiftPhase").choices.values()))
-    assert {"idle", "fill", "torque", "inertia", "lockup", "fault", "abort_ramp"} <= phases
+    assert {"idle", "fill", "torque", "inertia", "lockup", "fault", "abort_ramp", "abort_return"} <= phases
     ctrl = set(map(str, status.get_signal_by_name("Controller").choices.values()))
     assert ctrl == {"sf", "ofb", "ofb_int"}
 

@@ -208,3 +208,10 @@ def test_partial_calibration_keeps_defaults(tmp_path):
     assert cal.slip_controller.kappa1_per_s == 60.0
     assert cal.slip_controller.kappa2_per_s == Calibration().slip_controller.kappa2_per_s
     assert math.isclose(cal.valve.tau_cv_s, 0.02)
+
+
+def test_shift_phase_values_match_the_dbc():
+    from dbc import load_database
+    from tcu.phases import ShiftPhase
+    sig = load_database().get_message_by_name("TCU_Status").get_signal_by_name("ShiftPhase")
+    assert {int(k): str(v) for k, v in sig.choices.items()} == {int(p): p.name.lower() for p in ShiftPhase}
