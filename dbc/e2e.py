@@ -7,13 +7,16 @@ counter 0..15. Each message has a single data ID, the DBC message attribute ``E2
 
 Receiver policy (``E2EMonitor``), decided here and relied on by tcu/ and plant_emulator/:
 
-* A frame with a bad CRC is dropped and counted (``crc_errors``). Its counter is not trusted,
-  but it is assumed to have used one counter slot, so the next intact frame (counter + 2) is
-  not dropped as well.
+* A frame with a bad CRC is dropped and counted (``crc_errors``). Its counter is not trusted.
+  It may have been a corrupted frame of the sequence (the next intact one is then
+  reference + 2) or an extra frame from elsewhere (next: reference + 1); after CRC errors
+  both are accepted, so neither case drops a good frame as well.
 * The first intact frame ever is accepted: there is no reference to judge a jump against.
-* An intact frame whose counter is not ``reference + frames seen since`` (mod 16) — a lost,
-  repeated or reordered frame — is dropped and counted (``counter_errors``), and the monitor
-  resynchronizes on it: the next frame in sequence after it is accepted.
+* An intact frame whose counter is not the next in sequence (mod 16) — a lost, repeated,
+  reordered or replayed frame — is dropped and counted (``counter_errors``). The monitor keeps
+  its reference and also remembers the dropped frame's counter: the next frame in sequence
+  after either is accepted. A lost frame costs one more frame (resynchronization, as the
+  sender's sequence moved on); a stale or replayed frame from another node costs none.
 * Timeout: no accepted frame for more than ``timeout_periods`` cycle times (strictly greater,
   so a frame exactly N periods late is still in time; 1 ns tolerance for float time). Time is always passed in. Before the
   first accepted frame the deadline runs from ``start_s``; if that is None too, the monitor
@@ -115,6 +118,11 @@ class _Counts:
     timeouts: int = 0
 
 
+def _follows(reference: int, crc_errors_since: int, counter: int) -> bool:
+    """counter is reference + 1, or reference + 2 after a bad-CRC frame (mod 16)."""
+    return (counter - reference - 1) % COUNTER_MODULO <= min(crc_errors_since, 1)
+
+
 class E2EMonitor:
     """Receiver side for one message: CRC, alive counter and timeout (policy in module doc)."""
 
@@ -147,8 +155,10 @@ class E2EMonitor:
 
     def reset(self, start_s: float | None = None) -> None:
         """Forget counter reference and last frame time (counts are kept)."""
-        self._reference: int | None = None  # counter of the last intact frame
-        self._since_reference = 0           # frames (incl. bad CRC) seen after it
+        self._reference: int | None = None  # counter of the last accepted frame
+        self._crc_since_reference = 0       # bad-CRC frames seen after it
+        self._pending: int | None = None    # counter of the last intact frame dropped after it
+        self._crc_since_pending = 0
         self._last_valid_s: float | None = None
         self._start_s = start_s
         self._timed_out = False
@@ -175,16 +185,18 @@ class E2EMonitor:
         crc = compute_profile2_crc(bytes(payload), self.data_id)
         if crc is None or crc != payload[0]:
             c.crc_errors += 1
-            self._since_reference += 1
+            self._crc_since_reference += 1
+            self._crc_since_pending += 1
             return E2EStatus.CRC_ERROR
         counter = payload[1] & 0x0F
-        expected = None if self._reference is None else \
-            (self._reference + self._since_reference + 1) % COUNTER_MODULO
-        self._reference = counter
-        self._since_reference = 0
-        if expected is not None and counter != expected:
-            c.counter_errors += 1  # resynchronized on this frame, but it is dropped
+        if not (self._reference is None
+                or _follows(self._reference, self._crc_since_reference, counter)
+                or self._pending is not None and _follows(self._pending, self._crc_since_pending, counter)):
+            c.counter_errors += 1  # dropped; a resynchronization candidate
+            self._pending, self._crc_since_pending = counter, 0
             return E2EStatus.COUNTER_ERROR
+        self._reference, self._crc_since_reference = counter, 0
+        self._pending, self._crc_since_pending = None, 0
         c.valid += 1
         self._last_valid_s = now_s
         self._timed_out = False
