@@ -74,7 +74,8 @@ def review(trace_path: Path, out: Path, *, dbc: Path | None = None, calibration=
     summary["trace"] = {"path": str(trace_path), "format": trace.format, "frames": len(trace.frames),
                         "lines": trace.lines, "timebase": dec.timebase, "rows": dec.n_rows,
                         "start_timestamp": dec.t0, "plant_restarts_s": dec.plant_restarts,
-                        "unknown_ids": dict(dec.unknown_ids), "non_data_frames": dict(dec.other_frames),
+                        "unknown_ids": dict(dec.unknown_ids), "malformed_frames": dec.codec.malformed_frames,
+                        "non_data_frames": dict(dec.other_frames),
                         "damage": trace.damage.as_dict()}
     summary["messages"] = message_stats(dec, db)
     summary["e2e"] = e2e_stats(dec)
@@ -201,6 +202,8 @@ def report_markdown(s: dict) -> str:
     for n, m in s["messages"].items():
         L.append(f"| {n} | {m['id']} | {m['frames']} | {m['nominal_period_ms'] or '—'} | {_f(m['mean_period_ms'], 3)} "
                  f"| {_f(m['jitter_ms'], 3)} | {_f(m['max_period_ms'], 3)} | {m['gaps']} |")
+    if tr.get("malformed_frames"):
+        L.append(f"\nFrames of a DBC message with the wrong length (not decoded): {tr['malformed_frames']}.")
     if tr["unknown_ids"]:
         L.append(f"\nFrames with IDs not in the DBC: {tr['unknown_ids']}.")
     bl = s["bus_load"]
