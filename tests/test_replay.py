@@ -1,0 +1,93 @@
+"""`tcu-hil replay`: the golden lockstep trace (tests/data/golden_lockstep.log.gz) replayed
+through TcuCanIO + TcuLogic gives the recorded commands bit for bit.
+
+THIS IS A REGRESSION TEST OF THE CONTROLLER: it fails when tcu/ (logic, observer, controller,
+receive path) or the shipped calibration computes different commands from the same plant
+frames. If that change is intended, regenerate the golden trace deliberately with
+`hil_scripts/make_golden.sh` and commit it saying which behaviour change it records.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from dbc import load_database
+from hil_scripts.cli import main
+from hil_scripts.cmd_replay import run_replay
+from hil_scripts.replay import COMMAND_SIGNALS, detect_mode
+from hil_scripts.trace import read_trace
+
+DATA = Path(__file__).resolve().parent / "data"
+GOLDEN = DATA / "golden_lockstep.log.gz"
+REGEN = "if the controller change is intended, regenerate with hil_scripts/make_golden.sh"
+
+
+@pytest.fixture(scope="module")
+def golden_replay(tmp_path_factory):
+    out = tmp_path_factory.mktemp("replay")
+    return out, run_replay(GOLDEN, out)
+
+
+def test_golden_lockstep_trace_replays_to_identical_commands(golden_replay):
+    out, rep = golden_replay
+    assert rep["mode"] == "lockstep" and rep["controller"] == "ofb-int"
+    assert rep["first_divergence_s"] is None, f"commands diverge at {rep['first_divergence_s']} s; {REGEN}"
+    for s, v in rep["max_abs_diff"].items():
+        assert v == 0.0, f"{s}: max |diff| {v}; {REGEN}"
+    assert rep["valve_cmd_frames_compared"] > 3000
+    assert rep["valve_cmd_frames_identical"] == rep["valve_cmd_frames_compared"], REGEN
+    assert rep["recorded_steps_without_replay"] == 0
+    assert rep["identical"]
+    assert json.loads((out / "replay.json").read_text())["first_divergence_s"] is None
+    assert (out / "replay.png").stat().st_size > 10_000
+
+
+def test_changed_gain_shows_a_difference(tmp_path):
+    cal = tmp_path / "gain.toml"
+    cal.write_text("[slip_controller]\nkappa1_per_s = 60.0\n")
+    rep = run_replay(GOLDEN, tmp_path / "out", calibration=cal)
+    assert rep["max_abs_diff"]["ValveB_Current"] > 1e-3
+    assert rep["max_abs_diff"]["ValveA_Current"] == 0.0  # A is open in the inertia phase
+    summary = json.loads((DATA / "golden_lockstep_summary.json").read_text())["shifts"][0]
+    # the slip controller acts in the inertia phase only: the first difference is its first sample
+    assert rep["first_divergence_s"] == pytest.approx(summary["inertia_start_s"], abs=0.0015)
+    assert not rep["identical"]
+    assert (tmp_path / "out" / "replay.png").stat().st_size > 10_000
+    assert rep["calibration"] == str(cal)
+
+
+def test_mode_detection():
+    db = load_database()
+    assert detect_mode(read_trace(GOLDEN), db) == "lockstep"
+
+
+def test_realtime_style_replay_runs(tmp_path):
+    """Wall-clock timestamps (as a realtime run or a real candump): the approximate per-command
+    replay runs end to end on the same frames and still agrees up to the shift."""
+    import gzip
+    lines = gzip.decompress(GOLDEN.read_bytes()).decode().splitlines()
+    shifted = tmp_path / "wall.log"
+    shifted.write_text("\n".join(f"({float(ln.split()[0][1:-1]) + 1.7e9:.6f}) {ln.split(' ', 1)[1]}"
+                                 for ln in lines) + "\n")
+    rep = run_replay(shifted, tmp_path / "out", plots=False)
+    assert rep["mode"] == "realtime"
+    assert rep["valve_cmd_frames_compared"] > 3000
+    assert all(rep["max_abs_diff"][s] is not None for s in COMMAND_SIGNALS)
+
+
+def test_cli_exit_codes_and_errors(tmp_path, capsys):
+    cal = tmp_path / "gain.toml"
+    cal.write_text("[slip_controller]\nkappa2_per_s = 150.0\n")
+    assert main(["replay", str(GOLDEN), "--out", str(tmp_path / "a"), "--calibration", str(cal), "--no-plots"]) == 1
+    out = capsys.readouterr().out
+    assert "first divergence" in out
+    assert main(["replay", str(tmp_path / "missing.log"), "--out", str(tmp_path / "b")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no such file" in err[0]
+    bad_cal = tmp_path / "bad.toml"
+    bad_cal.write_text("[nonsense]\nx = 1\n")
+    assert main(["replay", str(GOLDEN), "--out", str(tmp_path / "c"), "--calibration", str(bad_cal)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unknown section" in err[0]
