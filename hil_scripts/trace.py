@@ -561,7 +561,6 @@ def message_stats(dec: Decoded, db=None) -> dict:
 
 
 def e2e_stats(dec: Decoded) -> dict:
-    end = dec.row_t_s[-1] if dec.n_rows else 0.0
     res = {}
     last_t = max((lg.t[-1] for lg in dec.messages.values() if lg.t), default=0.0)
     for name, mon in dec.codec.monitors.items():
@@ -572,7 +571,6 @@ def e2e_stats(dec: Decoded) -> dict:
                      "crc_errors": c.get("crc_errors", 0), "counter_errors": c.get("counter_errors", 0),
                      "timeouts": c.get("timeouts", 0),
                      "timeout_definition_ms": mon.timeout_s * 1e3}
-    del end
     return res
 
 
