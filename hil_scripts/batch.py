@@ -1,6 +1,6 @@
-"""Batch path: N parameter variants of the plant stepped at once as numpy arrays
-(``BatchPlant``), each closed by its own TCU logic instance — the same controller code as
-the 1 ms loop. Used for robustness sweeps; `tcu-hil sim --batch N` reports shifts/s."""
+"""Batch path: N parameter variants stepped at once as numpy arrays — the plant
+(``BatchPlant``) and the TCU logic (``TcuLogic(..., n=N)``), the same code as the 1 ms
+loop. Used for robustness sweeps; `tcu-hil sim --batch N` reports shifts/s."""
 from __future__ import annotations
 
 import dataclasses
@@ -17,7 +17,7 @@ from tcu.phases import ControllerKind, ShiftPhase
 
 from .metrics import summarize
 from .offline import BUS_DELAY_SAMPLES, POWERTRAIN_PERIOD_SAMPLES, SAMPLE_S, SimOptions
-from .record import RecordBuilder
+from .record import RunRecord
 
 # Robustness ranges for random variants: the DESIGN scenario keys between light and heavy,
 # and the valve/clutch mismatch keys around their shipped values.
@@ -66,71 +66,74 @@ class BatchResult:
         return done / self.wall_s if self.wall_s > 0 else float("nan")
 
 
+# What the batch path records per variant: the columns metrics.summarize reads.
+BATCH_COLUMNS = ("t_s", "phase", "gear", "slip_rad_s", "slip_ref_rad_s", "pressure_b_est_kpa", "pressure_b_kpa",
+                 "vehicle_accel_m_s2", "clutch_b_power_w", "turbine_speed_rad_s", "output_torque_nm")
+
+
 def simulate_batch(params_list: list[PlantParams], cal: Calibration | list[Calibration], controller: ControllerKind | str,
-                   options: SimOptions = SimOptions(), *, record: bool = True) -> BatchResult:
-    """N variants at once; ``cal`` may be one calibration or one per variant (gain sweeps)."""
+                   options: SimOptions = SimOptions()) -> BatchResult:
+    """N plant variants at once. With one calibration the TCU logic is vectorized too
+    (``TcuLogic(..., n=N)``: the same code as the 1 ms loop, on arrays); with one
+    calibration per variant (gain sweeps) each variant gets its own scalar TcuLogic."""
     n = len(params_list)
-    cals = list(cal) if isinstance(cal, (list, tuple)) else [cal] * n
+    per_variant = isinstance(cal, (list, tuple))
+    cals = list(cal) if per_variant else [cal] * n
     if len(cals) != n:
         raise ValueError(f"simulate_batch: {n} plant variants but {len(cals)} calibrations")
     plant = BatchPlant(params_list)
-    tcus = [TcuLogic(c, controller) for c in cals]
-    recs = [RecordBuilder() for _ in range(n)] if record else None
+    tcu = None if per_variant else TcuLogic(cal, controller, n=n)
+    tcus = [TcuLogic(c, controller) for c in cals] if per_variant else None
     delay = options.bus_delay_samples
     pend_a = [np.array([c.shift.hold_a_current_a for c in cals])] * delay
     pend_b = [np.zeros(n)] * delay
     y = plant.outputs()
-    held = None
-    done_at = np.full(n, -1)
     n_max = int(round(options.max_duration_s / SAMPLE_S))
+    cols = {c: np.full((n_max + 1, n), np.nan) for c in BATCH_COLUMNS}
+    done_at = np.full(n, -1)
     t_wall = time.perf_counter()
     k = 0
     for k in range(n_max + 1):
         t = k * SAMPLE_S
-        if k % POWERTRAIN_PERIOD_SAMPLES == 0:
-            held = (y.output_speed_rad_s.tolist(), y.throttle_pct.tolist(), y.engine_torque_nm.tolist())
-        wt, sl, we, pb = (y.turbine_speed_rad_s.tolist(), y.clutch_b_slip_rad_s.tolist(),
-                          y.engine_speed_rad_s.tolist(), y.pressure_b_kpa.tolist())
-        ua = np.empty(n)
-        ub = np.empty(n)
-        for i, tcu in enumerate(tcus):
-            out = tcu.step(TcuInputs(t, wt[i], sl[i], we[i], held[0][i], held[1][i], held[2][i], pb[i]))
-            ua[i], ub[i] = out.valve_a_current_a, out.valve_b_current_a
-            if recs is not None:
-                _append_row(recs[i], t, y, i, out)
-            if done_at[i] < 0 and out.current_gear == 2 and out.shift_phase is ShiftPhase.IDLE:
-                done_at[i] = k
+        if k % POWERTRAIN_PERIOD_SAMPLES == 0:  # the 10 ms frame's signals, held
+            held = (y.output_speed_rad_s.copy(), y.throttle_pct.copy(), y.engine_torque_nm.copy())
+        inp = TcuInputs(t, y.turbine_speed_rad_s, y.clutch_b_slip_rad_s, y.engine_speed_rad_s, held[0], held[1],
+                        held[2], y.pressure_b_kpa)
+        if tcu is not None:
+            out = tcu.step(inp)
+            ua, ub, phase, gear = out.valve_a_current_a, out.valve_b_current_a, out.shift_phase, out.current_gear
+            ref, p_est = out.slip_ref_rad_s, out.pressure_b_est_kpa
+        else:
+            outs = [lg.step(TcuInputs(t, *(float(np.asarray(v)[i]) for v in (
+                inp.turbine_speed_rad_s, inp.clutch_b_slip_rad_s, inp.engine_speed_rad_s, inp.output_speed_rad_s,
+                inp.throttle_pct, inp.engine_torque_nm, inp.pressure_b_kpa)))) for i, lg in enumerate(tcus)]
+            ua = np.array([o.valve_a_current_a for o in outs])
+            ub = np.array([o.valve_b_current_a for o in outs])
+            phase = np.array([int(o.shift_phase) for o in outs])
+            gear = np.array([o.current_gear for o in outs])
+            ref = np.array([o.slip_ref_rad_s for o in outs])
+            p_est = np.array([o.pressure_b_est_kpa for o in outs])
+        row = (t, phase, gear, y.clutch_b_slip_rad_s, ref, p_est, y.pressure_b_kpa, y.vehicle_accel_m_s2,
+               y.clutch_b_power_w, y.turbine_speed_rad_s, y.output_torque_nm)
+        for c, v in zip(BATCH_COLUMNS, row):
+            cols[c][k] = v
+        newly = (done_at < 0) & (gear == 2) & (phase == int(ShiftPhase.IDLE))
+        done_at[newly] = k
         if (done_at >= 0).all() and k - done_at.max() >= options.after_shift_s / SAMPLE_S:
             break
-        pend_a.append(ua)
-        pend_b.append(ub)
+        pend_a.append(np.asarray(ua, float))
+        pend_b.append(np.asarray(ub, float))
         y = plant.step(pend_a.pop(0), pend_b.pop(0), SAMPLE_S)
     wall = time.perf_counter() - t_wall
+    label = ControllerKind.parse(controller).label if isinstance(controller, str) else controller.label
     summaries = []
     for i in range(n):
-        meta = {"scenario": params_list[i].name, "controller": tcus[i].kind.label, "mode": "offline-batch"}
-        if recs is not None:
-            s = summarize(recs[i].build(meta))
-        else:
-            s = dict(meta)
-        s["shift_completed"] = bool(s.get("shift_completed") and done_at[i] >= 0)
-        summaries.append(s)
+        rec = RunRecord({c: v[:k + 1, i] for c, v in cols.items()},
+                        {"scenario": params_list[i].name, "controller": label, "mode": "offline-batch"})
+        summ = summarize(rec)
+        summ["shift_completed"] = bool(summ.get("shift_completed") and done_at[i] >= 0)
+        summaries.append(summ)
     return BatchResult(summaries, wall, (k + 1) * SAMPLE_S)
-
-
-def _append_row(rec: RecordBuilder, t, y, i, out):
-    rec.append(
-        t_s=t, throttle_pct=y.throttle_pct[i], engine_speed_rad_s=y.engine_speed_rad_s[i],
-        engine_torque_nm=y.engine_torque_nm[i], turbine_speed_rad_s=y.turbine_speed_rad_s[i],
-        output_speed_rad_s=y.output_speed_rad_s[i], slip_rad_s=y.clutch_b_slip_rad_s[i],
-        pressure_a_kpa=y.pressure_a_kpa[i], pressure_b_kpa=y.pressure_b_kpa[i],
-        valve_a_current_a=out.valve_a_current_a, valve_b_current_a=out.valve_b_current_a,
-        phase=int(out.shift_phase), gear=out.current_gear, target_gear=out.target_gear,
-        slip_ref_rad_s=out.slip_ref_rad_s, slip_error_rad_s=out.slip_error_rad_s,
-        pressure_b_est_kpa=out.pressure_b_est_kpa, pressure_b_des_kpa=out.pressure_b_des_kpa,
-        integral_state=out.integral_state, output_torque_nm=y.output_torque_nm[i],
-        vehicle_accel_m_s2=y.vehicle_accel_m_s2[i], vehicle_speed_m_s=y.vehicle_speed_m_s[i],
-        clutch_b_power_w=y.clutch_b_power_w[i])
 
 
 def run_batch_command(args, cal: Calibration, opts: SimOptions) -> int:

@@ -112,7 +112,7 @@ class _Scalar:
 class ArrayTable:
     """Per-row tables padded to a common length (padding extends the last value to the
     right with breakpoints +1, +2, ..., which changes nothing for a clamped table)."""
-    __slots__ = ("xp", "fp", "slope", "k", "rows")
+    __slots__ = ("xp", "fp", "slope", "k", "rows", "shared", "xp0", "fp0")
 
     def __init__(self, rows):
         k = max(len(xp) for xp, _ in rows)
@@ -129,6 +129,10 @@ class ArrayTable:
         self.slope = (fp2[:, 1:] - fp2[:, :-1]) / (xp2[:, 1:] - xp2[:, :-1])
         self.k = k
         self.rows = np.arange(n)
+        # Variants usually share their tables (sweeps scale parameters): then one
+        # np.interp does it, several times faster than the per-row search.
+        self.shared = bool((xp2 == xp2[0]).all() and (fp2 == fp2[0]).all())
+        self.xp0, self.fp0 = xp2[0].copy(), fp2[0].copy()
 
 
 class ArrayDelay:
@@ -149,6 +153,8 @@ class ArrayDelay:
 
 
 def _a_interp(x, t):
+    if t.shared:
+        return np.interp(x, t.xp0, t.fp0)
     # number of breakpoints <= x, per row (same as bisect_right)
     cnt = (t.xp <= x[:, None]).sum(axis=1)
     i = np.clip(cnt - 1, 0, t.k - 2)
@@ -158,12 +164,17 @@ def _a_interp(x, t):
     return np.where(cnt >= t.k, t.fp[:, -1], y)
 
 
+def _a_clip(x, lo, hi):
+    # np.clip's Python-level dispatch costs more than the work at these array sizes
+    return np.minimum(np.maximum(x, lo), hi)
+
+
 class _Array:
     name = "array"
     where = staticmethod(np.where)
     maximum = staticmethod(np.maximum)
     minimum = staticmethod(np.minimum)
-    clip = staticmethod(np.clip)
+    clip = staticmethod(_a_clip)
     sign = staticmethod(np.sign)
     abs = staticmethod(np.abs)
     exp = staticmethod(np.exp)

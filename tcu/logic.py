@@ -20,6 +20,12 @@ Sensor faults (``speeds_valid`` false: missing/invalid speed frames for the time
   in INERTIA/LOCKUP -> ABORT_RAMP: clutch B ramped open loop to full, finishing the
   engagement (the speeds needed for closed loop are gone, and going back to 1st from
   mid-inertia would mean a second uncontrolled slip event).
+
+One implementation for one vehicle and for N: ``TcuLogic(cal, kind)`` steps floats (the
+1 ms loop), ``TcuLogic(cal, kind, n=N)`` steps numpy arrays of N variants at once (batch
+sweeps), every variant in its own phase. The sequencer is therefore written as masked
+updates, block after block in the order of the phases, so a variant that changes phase
+runs the next phase's block in the same sample, as a chain of ifs would.
 """
 from __future__ import annotations
 
@@ -27,9 +33,12 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
+import numpy as np
+
 from .calibration import Calibration
 from .design_model import DesignModel
 from .observer import PressureObserver
+from .ops import ArrayOps, ScalarOps
 from .phases import ControllerKind, ShiftPhase
 from .reference import SlipReference
 from .slip_controller import SlipController
@@ -69,60 +78,67 @@ class TcuOutputs:
 
 
 class TcuLogic:
-    def __init__(self, cal: Calibration, controller: ControllerKind | str = ControllerKind.OFB_INT):
+    def __init__(self, cal: Calibration, controller: ControllerKind | str = ControllerKind.OFB_INT,
+                 n: int | None = None):
         self.cal = cal
         self.kind = ControllerKind.parse(controller) if isinstance(controller, str) else controller
+        self.n = n
+        self.xp = xp = ScalarOps if n is None else ArrayOps
+        zero = 0.0 if n is None else np.zeros(n)
+        izero = 0 if n is None else np.zeros(n, dtype=np.int64)
         self.model = DesignModel.from_calibration(cal)
         m, sc, v = self.model, cal.slip_controller, cal.valve
         self.T = cal.timing.sample_s
-        self.observer = PressureObserver(m, cal.observer.l1, cal.observer.l2, self.T)
-        self.reference = SlipReference(cal.reference.duration_s)
+        self.observer = PressureObserver(m, cal.observer.l1, cal.observer.l2, self.T, zero)
+        self.reference = SlipReference(cal.reference.duration_s, zero)
         self.slip_ctl = SlipController(
             a1=m.a1, a2_per_s=m.a22_per_s, b22=m.b2_kpa_per_a_s, kappa1_per_s=sc.kappa1_per_s,
             kappa2_per_s=sc.kappa2_per_s, h_per_s2=sc.h_per_s2, tau2_s=sc.tau2_s, sample_s=self.T,
             u_min_a=v.current_min_a, u_max_a=v.current_max_a, x2_max_kpa=min(sc.pressure_des_max_kpa, v.line_pressure_kpa),
-            integral=self.kind is ControllerKind.OFB_INT)
+            integral=self.kind is ControllerKind.OFB_INT, zero=zero)
         self.upshift_line = Table1D(cal.shift.upshift_throttle_pct, cal.shift.upshift_speed_kmh, "upshift_speed_kmh")
         self.mu_a_static = cal.brake_a.mu_static
-        self.gear = 1
-        self.target_gear = 1
-        self.phase = ShiftPhase.IDLE
-        self.phase_t0 = 0.0
-        self.shift_aborted = False
-        self._u_a = cal.shift.hold_a_current_a
-        self._u_b = 0.0
+        self.gear = izero + 1
+        self.target_gear = izero + 1
+        self.phase = izero + int(ShiftPhase.IDLE)
+        self.phase_t0 = zero + 0.0
+        self.shift_aborted = zero != zero
+        self._u_a = zero + cal.shift.hold_a_current_a
+        self._u_b = zero + 0.0
         # B currents commanded at the last ticks; [-1] is the newest (for the bus delay).
-        self._u_b_hist = deque([0.0] * (cal.timing.actuation_delay_samples + 1),
-                               maxlen=cal.timing.actuation_delay_samples + 1)
-        self._slip_hist = deque(maxlen=_SLIP_RATE_WINDOW + 1)
         self._delay = cal.timing.actuation_delay_samples
+        self._u_b_hist = deque([zero + 0.0] * (self._delay + 1), maxlen=self._delay + 1)
+        self._slip_hist = deque(maxlen=_SLIP_RATE_WINDOW + 1)
         self._valve_phi = math.exp(-self.T / cal.valve.tau_cv_s)
-        self._lock_count = 0
-        self._ramp_from_a = 0.0
-        self._ref = (0.0, 0.0)
-        self._last_t = None
+        self._lock_count = izero + 0
+        self._ramp_from = zero + 0.0
+        del xp
 
     # --- helpers ------------------------------------------------------------------------
-    def _current_for_kpa(self, p_kpa: float) -> float:
+    def _current_for_kpa(self, p_kpa):
         v = self.cal.valve
-        return min(max(p_kpa / v.gain_kpa_per_a, v.current_min_a), v.current_max_a)
+        return self.xp.clip(p_kpa / v.gain_kpa_per_a, v.current_min_a, v.current_max_a)
 
-    def _b_pressure_for_torque(self, torque_nm: float, mu: float) -> float:
+    def _b_pressure_for_torque(self, torque_nm, mu):
         cb = self.cal.clutch_b
-        return cb.kiss_pressure_kpa + max(torque_nm, 0.0) / cb.torque_per_kpa_nm(mu)
+        return cb.kiss_pressure_kpa + self.xp.maximum(torque_nm, 0.0) / cb.torque_per_kpa_nm(mu)
 
-    def _a_pressure_for_torque(self, torque_nm: float) -> float:
+    def _a_pressure_for_torque(self, torque_nm):
         ca = self.cal.brake_a
-        return ca.kiss_pressure_kpa + max(torque_nm, 0.0) / ca.torque_per_kpa_nm(self.mu_a_static)
+        return ca.kiss_pressure_kpa + self.xp.maximum(torque_nm, 0.0) / ca.torque_per_kpa_nm(self.mu_a_static)
 
-    def _enter(self, phase: ShiftPhase, t: float):
-        self.phase = phase
-        self.phase_t0 = t
+    def _is(self, phase: ShiftPhase):
+        return self.phase == int(phase)
+
+    def _enter(self, where, phase: ShiftPhase, t: float):
+        self.phase = self.xp.where(where, int(phase), self.phase)
+        self.phase_t0 = self.xp.where(where, t, self.phase_t0)
 
     # --- one sample ---------------------------------------------------------------------
     def step(self, inp: TcuInputs) -> TcuOutputs:
-        cal, m, t = self.cal, self.model, inp.t_s
+        cal, m, t, xp = self.cal, self.model, inp.t_s, self.xp
         sh = cal.shift
+        AND, OR, NOT, W = xp.logical_and, xp.logical_or, xp.logical_not, xp.where
         x1 = inp.clutch_b_slip_rad_s
         mu = m.mu_of_slip(x1)
         tt = m.turbine_torque_nm(inp.engine_speed_rad_s, inp.turbine_speed_rad_s)
@@ -133,114 +149,132 @@ class TcuLogic:
         # last one (our command from delay+1 ticks ago).
         z_hat = self.observer.update(inp.turbine_speed_rad_s, x1, mu, tt, tl, self._u_b_hist[0])
 
-        if not inp.speeds_valid:
-            self._on_speed_fault(t)
-        elif self.phase in (ShiftPhase.FAULT, ShiftPhase.ABORT_RETURN):
-            self._enter(ShiftPhase.IDLE, t)  # valid frames are back
-        elif self.phase is ShiftPhase.ABORT_RAMP and self.gear == 2:
-            self._enter(ShiftPhase.IDLE, t)
+        # Sensor faults and recovery, before the sequence.
+        valid = inp.speeds_valid if self.n is None else np.broadcast_to(np.asarray(inp.speeds_valid, bool), (self.n,))
+        invalid = NOT(valid)
+        in_fill_torque = OR(self._is(ShiftPhase.FILL), self._is(ShiftPhase.TORQUE))
+        in_inertia_lock = OR(self._is(ShiftPhase.INERTIA), self._is(ShiftPhase.LOCKUP))
+        to_return = AND(invalid, in_fill_torque)
+        to_ramp = AND(invalid, in_inertia_lock)
+        to_fault = AND(invalid, self._is(ShiftPhase.IDLE))
+        recover = AND(valid, OR(OR(self._is(ShiftPhase.FAULT), self._is(ShiftPhase.ABORT_RETURN)),
+                                AND(self._is(ShiftPhase.ABORT_RAMP), self.gear == 2)))
+        self.shift_aborted = W(to_return, True, W(to_ramp, self._is(ShiftPhase.INERTIA), self.shift_aborted))
+        self.target_gear = W(to_return, 1, self.target_gear)
+        self.observer.reset(self.observer.z_hat_kpa, where=to_return)
+        self._ramp_from = W(to_ramp, self._u_b, self._ramp_from)
+        self._enter(to_return, ShiftPhase.ABORT_RETURN, t)
+        self._enter(to_ramp, ShiftPhase.ABORT_RAMP, t)
+        self._enter(to_fault, ShiftPhase.FAULT, t)
+        self._enter(recover, ShiftPhase.IDLE, t)
 
         s = t - self.phase_t0
-        ref, ref_dot = 0.0, 0.0
-        x2d = 0.0
+        ref = ref_dot = x2d = 0.0 * x1
         u_a, u_b = self._u_a, self._u_b
 
-        if self.phase is ShiftPhase.IDLE:
-            if self.gear == 1:
-                u_a, u_b = sh.hold_a_current_a, 0.0
-                v_kmh = inp.output_speed_rad_s / m.final_drive_ratio * m.wheel_radius_m * 3.6
-                if inp.speeds_valid and v_kmh >= self.upshift_line(inp.throttle_pct):
-                    self.target_gear = 2
-                    self.shift_aborted = False
-                    self._enter(ShiftPhase.FILL, t)
-                    s = 0.0
-            else:
-                u_a, u_b = 0.0, cal.valve.current_max_a
+        # IDLE: hold the gear; in 1st, the shift map starts the upshift.
+        here = self._is(ShiftPhase.IDLE)
+        first = self.gear == 1
+        u_a = W(here, W(first, sh.hold_a_current_a, 0.0), u_a)
+        u_b = W(here, W(first, 0.0, cal.valve.current_max_a), u_b)
+        v_kmh = inp.output_speed_rad_s / m.final_drive_ratio * m.wheel_radius_m * 3.6
+        go = AND(AND(here, first), AND(valid, v_kmh >= self.upshift_line(inp.throttle_pct)))
+        self.target_gear = W(go, 2, self.target_gear)
+        self.shift_aborted = AND(self.shift_aborted, NOT(go))
+        self._enter(go, ShiftPhase.FILL, t)
+        s = W(go, 0.0, s)
 
-        if self.phase in (ShiftPhase.FILL, ShiftPhase.TORQUE):
-            tt_ho = self._handover_torque(inp, tt)
-        if self.phase is ShiftPhase.FILL:
-            u_a = self._current_for_kpa(self._a_pressure_for_torque(sh.a_release_margin * tt_ho / cal.design_model.gamma))
-            if s < sh.fast_fill_s:
-                u_b = sh.fast_fill_current_a
-            else:
-                u_b = self._current_for_kpa(cal.clutch_b.kiss_pressure_kpa + sh.fill_hold_margin_kpa)
-            if s >= sh.fill_s:
-                self._enter(ShiftPhase.TORQUE, t)
-                s = 0.0
+        # FILL: fast fill, then hold just above the kiss point; A lowered to a margin.
+        tt_ho = self._handover_torque(inp, tt)
+        here = self._is(ShiftPhase.FILL)
+        u_a = W(here, self._current_for_kpa(self._a_pressure_for_torque(sh.a_release_margin * tt_ho / cal.design_model.gamma)), u_a)
+        hold_b = self._current_for_kpa(cal.clutch_b.kiss_pressure_kpa + sh.fill_hold_margin_kpa)
+        u_b = W(here, W(s < sh.fast_fill_s, sh.fast_fill_current_a, hold_b), u_b)
+        done = AND(here, s >= sh.fill_s)
+        self._enter(done, ShiftPhase.TORQUE, t)
+        s = W(done, 0.0, s)
 
-        if self.phase is ShiftPhase.TORQUE:
-            r = min(s / sh.torque_phase_s, 1.0)
-            tb = r * sh.b_torque_overlap * tt_ho
-            u_b = self._current_for_kpa(max(self._b_pressure_for_torque(tb, mu),
-                                            cal.clutch_b.kiss_pressure_kpa + sh.fill_hold_margin_kpa))
-            ta = sh.a_release_margin * max(tt_ho - tb, 0.0) / cal.design_model.gamma
-            u_a = self._current_for_kpa(self._a_pressure_for_torque(ta)) if r < 1.0 else 0.0
-            if r >= 1.0:
-                self._start_inertia(t, x1, z_hat)
-                s = 0.0
+        # TORQUE: B's torque ramps up to overlap x turbine torque, A follows what is left.
+        here = self._is(ShiftPhase.TORQUE)
+        r = xp.minimum(s / sh.torque_phase_s, 1.0)
+        tb = r * sh.b_torque_overlap * tt_ho
+        ub_t = self._current_for_kpa(xp.maximum(self._b_pressure_for_torque(tb, mu),
+                                                cal.clutch_b.kiss_pressure_kpa + sh.fill_hold_margin_kpa))
+        ta = sh.a_release_margin * xp.maximum(tt_ho - tb, 0.0) / cal.design_model.gamma
+        u_a = W(here, W(r < 1.0, self._current_for_kpa(self._a_pressure_for_torque(ta)), 0.0), u_a)
+        u_b = W(here, ub_t, u_b)
+        done = AND(here, r >= 1.0)
+        self._start_inertia(done, t, x1)
+        s = W(done, 0.0, s)
 
-        if self.phase is ShiftPhase.INERTIA:
-            u_a = 0.0
-            ref, ref_dot, _ = self.reference.evaluate(s)
-            f1, f2 = m.f1_f2(x1, mu, tt, tl)
+        # INERTIA: the paper's controller tracks the no-lurch reference to lock-up.
+        here = self._is(ShiftPhase.INERTIA)
+        if self.n is not None or here:
+            ref_i, ref_dot_i, _ = self.reference.evaluate(s)
+            _, f2 = m.f1_f2(x1, mu, tt, tl)
             x2 = inp.pressure_b_kpa if self.kind is ControllerKind.SF else z_hat
             if x2 is None:
                 raise ValueError("controller sf needs the true clutch-B pressure (PLANT_Truth.PressureB), got none")
-            x1c, x2c, ref_c, ref_dot_c = x1, x2, ref, ref_dot
+            x1c, x2c, ref_c, ref_dot_c = x1, x2, ref_i, ref_dot_i
             if cal.slip_controller.predict_bus_delay and self._delay:
                 x1c, x2c = self._predict(x1, x2, mu, f2)
                 ref_c, ref_dot_c, _ = self.reference.evaluate(s + self._delay * self.T)
-            u_b = self.slip_ctl.step(x1c, ref_c, ref_dot_c, mu, f2, x2c)
-            x2d = self.slip_ctl.terms.x2d_kpa
-            self._lock_count = self._lock_count + 1 if inp.clutch_b_slip_rad_s <= sh.lockup_slip_rad_s else 0
-            if self._lock_count >= 3 or s >= cal.reference.duration_s + sh.inertia_overrun_s:
-                self.slip_ctl.freeze_integral()
-                self.observer.reset(z_hat)  # locked: the slip model no longer holds; valve model from here
-                self._ramp_from_a = u_b
-                self.gear = 2
-                self._enter(ShiftPhase.LOCKUP, t)
-                s = 0.0
+            u_i = self.slip_ctl.step(x1c, ref_c, ref_dot_c, mu, f2, x2c, active=here)
+            u_a = W(here, 0.0, u_a)
+            u_b = W(here, u_i, u_b)
+            ref, ref_dot = W(here, ref_i, ref), W(here, ref_dot_i, ref_dot)
+            x2d = W(here, self.slip_ctl.terms.x2d_kpa, x2d)
+            closed = inp.clutch_b_slip_rad_s <= sh.lockup_slip_rad_s
+            self._lock_count = W(here, W(closed, self._lock_count + 1, 0), self._lock_count)
+            done = AND(here, OR(self._lock_count >= 3, s >= cal.reference.duration_s + sh.inertia_overrun_s))
+            self.slip_ctl.freeze_integral(where=done)
+            self.observer.reset(z_hat, where=done)  # locked: the slip model no longer holds; valve model from here
+            self._ramp_from = W(done, u_b, self._ramp_from)
+            self.gear = W(done, 2, self.gear)
+            self._enter(done, ShiftPhase.LOCKUP, t)
+            s = W(done, 0.0, s)
 
-        if self.phase is ShiftPhase.LOCKUP or self.phase is ShiftPhase.ABORT_RAMP:
-            u_a = 0.0
-            r = min(s / sh.lockup_ramp_s, 1.0) if self.phase is ShiftPhase.LOCKUP else min(s / (3 * sh.lockup_ramp_s), 1.0)
-            u_b = self._ramp_from_a + r * (cal.valve.current_max_a - self._ramp_from_a)
-            if r >= 1.0:
-                self.gear = 2
-                if self.phase is ShiftPhase.LOCKUP:
-                    self._enter(ShiftPhase.IDLE, t)
-                elif inp.speeds_valid:
-                    self._enter(ShiftPhase.IDLE, t)
-                else:
-                    self._enter(ShiftPhase.FAULT, t)
+        # LOCKUP ramps B to full; ABORT_RAMP does the same, three times slower, open loop.
+        lock = self._is(ShiftPhase.LOCKUP)
+        ramp = self._is(ShiftPhase.ABORT_RAMP)
+        here = OR(lock, ramp)
+        r = W(lock, xp.minimum(s / sh.lockup_ramp_s, 1.0), xp.minimum(s / (3 * sh.lockup_ramp_s), 1.0))
+        u_a = W(here, 0.0, u_a)
+        u_b = W(here, self._ramp_from + r * (cal.valve.current_max_a - self._ramp_from), u_b)
+        done = AND(here, r >= 1.0)
+        self.gear = W(done, 2, self.gear)
+        self._enter(AND(done, OR(lock, valid)), ShiftPhase.IDLE, t)
+        self._enter(AND(done, AND(ramp, invalid)), ShiftPhase.FAULT, t)
 
-        if self.phase is ShiftPhase.ABORT_RETURN:
-            u_a, u_b = sh.hold_a_current_a, 0.0
-        if self.phase is ShiftPhase.FAULT:
-            u_a, u_b = (sh.hold_a_current_a, 0.0) if self.gear == 1 else (0.0, cal.valve.current_max_a)
-        if self.phase is ShiftPhase.IDLE:
-            self.target_gear = self.gear
+        here = self._is(ShiftPhase.ABORT_RETURN)
+        u_a, u_b = W(here, sh.hold_a_current_a, u_a), W(here, 0.0, u_b)
+        here = self._is(ShiftPhase.FAULT)
+        first = self.gear == 1
+        u_a = W(here, W(first, sh.hold_a_current_a, 0.0), u_a)
+        u_b = W(here, W(first, 0.0, cal.valve.current_max_a), u_b)
+        self.target_gear = W(self._is(ShiftPhase.IDLE), self.gear, self.target_gear)
 
         self._u_a, self._u_b = u_a, u_b
         self._u_b_hist.append(u_b)
-        in_inertia = self.phase is ShiftPhase.INERTIA
+        in_inertia = self._is(ShiftPhase.INERTIA)
         terms = self.slip_ctl.terms
+        phase = ShiftPhase(self.phase) if self.n is None else self.phase
         return TcuOutputs(
             valve_a_current_a=u_a, valve_b_current_a=u_b, current_gear=self.gear, target_gear=self.target_gear,
-            shift_phase=self.phase, slip_ref_rad_s=ref if in_inertia else 0.0,
-            slip_error_rad_s=(x1 - ref) if in_inertia else 0.0, pressure_b_est_kpa=z_hat,
-            pressure_b_des_kpa=x2d if in_inertia else 0.0, integral_state=terms.chi if in_inertia else 0.0,
-            fault_speed=not inp.speeds_valid, shift_inhibit=self.phase in (ShiftPhase.FAULT, ShiftPhase.ABORT_RETURN),
+            shift_phase=phase, slip_ref_rad_s=W(in_inertia, ref, 0.0),
+            slip_error_rad_s=W(in_inertia, inp.clutch_b_slip_rad_s - ref, 0.0), pressure_b_est_kpa=z_hat,
+            pressure_b_des_kpa=W(in_inertia, x2d, 0.0), integral_state=W(in_inertia, terms.chi, 0.0),
+            fault_speed=invalid, shift_inhibit=OR(self._is(ShiftPhase.FAULT), self._is(ShiftPhase.ABORT_RETURN)),
             shift_aborted=self.shift_aborted)
 
-    def _handover_torque(self, inp: TcuInputs, tt_tables: float) -> float:
+    def _handover_torque(self, inp: TcuInputs, tt_tables):
         """Turbine torque for the A-to-B hand-over (see ShiftCal.handover_uses_engine_torque)."""
         if not self.cal.shift.handover_uses_engine_torque:
             return tt_tables
-        we = max(inp.engine_speed_rad_s, 1.0)
-        sr = min(max(inp.turbine_speed_rad_s / we, 0.0), 1.0)
-        return self.model.torque_ratio(sr) * max(inp.engine_torque_nm, 0.0)
+        xp = self.xp
+        we = xp.maximum(inp.engine_speed_rad_s, 1.0)
+        sr = xp.clip(inp.turbine_speed_rad_s / we, 0.0, 1.0)
+        return self.model.torque_ratio(sr) * xp.maximum(inp.engine_torque_nm, 0.0)
 
     def _predict(self, x1, x2, mu, f2):
         """Slip and pressure when the command computed now starts to act: the commands
@@ -250,28 +284,17 @@ class TcuLogic:
         p, x1p = x2, x1
         for u in list(self._u_b_hist)[-self._delay:]:
             p_next = phi * p + (1.0 - phi) * self.cal.valve.gain_kpa_per_a * u
-            x1p += T * (m.a1 * mu * 0.5 * (p + p_next) + f2)
+            x1p = x1p + T * (m.a1 * mu * 0.5 * (p + p_next) + f2)
             p = p_next
         return x1p, p
 
-    def _start_inertia(self, t: float, x1: float, z_hat: float):
+    def _start_inertia(self, where, t: float, x1):
+        if self.n is None and not where:
+            return
         hist = self._slip_hist
-        v0 = (hist[-1] - hist[0]) / ((len(hist) - 1) * self.T) if len(hist) > 1 else 0.0
-        self.reference.start(x1, v0)
-        self.slip_ctl.reset()  # integral reset at the inertia-phase start
-        self.observer.engage()
-        self._lock_count = 0
-        self._enter(ShiftPhase.INERTIA, t)
-
-    def _on_speed_fault(self, t: float):
-        if self.phase in (ShiftPhase.FILL, ShiftPhase.TORQUE):
-            self.shift_aborted = True
-            self.target_gear = 1
-            self.observer.reset(self.observer.z_hat_kpa)
-            self._enter(ShiftPhase.ABORT_RETURN, t)
-        elif self.phase in (ShiftPhase.INERTIA, ShiftPhase.LOCKUP):
-            self.shift_aborted = self.phase is ShiftPhase.INERTIA
-            self._ramp_from_a = self._u_b
-            self._enter(ShiftPhase.ABORT_RAMP, t)
-        elif self.phase is ShiftPhase.IDLE:
-            self._enter(ShiftPhase.FAULT, t)
+        v0 = (hist[-1] - hist[0]) / ((len(hist) - 1) * self.T) if len(hist) > 1 else 0.0 * x1
+        self.reference.start(x1, v0, where=where)
+        self.slip_ctl.reset(where=where)  # integral reset at the inertia-phase start
+        self.observer.engage(where=where)
+        self._lock_count = self.xp.where(where, 0, self._lock_count)
+        self._enter(where, ShiftPhase.INERTIA, t)

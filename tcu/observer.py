@@ -21,8 +21,10 @@ z' = A22 z + B2 u (L = 0), also integrated exactly. ``engage()`` switches to eq.
 """
 from __future__ import annotations
 
+import math
+
 from .design_model import DesignModel
-from .ops import ops_for
+from .ops import ScalarOps, ops_for
 
 
 class PressureObserver:
@@ -30,17 +32,18 @@ class PressureObserver:
         self.m = model
         self.l1, self.l2 = l1, l2
         self.T = sample_s
-        self.z_hat_kpa = z0_kpa
-        self.engaged = False
+        self.z_hat_kpa = z0_kpa + 0.0
+        self.engaged = z0_kpa != z0_kpa  # False, or all-False for N variants (z0 array)
         self._y_prev = None  # (x1, x2, f1, f2, g1, g2) at the previous sample
 
-    def reset(self, z0_kpa):
-        self.z_hat_kpa = z0_kpa
-        self.engaged = False
-        self._y_prev = None
+    def reset(self, z0_kpa, where=True):
+        """Back to the open-loop valve model from z0 (where ``where``)."""
+        xp = ops_for(self.z_hat_kpa)
+        self.z_hat_kpa = xp.where(where, z0_kpa, self.z_hat_kpa)
+        self.engaged = xp.logical_and(self.engaged, xp.logical_not(where))
 
-    def engage(self):
-        self.engaged = True
+    def engage(self, where=True):
+        self.engaged = ops_for(self.z_hat_kpa).logical_or(self.engaged, where)
 
     def update(self, turbine_speed_rad_s, slip_rad_s, mu, turbine_torque_nm, load_torque_nm, u_applied_a):
         """Advance one sample to the new measurement y_{k+1}; u_applied_a is the valve
@@ -55,11 +58,11 @@ class PressureObserver:
         xp = ops_for(self.z_hat_kpa)
 
         lam_ol = -m.a22_per_s
-        phi_ol = xp.exp(-lam_ol * T)
+        phi_ol = math.exp(-lam_ol * T)
         z_open = phi_ol * self.z_hat_kpa + (1.0 - phi_ol) * b2u / lam_ol
-        if not self.engaged:
+        if xp is ScalarOps and not self.engaged:
             self.z_hat_kpa = z_open
-            return self.z_hat_kpa
+            return z_open
 
         l1, l2 = self.l1, self.l2
         # lambda = L G - A22 held at its mean over the sample (mu varies slowly with slip).
@@ -73,5 +76,5 @@ class PressureObserver:
         phi = xp.exp(-lam * T)
         slope = (r_cur - r_prev) / T
         eta = phi * eta + r_prev * (1.0 - phi) / lam + slope * (T / lam - (1.0 - phi) / (lam * lam))
-        self.z_hat_kpa = eta + ly_cur
+        self.z_hat_kpa = xp.where(self.engaged, eta + ly_cur, z_open)
         return self.z_hat_kpa

@@ -70,9 +70,14 @@ class ScalarOps:
         return f0 + (f1 - f0) * (x - x0) / (x1 - x0)
 
 
+def _clip(x, lo, hi):
+    # np.clip's Python-level dispatch costs more than the work at batch array sizes
+    return np.minimum(np.maximum(x, lo), hi)
+
+
 class ArrayOps:
     where = staticmethod(np.where)
-    clip = staticmethod(np.clip)
+    clip = staticmethod(_clip)
     minimum = staticmethod(np.minimum)
     maximum = staticmethod(np.maximum)
     abs = staticmethod(np.abs)

@@ -12,15 +12,18 @@ from .ops import ops_for
 
 
 class SlipReference:
-    def __init__(self, duration_s: float):
+    def __init__(self, duration_s: float, zero=0.0):
         self.T = duration_s
-        self.x0 = self.v0 = self.c2 = self.c3 = 0.0
+        self.x0 = self.v0 = self.c2 = self.c3 = zero + 0.0
 
-    def start(self, x0, v0):
+    def start(self, x0, v0, where=True):
+        """Start the cubic from slip x0 and slip rate v0 (where ``where``, for variants)."""
         T = self.T
-        self.x0, self.v0 = x0, v0
-        self.c2 = -(3.0 * x0 + 2.0 * v0 * T) / (T * T)
-        self.c3 = (2.0 * x0 + v0 * T) / (T * T * T)
+        xp = ops_for(self.x0)
+        c2 = -(3.0 * x0 + 2.0 * v0 * T) / (T * T)
+        c3 = (2.0 * x0 + v0 * T) / (T * T * T)
+        self.x0, self.v0 = xp.where(where, x0, self.x0), xp.where(where, v0, self.v0)
+        self.c2, self.c3 = xp.where(where, c2, self.c2), xp.where(where, c3, self.c3)
 
     def evaluate(self, s):
         """(x_ref, x_ref', x_ref'') at s seconds into the inertia phase."""

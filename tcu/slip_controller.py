@@ -13,6 +13,9 @@ Eq. (27) as printed puts (a1 mu e1 - a2 x2 + x2d') under one minus sign, which f
 signs of the a2 x2 and x2d' terms; the law above is (14) with x2d taken from (26), which
 is what the Lyapunov argument gives. h = 0 is the controller without integral action.
 
+Works on floats (the 1 ms loop) and on numpy arrays of variants (batch sweeps): ``active``
+says which variants are in the inertia phase; only those advance their state.
+
 Saturation: u is clipped to the valve's current range and the integral is frozen while it
 is clipped (anti-windup). x2bar is clamped to the physical pressure range and mu kept
 away from zero in the division.
@@ -21,6 +24,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+
+from .ops import ops_for
 
 
 @dataclass
@@ -41,7 +46,7 @@ class SlipControlTerms:
 class SlipController:
     def __init__(self, *, a1: float, a2_per_s: float, b22: float, kappa1_per_s: float, kappa2_per_s: float,
                  h_per_s2: float, tau2_s: float, sample_s: float, u_min_a: float, u_max_a: float,
-                 x2_max_kpa: float, integral: bool):
+                 x2_max_kpa: float, integral: bool, zero=0.0):
         self.a1, self.a2, self.b22 = a1, a2_per_s, b22
         self.k1, self.k2 = kappa1_per_s, kappa2_per_s
         self.h = h_per_s2 if integral else 0.0
@@ -51,33 +56,40 @@ class SlipController:
         self.alpha = 1.0 - math.exp(-sample_s / tau2_s)  # exact ZOH step of the DSC filter
         self.u_min, self.u_max = u_min_a, u_max_a
         self.x2_max = x2_max_kpa
-        self.reset()
-
-    def reset(self):
-        self.chi = 0.0
-        self.x2d = None
-        self.frozen = False  # integral stopped (lock-up)
+        self._zero = zero  # 0.0, or a zero array for N variants
+        self.chi = zero + 0.0
+        self.x2d = zero + 0.0
+        self.initialized = zero != zero  # False (or all-False): x2d not yet set (eq. 15)
+        self.frozen = zero != zero  # integral stopped (lock-up)
         self.terms = SlipControlTerms()
 
-    def freeze_integral(self):
-        self.frozen = True
+    def reset(self, where=True):
+        """Integral and DSC filter back to their start (at the inertia-phase start)."""
+        xp = ops_for(self._zero)
+        self.chi = xp.where(where, 0.0, self.chi)
+        self.initialized = xp.logical_and(self.initialized, xp.logical_not(where))
+        self.frozen = xp.logical_and(self.frozen, xp.logical_not(where))
 
-    def step(self, x1, x1d, x1d_dot, mu, f2, x2_kpa) -> float:
+    def freeze_integral(self, where=True):
+        self.frozen = ops_for(self._zero).logical_or(self.frozen, where)
+
+    def step(self, x1, x1d, x1d_dot, mu, f2, x2_kpa, active=True):
         """One sample: measured slip x1, reference, mu(x1), f2, pressure x2 (true or
-        estimated). Returns the saturated valve current."""
+        estimated). Returns the saturated valve current; state advances where active."""
+        xp = ops_for(self._zero)
         e1 = x1 - x1d
         a1mu = self.a1 * mu
-        x2_bar = (-self.k1 * e1 - f2 + x1d_dot - self.h * self.chi) / a1mu
-        x2_bar = min(max(x2_bar, 0.0), self.x2_max)
-        if self.x2d is None:
-            self.x2d = x2_bar  # eq. (15) initial condition
-        x2d_dot = (x2_bar - self.x2d) / self.tau2
-        e2 = x2_kpa - self.x2d
+        x2_bar = xp.clip((-self.k1 * e1 - f2 + x1d_dot - self.h * self.chi) / a1mu, 0.0, self.x2_max)
+        x2d = xp.where(self.initialized, self.x2d, x2_bar)  # eq. (15) initial condition
+        x2d_dot = (x2_bar - x2d) / self.tau2
+        e2 = x2_kpa - x2d
         u_raw = (-self.k2 * e2 - a1mu * e1 - self.a2 * x2_kpa + x2d_dot) / self.b22
-        u = min(max(u_raw, self.u_min), self.u_max)
+        u = xp.clip(u_raw, self.u_min, self.u_max)
         saturated = u != u_raw
-        if self.h and not saturated and not self.frozen:
-            self.chi += e1 * self.T
-        self.terms = SlipControlTerms(e1, e2, x2_bar, self.x2d, x2d_dot, self.chi, u_raw, u, saturated)
-        self.x2d += self.alpha * (x2_bar - self.x2d)
+        if self.h:
+            run = xp.logical_and(active, xp.logical_not(xp.logical_or(saturated, self.frozen)))
+            self.chi = xp.where(run, self.chi + e1 * self.T, self.chi)
+        self.terms = SlipControlTerms(e1, e2, x2_bar, x2d, x2d_dot, self.chi, u_raw, u, saturated)
+        self.x2d = xp.where(active, x2d + self.alpha * (x2_bar - x2d), self.x2d)
+        self.initialized = xp.logical_or(self.initialized, active)
         return u
