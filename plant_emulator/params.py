@@ -261,6 +261,49 @@ def check_value(check: str, value: Any) -> str | None:
     return None
 
 
+# Physical envelope (scenario files are fuzzed, tests/test_fuzz_files.py): a number that is
+# not physical for this powertrain is rejected rather than left to overflow or go unstable in
+# the integration. Explicit bounds below; any other number within ENVELOPE_FACTOR of its
+# nominal default (pos fields down to default / ENVELOPE_FACTOR).
+ENVELOPE_FACTOR = 10.0
+BOUNDS: dict[str, tuple[float, float]] = {
+    "road.grade_deg": (-30.0, 30.0),
+    "valve_a.dead_time_s": (0.0, 0.05), "valve_b.dead_time_s": (0.0, 0.05),
+    "integration.substeps": (1, 100),
+    "driver.launch_delay_s": (0.0, 3600.0), "driver.throttle_pct": (0.0, 100.0),
+    "driver.throttle_ramp_s": (0.0, 3600.0),
+}
+# table values (by field name): (min, max)
+TABLE_BOUNDS: dict[str, tuple[float, float]] = {
+    "full_load_speed_rpm": (0.0, 20000.0), "full_load_torque_nm": (0.0, 2000.0),
+    "k_factor_sr": (0.0, 1.0), "k_factor_rad_s_per_sqrt_nm": (1.0, 1000.0),
+    "torque_ratio_sr": (0.0, 2.0), "torque_ratio": (0.5, 5.0),
+    "mu_slip_rad_s": (0.0, 2000.0), "mu": (0.0, 1.0),
+}
+
+
+def _envelope(sec: str, f, value) -> str | None:
+    key = f"{sec}.{f.name}"
+    if isinstance(value, tuple):
+        lo, hi = TABLE_BOUNDS.get(f.name, (-math.inf, math.inf))
+        bad = [v for v in value if not lo <= v <= hi]
+        return f"must have values in [{lo:g}, {hi:g}], got {bad[0]!r}" if bad else None
+    if not isinstance(value, (int, float)) or isinstance(value, bool):
+        return None
+    if key in BOUNDS:
+        lo, hi = BOUNDS[key]
+    else:
+        d = abs(float(f.default))
+        if d == 0.0:
+            return None
+        check = f.metadata.get("check", "any")
+        lo = d / ENVELOPE_FACTOR if check == "pos" else (0.0 if check in ("nonneg", "frac") else -d * ENVELOPE_FACTOR)
+        hi = d * ENVELOPE_FACTOR
+    if not lo <= value <= hi:
+        return f"must be in [{lo:g}, {hi:g}] (physical envelope), got {value!r}"
+    return None
+
+
 def validate(params: PlantParams) -> list[tuple[str, str]]:
     """Check every field and table of ``params``; return (dotted key, message) problems."""
     problems = []
@@ -270,6 +313,10 @@ def validate(params: PlantParams) -> list[tuple[str, str]]:
             exp = check_value(f.metadata.get("check", "any"), getattr(obj, f.name))
             if exp is not None:
                 problems.append((f"{sec}.{f.name}", f"must be {exp}, got {getattr(obj, f.name)!r}"))
+            else:
+                msg = _envelope(sec, f, getattr(obj, f.name))
+                if msg is not None:
+                    problems.append((f"{sec}.{f.name}", msg))
         for xk, yk in TABLES.get(sec, ()):
             xs, ys = getattr(obj, xk), getattr(obj, yk)
             if len(xs) != len(ys):

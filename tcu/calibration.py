@@ -8,6 +8,7 @@ name the file and the key.
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -163,9 +164,13 @@ class Calibration:
 def load_calibration(path: str | Path | None = None) -> Calibration:
     path = Path(path) if path is not None else DEFAULT_CALIBRATION_PATH
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise CalibrationError(f"calibration {path}: no such file") from None
+    except OSError as exc:
+        raise CalibrationError(f"calibration {path}: cannot read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise CalibrationError(f"calibration {path}: not UTF-8 text: {exc.reason} at byte {exc.start}") from None
     except tomllib.TOMLDecodeError as exc:
         raise CalibrationError(f"calibration {path}: not valid TOML: {exc}") from None
     cal = _apply(Calibration(), data, str(path))
@@ -182,7 +187,9 @@ def _apply(cal: Calibration, data: dict[str, Any], source: str) -> Calibration:
             raise CalibrationError(f"calibration {source}: [{sec}] must be a table, got {type(values).__name__}")
         current = getattr(cal, sec)
         changes[sec] = _replace_section(current, values, f"{source}", sec)
-    return dataclasses.replace(cal, **changes)
+    cal = dataclasses.replace(cal, **changes)
+    _check_cross(cal, source)
+    return cal
 
 
 def _replace_section(obj, values: dict[str, Any], source: str, sec: str):
@@ -218,6 +225,59 @@ def _coerce(default, val, where):
     raise CalibrationError(f"calibration {where}: cannot be set from a file")
 
 
+# Physical envelope of an accepted calibration (calibration files are fuzzed,
+# tests/test_fuzz_files.py): explicit bounds below; any other number of non-zero default keeps
+# the default's sign and lies within ENVELOPE_FACTOR of it (a factor of 20 admits the paper's
+# own gains next to the tuned ones). Tables: values in TABLE_BOUNDS.
+ENVELOPE_FACTOR = 20.0
+BOUNDS = {"valve.current_min_a": (0.0, 10.0), "timing.actuation_delay_samples": (0, 20),
+          "slip_controller.mu_min": (0.001, 1.0)}
+TABLE_BOUNDS = {"mu_slip_rad_s": (0.0, 2000.0), "mu": (0.001, 1.0), "speed_ratio": (0.0, 1.0),
+                "k_factor_rad_s_per_sqrt_nm": (1.0, 1e4), "torque_ratio_sr": (0.0, 2.0),
+                "torque_ratio": (0.5, 5.0), "upshift_throttle_pct": (0.0, 100.0),
+                "upshift_speed_kmh": (0.0, 300.0)}
+
+
+def _envelope(obj, source: str, sec: str) -> None:
+    for f in dataclasses.fields(obj):
+        v, key = getattr(obj, f.name), f"{sec}.{f.name}"
+        if isinstance(v, bool):
+            continue
+        if isinstance(v, tuple):
+            lo, hi = TABLE_BOUNDS.get(f.name, (-math.inf, math.inf))
+            bad = [x for x in v if not lo <= x <= hi]
+            if bad:
+                raise CalibrationError(f"calibration {source}: '{key}' values must be in [{lo:g}, {hi:g}], got {bad[0]!r}")
+            continue
+        if not isinstance(v, (int, float)):
+            continue
+        if key in BOUNDS:
+            lo, hi = BOUNDS[key]
+        else:
+            d = getattr(getattr(Calibration(), sec), f.name)  # the built-in default
+            if d is None or isinstance(d, bool) or not isinstance(d, (int, float)) or d == 0:
+                if not math.isfinite(v):
+                    raise CalibrationError(f"calibration {source}: '{key}' must be finite, got {v!r}")
+                continue
+            lo, hi = sorted((d / ENVELOPE_FACTOR, d * ENVELOPE_FACTOR))
+            if isinstance(d, int):
+                lo, hi = max(1, math.ceil(lo)), math.floor(hi)
+        if not lo <= v <= hi:
+            raise CalibrationError(f"calibration {source}: '{key}' must be in [{lo:g}, {hi:g}], got {v!r}")
+
+
+def _check_cross(cal: Calibration, source: str) -> None:
+    v, sh = cal.valve, cal.shift
+    if not v.current_min_a < v.current_max_a:
+        raise CalibrationError(f"calibration {source}: 'valve.current_min_a' must be below "
+                               f"valve.current_max_a ({v.current_max_a}), got {v.current_min_a!r}")
+    for name in ("hold_a_current_a", "fast_fill_current_a"):
+        i = getattr(sh, name)
+        if not v.current_min_a <= i <= v.current_max_a:
+            raise CalibrationError(f"calibration {source}: 'shift.{name}' must be within the valve current "
+                                   f"range [{v.current_min_a:g}, {v.current_max_a:g}], got {i!r}")
+
+
 def _validate(obj, source: str, sec: str) -> None:
     # Tables: equal lengths and increasing breakpoints; checked by building them.
     if isinstance(obj, ClutchCal):
@@ -238,3 +298,4 @@ def _validate(obj, source: str, sec: str) -> None:
         positive = f.name.endswith(("_s", "_kg_m2", "_m", "_m2", "_kg", "_per_s")) and "min" not in f.name
         if positive and isinstance(v, float) and not v > 0.0:
             raise CalibrationError(f"calibration {source}: '{sec}.{f.name}' must be > 0, got {v}")
+    _envelope(obj, source, sec)
