@@ -10,6 +10,25 @@ network namespace, so nothing leaves the host.
 
 Lockstep: the plant advances one 1 ms step only when the TCU's command for the previous step
 arrived; the result reproduces `tcu-hil sim` up to the DBC's quantization of the signals.
+
+Faults (--fault SPEC, repeatable; times in simulated time, PLANT_Time.SimTime):
+  drop:MSG:P[@T[+D]]         drop frames with probability P      e.g. drop:PLANT_Speeds:0.05
+  corrupt-crc:MSG:P[@T[+D]]  bad E2E CRC with probability P      e.g. corrupt-crc:PLANT_Speeds:0.01
+  delay:MSG:Dms[@T[+D]]      hold frames for D                   e.g. delay:TCU_ValveCmd:3ms
+  freeze-counter:MSG@T[+D]   alive counter stuck, CRC valid      e.g. freeze-counter:TCU_ValveCmd@2.9s
+  stop:MSG@T[+D]             no frames                           e.g. stop:PLANT_Speeds@2.95s+50ms
+  nan:MSG.SIGNAL[@T[+D]]     all-ones (out-of-range) value, CRC+counter valid; @T alone: one frame
+                                                                 e.g. nan:PLANT_Speeds.TurbineSpeed@3.0s
+  dlc:MSG:N[@T[+D]]          wrong DLC N; @T alone: one frame    e.g. dlc:PLANT_Speeds:4@3.0s
+  flood:ID:R/s[@T[+D]]       third node floods ID at R/s         e.g. flood:0x000:1000/s
+  unknown-id:ID:R/s[@T[+D]]  third node sends an ID not in the DBC  e.g. unknown-id:0x7FF:100/s
+  spoof:MSG[:R/s][@T[+D]]    third node sends MSG with bad CRC / stale counter (1.2 A currents)
+                                                                 e.g. spoof:TCU_ValveCmd@2.9s+200ms
+No @: the whole run; @T: from T to the end. --kill NODE@T / --restart NODE@T (tcu, plant;
+realtime only). The expected reaction to each fault: docs/faults.md. summary.json gets
+`faults` (every fault seen in the trace, with detection and recovery time) and `injected`.
+In lockstep, PLANT_Time and TCU_Debug pace the steps and take no faults; a step whose
+PLANT_Speeds is kept off the wire is stepped by the TCU on the next PLANT_Time.
 """
 from __future__ import annotations
 
@@ -42,8 +61,9 @@ class ProcessFailed(ChildProcessError):
 
 
 def add_parser(sub):
+    import argparse
     p = sub.add_parser("run", help="virtual HIL run: plant, TCU and recorder processes over CAN",
-                       description=__doc__)
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_run_arguments(p)
     p.set_defaults(func=run)
 
@@ -59,6 +79,15 @@ def add_run_arguments(p):
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--no-netns", action="store_true", help="never create a private network namespace")
     p.add_argument("--no-rt", action="store_true", help="no SCHED_FIFO/affinity/mlockall in the processes")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="inject a fault on the wire (grammar above, docs/faults.md); repeatable")
+    p.add_argument("--fault-seed", type=int, default=0, help="seed of the random faults (default 0)")
+    p.add_argument("--kill", action="append", default=[], metavar="NODE@T",
+                   help="SIGKILL tcu or plant at SimTime T (realtime only); repeatable")
+    p.add_argument("--restart", action="append", default=[], metavar="NODE@T",
+                   help="start a killed node again at SimTime T (realtime only)")
+    p.add_argument("--after-kill", type=float, default=0.5,
+                   help="a killed TCU not restarted: end the run this long after the kill (s)")
     p.add_argument("--inside-netns", action="store_true", help=argparse_suppress())
     add_bus_arguments(p)
 
@@ -102,6 +131,10 @@ def _self_argv(args) -> list[str]:
             argv.append("--" + flag.replace("_", "-"))
     if args.udp_hop_limit:
         argv += ["--udp-hop-limit", str(args.udp_hop_limit)]
+    for opt in ("fault", "kill", "restart"):
+        for v in getattr(args, opt, None) or ():
+            argv += [f"--{opt}", v]
+    argv += ["--fault-seed", str(getattr(args, "fault_seed", 0)), "--after-kill", str(getattr(args, "after_kill", 0.5))]
     return argv
 
 
@@ -126,6 +159,11 @@ def _validate(args) -> None:
     ControllerKind.parse(args.controller)
     if not args.max_duration > 0:
         raise ValueError(f"--max-duration: expected > 0 s, got {args.max_duration}")
+    from .faults import check_kills, parse_fault, parse_kill
+    args.fault_specs = [parse_fault(t, args.mode) for t in getattr(args, "fault", None) or ()]
+    args.kill_specs = [parse_kill(t, "kill") for t in getattr(args, "kill", None) or ()] + \
+        [parse_kill(t, "restart") for t in getattr(args, "restart", None) or ()]
+    check_kills(args.kill_specs, args.mode)
 
 
 def _run_in_netns(args, env) -> int:
@@ -153,15 +191,29 @@ class HilRun:
         self.out = Path(args.out)
         self.procs: dict[str, subprocess.Popen] = {}
         self.logs: dict[str, object] = {}
+        self.log_names: dict[str, str] = {}
+        self.argvs: dict[str, tuple[str, list[str]]] = {}
+        self.kills: dict = {}
+        self.restarts: dict = {}
+        self.killed: set[str] = set()
+        self.restarted: set[str] = set()
+        self.end_at: float | None = None
 
-    def _spawn(self, name: str, module: str, argv: list[str]) -> subprocess.Popen:
+    def _spawn(self, name: str, module: str, argv: list[str], log_name: str | None = None) -> subprocess.Popen:
         ready = self.out / f".{name}.ready"
         ready.unlink(missing_ok=True)
-        log = open(self.out / f"{name}.log", "w")
+        log_name = log_name or name
+        old = self.logs.get(name)
+        if old is not None:
+            old.close()
+        log = open(self.out / f"{log_name}.log", "w")
         self.logs[name] = log
+        self.log_names[name] = log_name
+        self.argvs[name] = (module, argv)
         p = subprocess.Popen([sys.executable, "-m", module, *argv, "--ready-file", str(ready), *self.bus_argv],
                              stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
         self.procs[name] = p
+        (self.out / f"{name}.pid").write_text(f"{p.pid}\n")
         t_end = time.monotonic() + 30.0
         while not ready.exists():
             if p.poll() is not None:
@@ -174,7 +226,7 @@ class HilRun:
 
     def _tail(self, name: str) -> str:
         try:
-            lines = (self.out / f"{name}.log").read_text().strip().splitlines()
+            lines = (self.out / f"{self.log_names.get(name, name)}.log").read_text().strip().splitlines()
         except OSError:
             return "(no log)"
         errs = [ln for ln in lines if "error" in ln.lower()]
@@ -193,16 +245,43 @@ class HilRun:
                 p.wait()
         return p.returncode
 
+    def _expected_dead(self, name: str) -> bool:
+        """A node killed as planned (--kill) that has not been restarted (yet or at all)."""
+        return name in self.killed and name not in self.restarted
+
+    def _watch(self, name: str) -> None:
+        """Notice a planned kill of `name`; raise ProcessFailed for any other death."""
+        p = self.procs.get(name)
+        if p is None or p.poll() is None or self._expected_dead(name):
+            return
+        if p.returncode == -signal.SIGKILL and name in self.kills and name not in self.killed:
+            self.killed.add(name)
+            print(f"tcu-hil run: {name} killed as planned ({self.kills[name].text})", flush=True)
+            if name == "tcu" and name not in self.restarts:
+                self.end_at = time.monotonic() + max(self.args.after_kill, 0.0)
+            return
+        if name == "tcu" and p.returncode == 0:
+            return  # the normal end of the run
+        raise ProcessFailed(f"{name} exited early with code {p.returncode}: {self._tail(name)}")
+
     def execute(self) -> int:
         a, out = self.args, self.out
         out.mkdir(parents=True, exist_ok=True)
-        for f in ("trace.log", "summary.json", "tcu.npz", "plant.npz", "tcu.json", "plant.json", "recorder.json"):
+        for f in ("trace.log", "summary.json", "tcu.npz", "plant.npz", "tcu.json", "plant.json", "recorder.json",
+                  "injector.json", "restart-tcu", "restart-plant"):
             (out / f).unlink(missing_ok=True)
         # Check the bus once here: one clear error line instead of three failing children.
         bus, _ = open_bus({k: v for k, v in _bus_opts(self.bus_argv).items()})
         bus.shutdown()
         lock = a.mode == "lockstep"
         rt = ["--no-rt"] if a.no_rt else []
+        specs = getattr(a, "fault_specs", [])
+        kill_specs = getattr(a, "kill_specs", [])
+        self.kills = {k.node: k for k in kill_specs if k.action == "kill"}
+        self.restarts = {k.node: k for k in kill_specs if k.action == "restart"}
+        fault_argv = [x for sp in specs if sp.sender in ("TCU", "PLANT") for x in ("--fault", sp.text)]
+        if fault_argv:
+            fault_argv += ["--fault-seed", str(a.fault_seed)]
         t_wall = time.monotonic()
         interrupted = False
 
@@ -216,18 +295,33 @@ class HilRun:
                          "--timestamps", "virtual" if lock else "wall", *([] if lock or a.no_rt else ["--rt"])])
             self._spawn("plant", "plant_emulator.runner",
                         ["--scenario", str(a.scenario), "--mode", a.mode, "--log", str(out / "plant.npz"),
-                         "--stats", str(out / "plant.json"), "--max-duration", str(a.max_duration + 5.0), *rt])
+                         "--stats", str(out / "plant.json"), "--max-duration", str(a.max_duration + 5.0), *rt,
+                         *fault_argv])
             cal = ["--calibration", str(a.calibration)] if a.calibration else []
             self._spawn("tcu", "tcu.runner",
                         ["--controller", a.controller, "--mode", a.mode, "--log", str(out / "tcu.npz"),
                          "--stats", str(out / "tcu.json"), "--max-duration", str(a.max_duration),
-                         "--after-shift", str(a.after_shift), *cal, *rt])
+                         "--after-shift", str(a.after_shift), *cal, *rt, *fault_argv])
+            node_specs = [sp for sp in specs if sp.sender == "INJECTOR"]
+            if node_specs or kill_specs:
+                self._spawn("injector", "hil_scripts.injector",
+                            [*(x for sp in node_specs for x in ("--fault", sp.text)), "--seed", str(a.fault_seed),
+                             *(x for k in kill_specs for x in (f"--{k.action}", k.text)),
+                             "--pid-dir", str(out), "--restart-dir", str(out), "--events", str(out / "injector.json")])
             limit = (a.max_duration + 5.0) * (30.0 if lock else 2.0) + 30.0
-            while self.procs["tcu"].poll() is None:
-                for name in ("plant", "recorder"):
-                    if self.procs[name].poll() is not None:
-                        raise ProcessFailed(f"{name} exited early with code {self.procs[name].returncode}: "
-                                            f"{self._tail(name)}")
+            while True:
+                for node in list(self.restarts):
+                    if node in self.killed and node not in self.restarted and (out / f"restart-{node}").exists():
+                        module, argv = self.argvs[node]
+                        self.restarted.add(node)
+                        self._spawn(node, module, argv, log_name=f"{node}.restart")
+                        print(f"tcu-hil run: {node} restarted as planned ({self.restarts[node].text})", flush=True)
+                for name in ("tcu", "plant", "recorder", "injector"):
+                    self._watch(name)
+                if self.procs["tcu"].poll() == 0:
+                    break
+                if self.end_at is not None and time.monotonic() > self.end_at:
+                    break
                 if time.monotonic() - t_wall > limit:
                     raise ProcessFailed(f"run did not finish within {limit:.0f} s wall time")
                 time.sleep(0.02)
@@ -237,8 +331,8 @@ class HilRun:
         finally:
             signal.signal(signal.SIGINT, signal.SIG_IGN)  # finish the clean-up even on a second Ctrl-C
             try:
-                for name in ("tcu", "plant"):
-                    rcs[name] = self._stop(name)
+                for name in ("injector", "tcu", "plant"):
+                    rcs[name] = None if self._expected_dead(name) else self._stop(name)
                 time.sleep(0.2)
                 rcs["recorder"] = self._stop("recorder")
             finally:
@@ -253,13 +347,16 @@ class HilRun:
         if failed:
             n, rc = next(iter(failed.items()))
             raise ProcessFailed(f"{n} failed with exit code {rc}: {self._tail(n)}")
-        summary, rec = build_summary(out, a, self.bus_desc, wall)
+        summary, rec = build_summary(out, a, self.bus_desc, wall, killed=sorted(self.killed),
+                                     restarted=sorted(self.restarted))
         (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-        if not a.no_plots:
+        if not a.no_plots and rec is not None:
             from .plots import plot_shift
             first = summary["shifts"][0] if summary["shifts"] else None
             plot_shift(rec, first, out / "shift.png", f"{summary['scenario']} / {a.controller} ({a.mode}, CAN)")
         print_summary(summary, out)
+        if specs or kill_specs:
+            return 0  # the reactions are in summary["faults"]; only a failed process fails a fault run
         return 0 if summary["shift_completed"] else 1
 
 
@@ -322,24 +419,60 @@ def sensor_to_command_us(tcu: dict, plant: dict) -> dict:
     return percentiles_us(lat, (50, 99, 99.9))
 
 
-def build_summary(out: Path, a, bus_desc: str, wall_s: float) -> tuple[dict, RunRecord]:
-    tcu, plant = load_npz(out / "tcu.npz"), load_npz(out / "plant.npz")
+def build_summary(out: Path, a, bus_desc: str, wall_s: float, *, killed=(), restarted=()
+                  ) -> tuple[dict, RunRecord | None]:
+    """The run summary. With a killed node (its npz/json never written) or a restarted plant
+    (its steps count from 0 again) the per-sample metrics need both logs of one plant run: they
+    are left out then (``metrics_unavailable``); `faults` and `frames` come from the trace and
+    whatever statistics were written."""
     tstats, pstats, rcounts = _read_json(out / "tcu.json"), _read_json(out / "plant.json"), _read_json(out / "recorder.json")
     params = load_scenario(a.scenario)
-    rec = build_record(tcu, plant, {"scenario": params.name, "controller": ControllerKind.parse(a.controller).label,
-                                    "mode": a.mode})
-    summary = summarize(rec)
+    meta = {"scenario": params.name, "controller": ControllerKind.parse(a.controller).label, "mode": a.mode}
+    rec = None
+    why = None
+    if "plant" in restarted:
+        why = "plant restarted (its steps count from 0 again)"
+    elif not (out / "tcu.npz").exists() or not (out / "plant.npz").exists():
+        why = "no per-step log of " + " and ".join(n for n in ("tcu", "plant") if not (out / f"{n}.npz").exists()) + \
+            " (killed)"
+    if why is None:
+        tcu, plant = load_npz(out / "tcu.npz"), load_npz(out / "plant.npz")
+        rec = build_record(tcu, plant, meta)
+        summary = summarize(rec)
+    else:
+        summary = {"scenario": params.name, "controller": meta["controller"], "shift_completed": False,
+                   "shifts": [], "n_shifts": 0, "metrics_unavailable": why}
+        for k in ("inertia_phase_s", "max_abs_slip_error_rad_s", "rms_slip_error_rad_s", "lockup_jerk_max_m_s3"):
+            summary[k] = None
     summary["mode"] = a.mode
     summary["shift_completed"] = bool(summary["shift_completed"] and tstats.get("shift_completed"))
     summary["calibration"] = tstats.get("calibration")
     summary["wall_time_s"] = round(wall_s, 3)
     summary["bus"] = bus_desc
     loop = dict(tstats.get("loop", {}))
-    loop["sensor_to_command_us"] = sensor_to_command_us(tcu, plant)
+    loop["sensor_to_command_us"] = sensor_to_command_us(tcu, plant) if rec is not None else None
     loop["plant"] = pstats.get("loop")
     summary["loop"] = loop
     summary["frames"] = frames_table(tstats.get("frames", {}), pstats.get("frames", {}), rcounts)
-    summary["end_reason"] = tstats.get("end_reason")
+    summary["end_reason"] = tstats.get("end_reason") or ("tcu killed" if "tcu" in killed else None)
+    specs = getattr(a, "fault_specs", None) or []
+    kills = getattr(a, "kill_specs", None) or []
+    if specs or kills:
+        from .faults import faults_seen
+        inj = _read_json(out / "injector.json")
+        summary["injected"] = {
+            "specs": [sp.as_dict() for sp in specs], "seed": getattr(a, "fault_seed", 0),
+            "kills": [vars(k) for k in kills], "killed": list(killed), "restarted": list(restarted),
+            "by_tcu": tstats.get("injected"), "by_plant": pstats.get("injected"),
+            "by_injector": inj.get("injected"), "events": inj.get("events")}
+    # every fault the trace shows (also on a clean run: it should be empty then)
+    from .faults import faults_seen
+    try:
+        summary["faults"] = faults_seen(out / "trace.log", until_tcu_end=tstats.get("end_reason") in
+                                        ("shift completed", "max duration"))
+    except Exception as exc:  # a damaged trace must not lose the rest of the summary
+        summary["faults"] = [{"kind": "trace-unreadable", "message": str(exc), "first_detected_s": None,
+                              "flag": None, "recovered_s": None}]
     return summary, rec
 
 
@@ -349,11 +482,13 @@ def frames_table(tframes: dict, pframes: dict, rcounts: dict) -> dict:
     table: dict[str, dict] = {}
     for side in (tframes.get("messages", {}), pframes.get("messages", {})):
         for name, c in side.items():
-            row = table.setdefault(name, {"sent": 0, "received": 0, "e2e_rejected": 0, "timeouts": 0})
+            row = table.setdefault(name, {"sent": 0, "received": 0, "e2e_rejected": 0, "timeouts": 0,
+                                          "out_of_range": 0})
             for k in row:
                 row[k] += int(c.get(k, 0))
     for name, n in rcounts.items():
-        table.setdefault(name, {"sent": 0, "received": 0, "e2e_rejected": 0, "timeouts": 0})["in_trace"] = int(n)
+        table.setdefault(name, {"sent": 0, "received": 0, "e2e_rejected": 0, "timeouts": 0,
+                                "out_of_range": 0})["in_trace"] = int(n)
     for row in table.values():
         row.setdefault("in_trace", 0)
     table = dict(sorted(table.items()))
@@ -382,4 +517,11 @@ def print_summary(s: dict, out: Path) -> None:
     print(f"  sensor->command       p50 {sc.get('p50')} p99 {sc.get('p99')} max {sc.get('max')} us")
     rej = sum(r.get("e2e_rejected", 0) for n, r in s["frames"].items() if not n.startswith("_"))
     print(f"  E2E rejected frames   {rej}")
+    if s.get("metrics_unavailable"):
+        print(f"  metrics               unavailable: {s['metrics_unavailable']}")
+    for f in s.get("faults", [])[:20]:
+        rec = "-" if f.get("recovered_s") is None else f"{f['recovered_s']:.3f}"
+        first = "-" if f.get("first_detected_s") is None else f"{f['first_detected_s']:.3f}"
+        print(f"  fault seen            {f['kind']:<18} {f['message']:<24} first {first} s  recovered {rec} s  "
+              f"x{f.get('count', 1)}  [{f['flag']}]")
     print(f"  written to {out}/trace.log, summary.json, shift.png")

@@ -7,10 +7,13 @@ It starts stepping when the TCU's first valid TCU_ValveCmd (the power-on command
 * ``realtime``: free-running 1 ms loop on absolute deadlines (tcu.rt). Each tick: publish the
   state, drain the receive queue, step 1 ms with the latest valid command; command timed out
   (no valid frame for 3 periods) -> valves de-energized (0 A), reported in PLANT_Truth.
-* ``lockstep``: after publishing step k it waits for the TCU's command for step k, then steps
-  with the command it held from step k-1 (the one-sample bus delay of `tcu-hil sim`) and keeps
-  the new one. Timeouts run on virtual time (a frame per step), so an invalid command frame
-  still advances the plant (with the held command) and three in a row de-energize.
+* ``lockstep``: after publishing step k it waits for the TCU's step k (its TCU_Debug, the last
+  frame of a TCU step), then steps with the latest valid command as of the TCU's step k-1 (the
+  one-sample bus delay of `tcu-hil sim`). Timeouts run on virtual time (a frame per step), so
+  a missing or invalid command frame still advances the plant (with the held command) and
+  three in a row de-energize. If the wrapping fault bus kept step k's PLANT_Speeds off the
+  wire, the TCU takes step k only on PLANT_Time of step k+1, so the plant waits for step k-1
+  only (hil_scripts.injector).
 """
 from __future__ import annotations
 
@@ -26,7 +29,7 @@ import numpy as np
 from dbc.bus import add_bus_arguments, open_bus
 from plant_emulator import Plant, load_scenario
 from plant_emulator.plant import PlantOutputs, ValveCommand
-from tcu.can_io import SAMPLE_S, VALVE_CMD, PlantCanIO
+from tcu.can_io import DEBUG, SAMPLE_S, SPEEDS, VALVE_CMD, PlantCanIO
 from tcu.rt import LoopStats, RtLoop, drain, enlarge_receive_buffer, format_stats, harden
 from tcu.runner import StopFlag, set_parent_death_signal
 
@@ -49,6 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-rt", action="store_true", help="do not request SCHED_FIFO/affinity/mlockall")
     p.add_argument("--cpu", type=int, help="pin the loop to this CPU (default: CPU 0)")
     p.add_argument("--timeout-periods", type=int, default=3)
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="wire fault on the frames this node sends (hil_scripts.faults); repeatable")
+    p.add_argument("--fault-seed", type=int, default=0, help="seed of the fault injection")
     p.add_argument("--debug", action="store_true")
     add_bus_arguments(p)
     return p
@@ -63,6 +69,8 @@ class PlantProcess:
         self.rows = {c: [] for c in LOG_COLUMNS}
         self.flag = StopFlag()
         self.cmd_id = self.io.side.codec.frame_id(VALVE_CMD)
+        self.debug_id = self.io.side.codec.frame_id(DEBUG)
+        self.speeds_id = self.io.side.codec.frame_id(SPEEDS)
         self.n_max = int(round(args.max_duration / SAMPLE_S))
         self.end_reason = "running"
 
@@ -90,34 +98,48 @@ class PlantProcess:
                 return cmd
         return None
 
+    def _speeds_on_wire(self) -> int:
+        wire = getattr(self.bus, "wire_count", None)  # hil_scripts.injector.FaultBus
+        return wire(self.speeds_id) if wire else self.io.counters.sent[SPEEDS]
+
     def run_lockstep(self) -> None:
-        held = self.wait_power_on(lambda: 0.0)
-        if held is None:
+        latest = self.wait_power_on(lambda: 0.0)
+        if latest is None:
             self.end_reason = f"signal {self.flag.signal}"
             return
         k = 0
-        self.publish(self.plant.outputs(), 0, held, False)
+        n0 = self._speeds_on_wire()
+        self.publish(self.plant.outputs(), 0, latest, False)
+        speeds_sent = self._speeds_on_wire() > n0
+        after = {-1: latest}  # TCU step -> latest valid command as of its TCU_Debug
+        n_debug = 0           # TCU steps seen (TCU_Debug frames)
         last = time.monotonic()
         while not self.flag.stop and k < self.n_max:
-            frame = self.bus.recv(0.2)
-            if frame is None:
-                if time.monotonic() - last > self.args.lockstep_timeout:
-                    raise TimeoutError(f"lockstep: no TCU_ValveCmd for step {k} within {self.args.lockstep_timeout:g} s")
-                continue
-            last = time.monotonic()
             now = (k + 1) * SAMPLE_S
-            cmd = self.io.receive(frame, now)
-            if frame.arbitration_id != self.cmd_id or frame.is_extended_id:
+            need = k + 1 if speeds_sent else k
+            if n_debug < need:
+                frame = self.bus.recv(0.2)
+                if frame is None:
+                    if time.monotonic() - last > self.args.lockstep_timeout:
+                        raise TimeoutError(f"lockstep: no TCU step {need - 1} within {self.args.lockstep_timeout:g} s")
+                    continue
+                last = time.monotonic()
+                cmd = self.io.receive(frame, now)
+                if cmd is not None:
+                    latest = cmd
+                if frame.arbitration_id == self.debug_id and not frame.is_extended_id:
+                    after[n_debug] = latest
+                    n_debug += 1
                 continue
             t0 = time.perf_counter_ns()
             self.stats.ticks += 1
             deen = self.io.timed_out(now)
-            applied = ValveCommand(0.0, 0.0) if deen else held
+            applied = ValveCommand(0.0, 0.0) if deen else after.pop(k - 1, latest)
             y = self.plant.step(applied, SAMPLE_S)
             k += 1
-            if cmd is not None:
-                held = cmd
+            n0 = self._speeds_on_wire()
             self.publish(y, k, applied, deen)
+            speeds_sent = self._speeds_on_wire() > n0
             self.stats.compute_ns.append(time.perf_counter_ns() - t0)
         self.end_reason = f"signal {self.flag.signal}" if self.flag.stop else "max duration"
 
@@ -149,6 +171,8 @@ class PlantProcess:
         loop["mode"] = self.args.mode
         loop["rt"] = {k: v for k, v in rt.items() if not k.startswith("_")}
         rep = {"loop": loop, "frames": self.io.report(), "end_reason": self.end_reason}
+        if hasattr(self.bus, "report"):
+            rep["injected"] = self.bus.report()  # hil_scripts.injector.FaultBus
         if self.args.log:
             n = min(len(v) for v in self.rows.values())
             np.savez(self.args.log, **{c: np.asarray(v[:n], dtype=float) for c, v in self.rows.items()})
@@ -175,6 +199,9 @@ def _main(args) -> int:
     params = load_scenario(args.scenario)
     bus, desc = open_bus(args, node="PLANT")
     enlarge_receive_buffer(bus)
+    if args.fault:
+        from hil_scripts.injector import wrap_bus
+        bus = wrap_bus(bus, args.fault, "PLANT", args.fault_seed, args.mode)
     print(f"{PROG}: bus {desc}; scenario {params.name}; mode {args.mode}", file=sys.stderr, flush=True)
     proc = PlantProcess(args, bus, params)
     rt = {}

@@ -5,8 +5,11 @@ module, so that the receive paths (E2E, timeouts, counters) are unit-testable by
 
 Receive policy (both sides): every frame is decoded; an unknown or malformed frame is counted
 and dropped; an E2E-protected frame that fails its check (bad CRC or counter jump) is counted
-under ``e2e_rejected`` and dropped — its signals are never used. Timeouts are the E2E
-monitors' (no valid frame for ``timeout_periods`` cycle times, dbc.e2e).
+under ``e2e_rejected`` and dropped — its signals are never used. A frame that passes E2E but
+carries a value outside its signal's DBC range (e.g. an all-ones "not available" raw value) is
+counted under ``out_of_range`` and dropped the same way. Timeouts are the E2E monitors' (no
+valid frame for ``timeout_periods`` cycle times, dbc.e2e), extended to "no valid and
+plausible frame" for the protected messages.
 
 TCU: ``speeds_valid`` handed to the logic is False when PLANT_Speeds or PLANT_Powertrain
 (it carries OutputSpeed) is timed out, and, for the ``sf`` controller, when PLANT_Truth
@@ -48,11 +51,13 @@ class FrameCounters:
         self.received: Counter[str] = Counter()
         self.e2e_rejected: Counter[str] = Counter()
         self.timeouts: Counter[str] = Counter()
+        self.out_of_range: Counter[str] = Counter()
 
     def as_dict(self) -> dict:
         names = sorted(set(self.sent) | set(self.received) | set(self.e2e_rejected) | set(self.timeouts))
         return {n: {"sent": self.sent[n], "received": self.received[n],
-                    "e2e_rejected": self.e2e_rejected[n], "timeouts": self.timeouts[n]} for n in names}
+                    "e2e_rejected": self.e2e_rejected[n], "timeouts": self.timeouts[n],
+                    "out_of_range": self.out_of_range[n]} for n in names}
 
 
 class _Side:
@@ -63,6 +68,23 @@ class _Side:
         self.counters = FrameCounters()
         self.timeout_periods = timeout_periods
         self.e2e_since_status: defaultdict[str, bool] = defaultdict(bool)
+        self._limits: dict[str, list[tuple[str, float | None, float | None]]] = {}
+        self._last_ok_s: dict[str, float] = {}       # last valid and plausible frame
+        self._implausible_out: dict[str, bool] = {}   # timed out by implausible frames only
+        self._extra_timeouts: Counter[str] = Counter()
+
+    def _implausible(self, name: str, signals: dict) -> bool:
+        lim = self._limits.get(name)
+        if lim is None:
+            lim = self._limits[name] = [(sg.name, sg.minimum, sg.maximum) for sg in self.codec.message(name).signals
+                                        if not sg.name.endswith(("_CRC", "_Counter"))]
+        for sig, lo, hi in lim:
+            v = signals.get(sig)
+            if not isinstance(v, (int, float)):
+                continue
+            if v != v or (lo is not None and v < lo - 1e-9) or (hi is not None and v > hi + 1e-9):
+                return True
+        return False
 
     def _decode(self, frame: can.Message, now_s: float):
         d = self.codec.decode_frame(frame, now_s)
@@ -73,7 +95,24 @@ class _Side:
             self.counters.e2e_rejected[d.name] += 1
             self.e2e_since_status[d.name] = True
             return None
+        if self._implausible(d.name, d.signals):
+            self.counters.out_of_range[d.name] += 1
+            self.e2e_since_status[d.name] = True  # "a frame was rejected since the last status"
+            return None
+        self._last_ok_s[d.name] = now_s
         return d
+
+    def timed_out(self, name: str, now_s: float) -> bool:
+        """E2E timeout of a protected message, or valid-but-implausible frames only for as long."""
+        out = self.codec.is_timed_out(name, now_s)
+        mon = self.codec.monitors[name]
+        last_ok = self._last_ok_s.get(name)
+        implausible = (not out and last_ok is not None and mon.last_valid_s is not None
+                       and mon.last_valid_s > last_ok and now_s - last_ok > mon.timeout_s + 1e-9)
+        if implausible and not self._implausible_out.get(name):
+            self._extra_timeouts[name] += 1
+        self._implausible_out[name] = implausible
+        return out or implausible
 
     def _frame(self, name: str, signals: dict) -> can.Message:
         self.counters.sent[name] += 1
@@ -82,7 +121,7 @@ class _Side:
     def sync_timeouts(self) -> None:
         for name, mon in self.codec.monitors.items():
             if mon.received or mon.timeouts:
-                self.counters.timeouts[name] = mon.timeouts
+                self.counters.timeouts[name] = mon.timeouts + self._extra_timeouts[name]
 
     def report(self) -> dict:
         self.sync_timeouts()
@@ -154,9 +193,8 @@ class TcuCanIO:
         return missing
 
     def faults(self, now_s: float) -> dict:
-        c = self.side.codec
-        return {"speed_timeout": c.is_timed_out(SPEEDS, now_s),
-                "powertrain_timeout": c.is_timed_out(POWERTRAIN, now_s),
+        return {"speed_timeout": self.side.timed_out(SPEEDS, now_s),
+                "powertrain_timeout": self.side.timed_out(POWERTRAIN, now_s),
                 "truth_timeout": self._truth_missing(now_s) if self.kind is ControllerKind.SF else False}
 
     def inputs(self, t_s: float, now_s: float) -> TcuInputs:
@@ -238,7 +276,7 @@ class PlantCanIO:
         return cmd
 
     def timed_out(self, now_s: float) -> bool:
-        return self.side.codec.is_timed_out(VALVE_CMD, now_s)
+        return self.side.timed_out(VALVE_CMD, now_s)
 
     def command(self, now_s: float) -> tuple[ValveCommand, bool]:
         """(command to apply, de-energized): the latest valid command, or 0 A when timed out."""

@@ -5,8 +5,10 @@ Modes:
 * ``realtime``: fixed 1 ms loop on absolute deadlines (tcu.rt). Each tick: drain the receive
   queue (E2E check, counters), timeouts, step the logic at t = tick * 1 ms, send.
 * ``lockstep``: virtual time. One step per received PLANT_Speeds frame (valid or not), at
-  t = k * 1 ms with k counted here; E2E timeouts run on that virtual clock. The plant does the
-  rest of the handshake (it waits for our command before advancing).
+  t = k * 1 ms with k counted here; E2E timeouts run on that virtual clock. A step whose
+  PLANT_Speeds never came (a fault on the wire) is taken when the next step's PLANT_Time
+  arrives. The plant does the rest of the handshake (it waits for our TCU_Debug, sent last
+  in each step, before advancing).
 
 At start the TCU sends one power-on TCU_ValveCmd (brake A held, clutch B empty: the logic's
 initial state); the plant starts stepping when it arrives. The run ends after the shift
@@ -26,7 +28,7 @@ import numpy as np
 
 from dbc.bus import BusError, add_bus_arguments, open_bus
 from tcu.calibration import load_calibration
-from tcu.can_io import SAMPLE_S, SPEEDS, TcuCanIO
+from tcu.can_io import SAMPLE_S, SPEEDS, TIME, TcuCanIO
 from tcu.logic import TcuLogic
 from tcu.phases import ControllerKind, ShiftPhase
 from tcu.rt import LoopStats, RtLoop, drain, enlarge_receive_buffer, format_stats, harden
@@ -76,6 +78,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--phase-us", type=float, default=300.0,
                    help="realtime: tick this long after the plant's sample is sent (default 300 us)")
     p.add_argument("--timeout-periods", type=int, default=3, help="E2E timeout in cycle times (default 3)")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="wire fault on the frames this node sends (hil_scripts.faults); repeatable")
+    p.add_argument("--fault-seed", type=int, default=0, help="seed of the fault injection")
     p.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     add_bus_arguments(p)
     return p
@@ -148,9 +153,10 @@ class Tcu:
         if len(frames) > 2:
             self._tmax_ns = 0
         if self.args.mode == "lockstep":
-            # TCU_ValveCmd last: it releases the plant's next step, so every frame of this step
-            # is on the bus before any of the next one (a reproducible frame order).
-            frames = [*frames[1:], frames[0]]
+            # TCU_Debug last: it releases the plant's next step, so every frame of this step
+            # is on the bus before any of the next one (a reproducible frame order). Not the
+            # command: a fault on TCU_ValveCmd must not stall the handshake.
+            frames = [frames[0], *frames[2:], frames[1]]
         self.send(frames)
         r["cmd_wall_s"].append(time.time())
         return True
@@ -166,19 +172,30 @@ class Tcu:
                 continue
             last = time.monotonic()
             now = k * SAMPLE_S
-            self.io.receive(frame, now)
+            name = self.io.receive(frame, now)
+            if name == TIME and self.io.latest.sim_step > k:
+                # the speeds frame of step k never came (fault on the wire): step k now, on the
+                # step boundary, without it (the timeouts see the gap)
+                while self.io.latest.sim_step > k:
+                    if not self._lockstep_tick(k, k * SAMPLE_S):
+                        return
+                    k += 1
+                continue
             if frame.arbitration_id != self.speeds_id or frame.is_extended_id:
                 continue
-            t0 = time.perf_counter_ns()
-            self.stats.ticks += 1
-            go = self.step(k, now)
-            dt = time.perf_counter_ns() - t0
-            self.stats.compute_ns.append(dt)
-            self._tmax_ns = max(self._tmax_ns, dt)
-            if not go:
+            if not self._lockstep_tick(k, now):
                 return
             k += 1
         self.end_reason = f"signal {self.flag.signal}"
+
+    def _lockstep_tick(self, k: int, now: float) -> bool:
+        t0 = time.perf_counter_ns()
+        self.stats.ticks += 1
+        go = self.step(k, now)
+        dt = time.perf_counter_ns() - t0
+        self.stats.compute_ns.append(dt)
+        self._tmax_ns = max(self._tmax_ns, dt)
+        return go
 
     def wait_first_speeds(self) -> bool:
         t_end = time.monotonic() + self.args.start_timeout
@@ -220,9 +237,12 @@ class Tcu:
         loop = self.stats.summary(SAMPLE_S if self.args.mode == "realtime" else None)
         loop["mode"] = self.args.mode
         loop["rt"] = {k: v for k, v in rt_applied.items() if not k.startswith("_")}
-        return {"loop": loop, "frames": self.io.report(), "shift_completed": self.shift_completed,
-                "end_reason": self.end_reason, "controller": self.kind.label,
-                "calibration": self.cal.source}
+        rep = {"loop": loop, "frames": self.io.report(), "shift_completed": self.shift_completed,
+               "end_reason": self.end_reason, "controller": self.kind.label,
+               "calibration": self.cal.source}
+        if hasattr(self.bus, "report"):
+            rep["injected"] = self.bus.report()  # hil_scripts.injector.FaultBus
+        return rep
 
     def write(self, rt_applied: dict) -> dict:
         rep = self.report(rt_applied)
@@ -253,6 +273,9 @@ def _main(args) -> int:
     cal = load_calibration(args.calibration)
     bus, desc = open_bus(args, node="TCU")
     enlarge_receive_buffer(bus)
+    if args.fault:
+        from hil_scripts.injector import wrap_bus
+        bus = wrap_bus(bus, args.fault, "TCU", args.fault_seed, args.mode)
     print(f"{PROG}: bus {desc}; controller {args.controller}; mode {args.mode}", file=sys.stderr, flush=True)
     tcu = Tcu(args, bus, cal)
     rt = {}
