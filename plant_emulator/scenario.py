@@ -15,6 +15,11 @@ from .params import SECTIONS, PlantParams, check_value, validate
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 
 
+def _k(name: str) -> str:
+    """A TOML key or section name for a one-line message (control characters escaped)."""
+    return name if name.isprintable() else name.encode("unicode_escape").decode("ascii")
+
+
 class ScenarioError(ValueError):
     """A scenario file could not be loaded; the message is one line."""
 
@@ -50,7 +55,7 @@ def parse_scenario(data: dict, label: str, default_name: str = "scenario") -> Pl
         if sec == "name":
             continue
         if sec not in SECTIONS:
-            raise ScenarioError(f"scenario {label}: unknown section [{sec}] "
+            raise ScenarioError(f"scenario {label}: unknown section [{_k(sec)}] "
                                 f"(known sections: {', '.join(SECTIONS)})")
         if not isinstance(table, dict):
             raise ScenarioError(f"scenario {label}: '{sec}' must be a table [{sec}], got {table!r}")
@@ -59,7 +64,7 @@ def parse_scenario(data: dict, label: str, default_name: str = "scenario") -> Pl
         changes = {}
         for key, val in table.items():
             if key not in flds:
-                raise ScenarioError(f"scenario {label}: unknown key '{sec}.{key}' "
+                raise ScenarioError(f"scenario {label}: unknown key '{sec}.{_k(key)}' "
                                     f"(known keys in [{sec}]: {', '.join(flds)})")
             check = flds[key].metadata.get("check", "any")
             exp = check_value(check, val)

@@ -19,6 +19,11 @@ from .tables import Table1D
 DEFAULT_CALIBRATION_PATH = Path(__file__).parent / "calibration" / "default.toml"
 
 
+def _k(name: str) -> str:
+    """A TOML key or section name for a one-line message (control characters escaped)."""
+    return name if name.isprintable() else name.encode("unicode_escape").decode("ascii")
+
+
 class CalibrationError(ValueError):
     pass
 
@@ -182,7 +187,7 @@ def _apply(cal: Calibration, data: dict[str, Any], source: str) -> Calibration:
     changes = {}
     for sec, values in data.items():
         if sec not in sections:
-            raise CalibrationError(f"calibration {source}: unknown section [{sec}] (known: {', '.join(sorted(sections))})")
+            raise CalibrationError(f"calibration {source}: unknown section [{_k(sec)}] (known: {', '.join(sorted(sections))})")
         if not isinstance(values, dict):
             raise CalibrationError(f"calibration {source}: [{sec}] must be a table, got {type(values).__name__}")
         current = getattr(cal, sec)
@@ -198,7 +203,7 @@ def _replace_section(obj, values: dict[str, Any], source: str, sec: str):
     for key, val in values.items():
         if key not in fields:
             raise CalibrationError(
-                f"calibration {source}: unknown key '{sec}.{key}' (known in [{sec}]: {', '.join(fields)})")
+                f"calibration {source}: unknown key '{sec}.{_k(key)}' (known in [{sec}]: {', '.join(fields)})")
         kw[key] = _coerce(getattr(obj, key), val, f"{source}: '{sec}.{key}'")
     new = dataclasses.replace(obj, **kw)
     _validate(new, source, sec)

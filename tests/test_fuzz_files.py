@@ -274,3 +274,9 @@ def test_unphysical_calibration_rejected(text):
 ])
 def test_unphysical_scenario_rejected(text):
     assert check_scenario_file(text) is None
+
+
+@pytest.mark.parametrize("text", ['[vehicle]\n"a\\nb" = 1\n', '["x\\ny"]\na = 1\n', '[valve]\n"\\u0085" = 1\n'])
+def test_control_characters_in_names_keep_the_message_one_line(text):
+    """Regression: a quoted key or section holding a newline made a two-line error."""
+    assert check_scenario_file(text) is None and check_calibration_file(text) is None
