@@ -7,6 +7,7 @@ import dataclasses
 import json
 import time
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -71,68 +72,85 @@ BATCH_COLUMNS = ("t_s", "phase", "gear", "slip_rad_s", "slip_ref_rad_s", "pressu
                  "vehicle_accel_m_s2", "clutch_b_power_w", "turbine_speed_rad_s", "output_torque_nm")
 
 
-def simulate_batch(params_list: list[PlantParams], cal: Calibration | list[Calibration], controller: ControllerKind | str,
-                   options: SimOptions = SimOptions()) -> BatchResult:
+class _PerVariantLogic:
+    """One scalar TcuLogic per variant (when each variant has its own calibration), with
+    the vectorized logic's array interface."""
+
+    def __init__(self, cals, controller):
+        self.logics = [TcuLogic(c, controller) for c in cals]
+
+    def step(self, inp: TcuInputs):
+        vals = [np.asarray(v, float) for v in (inp.turbine_speed_rad_s, inp.clutch_b_slip_rad_s, inp.engine_speed_rad_s,
+                                                inp.output_speed_rad_s, inp.throttle_pct, inp.engine_torque_nm,
+                                                inp.pressure_b_kpa)]
+        outs = [lg.step(TcuInputs(inp.t_s, *(float(v[i]) for v in vals))) for i, lg in enumerate(self.logics)]
+        return SimpleNamespace(**{f: np.array([getattr(o, f) for o in outs], dtype=float) for f in (
+            "valve_a_current_a", "valve_b_current_a", "shift_phase", "current_gear", "slip_ref_rad_s",
+            "pressure_b_est_kpa")})
+
+
+def simulate_batch(params_list: list[PlantParams], cal: Calibration | list[Calibration],
+                   controller: ControllerKind | str | list, options: SimOptions = SimOptions(),
+                   dtype=np.float64) -> BatchResult:
     """N plant variants at once. With one calibration the TCU logic is vectorized too
     (``TcuLogic(..., n=N)``: the same code as the 1 ms loop, on arrays); with one
-    calibration per variant (gain sweeps) each variant gets its own scalar TcuLogic."""
-    n = len(params_list)
+    calibration per variant (gain sweeps) each variant gets its own scalar TcuLogic.
+    ``controller`` may be a list: every variant then runs once per controller, all in one
+    plant batch (summaries ordered controller by controller)."""
+    controllers = list(controller) if isinstance(controller, (list, tuple)) else [controller]
+    n1 = len(params_list)
     per_variant = isinstance(cal, (list, tuple))
-    cals = list(cal) if per_variant else [cal] * n
-    if len(cals) != n:
-        raise ValueError(f"simulate_batch: {n} plant variants but {len(cals)} calibrations")
-    plant = BatchPlant(params_list)
-    tcu = None if per_variant else TcuLogic(cal, controller, n=n)
-    tcus = [TcuLogic(c, controller) for c in cals] if per_variant else None
+    cals = list(cal) if per_variant else [cal] * n1
+    if len(cals) != n1:
+        raise ValueError(f"simulate_batch: {n1} plant variants but {len(cals)} calibrations")
+    n = n1 * len(controllers)
+    plant = BatchPlant(list(params_list) * len(controllers))
+    groups = [(slice(j * n1, (j + 1) * n1),
+               _PerVariantLogic(cals, ctl) if per_variant else TcuLogic(cal, ctl, n=n1))
+              for j, ctl in enumerate(controllers)]
     delay = options.bus_delay_samples
-    pend_a = [np.array([c.shift.hold_a_current_a for c in cals])] * delay
+    pend_a = [np.array([c.shift.hold_a_current_a for c in cals] * len(controllers))] * delay
     pend_b = [np.zeros(n)] * delay
     y = plant.outputs()
     n_max = int(round(options.max_duration_s / SAMPLE_S))
-    cols = {c: np.full((n_max + 1, n), np.nan) for c in BATCH_COLUMNS}
+    rows = []
     done_at = np.full(n, -1)
+    ua, ub, phase, gear, ref, p_est = (np.empty(n) for _ in range(6))
     t_wall = time.perf_counter()
     k = 0
     for k in range(n_max + 1):
         t = k * SAMPLE_S
         if k % POWERTRAIN_PERIOD_SAMPLES == 0:  # the 10 ms frame's signals, held
             held = (y.output_speed_rad_s.copy(), y.throttle_pct.copy(), y.engine_torque_nm.copy())
-        inp = TcuInputs(t, y.turbine_speed_rad_s, y.clutch_b_slip_rad_s, y.engine_speed_rad_s, held[0], held[1],
-                        held[2], y.pressure_b_kpa)
-        if tcu is not None:
-            out = tcu.step(inp)
-            ua, ub, phase, gear = out.valve_a_current_a, out.valve_b_current_a, out.shift_phase, out.current_gear
-            ref, p_est = out.slip_ref_rad_s, out.pressure_b_est_kpa
-        else:
-            outs = [lg.step(TcuInputs(t, *(float(np.asarray(v)[i]) for v in (
-                inp.turbine_speed_rad_s, inp.clutch_b_slip_rad_s, inp.engine_speed_rad_s, inp.output_speed_rad_s,
-                inp.throttle_pct, inp.engine_torque_nm, inp.pressure_b_kpa)))) for i, lg in enumerate(tcus)]
-            ua = np.array([o.valve_a_current_a for o in outs])
-            ub = np.array([o.valve_b_current_a for o in outs])
-            phase = np.array([int(o.shift_phase) for o in outs])
-            gear = np.array([o.current_gear for o in outs])
-            ref = np.array([o.slip_ref_rad_s for o in outs])
-            p_est = np.array([o.pressure_b_est_kpa for o in outs])
-        row = (t, phase, gear, y.clutch_b_slip_rad_s, ref, p_est, y.pressure_b_kpa, y.vehicle_accel_m_s2,
-               y.clutch_b_power_w, y.turbine_speed_rad_s, y.output_torque_nm)
-        for c, v in zip(BATCH_COLUMNS, row):
-            cols[c][k] = v
+        meas = (y.turbine_speed_rad_s, y.clutch_b_slip_rad_s, y.engine_speed_rad_s, *held, y.pressure_b_kpa)
+        for sl, logic in groups:
+            out = logic.step(TcuInputs(t, *(v[sl] for v in meas)))
+            ua[sl], ub[sl] = out.valve_a_current_a, out.valve_b_current_a
+            phase[sl], gear[sl] = out.shift_phase, out.current_gear
+            ref[sl], p_est[sl] = out.slip_ref_rad_s, out.pressure_b_est_kpa
+        rows.append(np.array([np.full(n, t), phase, gear, y.clutch_b_slip_rad_s, ref, p_est, y.pressure_b_kpa,
+                              y.vehicle_accel_m_s2, y.clutch_b_power_w, y.turbine_speed_rad_s, y.output_torque_nm],
+                             dtype=dtype))
         newly = (done_at < 0) & (gear == 2) & (phase == int(ShiftPhase.IDLE))
         done_at[newly] = k
         if (done_at >= 0).all() and k - done_at.max() >= options.after_shift_s / SAMPLE_S:
             break
-        pend_a.append(np.asarray(ua, float))
-        pend_b.append(np.asarray(ub, float))
+        pend_a.append(ua.copy())
+        pend_b.append(ub.copy())
         y = plant.step(pend_a.pop(0), pend_b.pop(0), SAMPLE_S)
     wall = time.perf_counter() - t_wall
-    label = ControllerKind.parse(controller).label if isinstance(controller, str) else controller.label
+    data = np.stack(rows)  # (steps, columns, variants)
+    del rows
     summaries = []
-    for i in range(n):
-        rec = RunRecord({c: v[:k + 1, i] for c, v in cols.items()},
-                        {"scenario": params_list[i].name, "controller": label, "mode": "offline-batch"})
-        summ = summarize(rec)
-        summ["shift_completed"] = bool(summ.get("shift_completed") and done_at[i] >= 0)
-        summaries.append(summ)
+    for j, ctl in enumerate(controllers):
+        label = ControllerKind.parse(ctl).label if isinstance(ctl, str) else ctl.label
+        for i in range(n1):
+            v = j * n1 + i
+            rec = RunRecord({c: data[:, ci, v].astype(np.float64) for ci, c in enumerate(BATCH_COLUMNS)},
+                            {"scenario": params_list[i].name, "controller": label, "mode": "offline-batch"})
+            summ = summarize(rec)
+            summ["shift_completed"] = bool(summ.get("shift_completed") and done_at[v] >= 0)
+            summaries.append(summ)
     return BatchResult(summaries, wall, (k + 1) * SAMPLE_S)
 
 

@@ -1,0 +1,45 @@
+"""`tcu-hil sweep` on a tiny N: schema, files, re-runnable case files, verdict rules.
+(The N = 1000 timing is a benchmark, not a test: see BENCHMARKS.md.)"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+from hil_scripts.sweep import ENVELOPE, draw_cases, verdict
+from plant_emulator import load_scenario
+
+
+def test_cases_cover_the_envelope_and_are_seeded():
+    a, b = draw_cases(50, 3), draw_cases(50, 3)
+    assert a == b and draw_cases(50, 4) != a
+    for key, (lo, hi) in ENVELOPE.items():
+        vals = [c[key] for c in a]
+        assert lo <= min(vals) and max(vals) <= hi
+        assert max(vals) - min(vals) > 0.5 * (hi - lo)  # spread over the range
+
+
+def test_verdict_rules():
+    ok = {"shift_completed": True, "inertia_phase_s": 0.40, "max_abs_slip_error_rad_s": 9.0, "lockup_jerk_max_m_s3": 20.0}
+    assert verdict(ok) == []
+    assert verdict({**ok, "shift_completed": False}) == ["shift not completed"]
+    assert "inertia phase" in verdict({**ok, "inertia_phase_s": 0.46})[0]
+    assert "max slip error" in verdict({**ok, "max_abs_slip_error_rad_s": 15.5})[0]
+    assert "jerk" in verdict({**ok, "lockup_jerk_max_m_s3": 1e3})[0]
+
+
+def test_sweep_command_writes_report_and_rerunnable_cases(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "hil_scripts.cli", "sweep", "--n", "2", "--seed", "5",
+                           "--out", str(tmp_path)], capture_output=True, text=True, check=True)
+    assert "shifts/s" in proc.stdout
+    rep = json.loads((tmp_path / "sweep.json").read_text())
+    assert set(rep["controllers"]) == {"sf", "ofb", "ofb-int"} and rep["n"] == 2
+    for c in rep["controllers"].values():
+        assert 0.0 <= c["pass_rate"] <= 1.0
+        assert c["max_error_p50_rad_s"] <= c["max_error_p95_rad_s"] <= c["max_error_max_rad_s"]
+        for w in c["worst"]:
+            params = load_scenario(w["scenario_file"])  # a case re-runs alone as a scenario file
+            for key, v in w["parameters"].items():
+                assert params.get(key) == v
+    assert "| ofb-int |" in (tmp_path / "sweep.md").read_text()
+    assert (tmp_path / "sweep_hist.png").stat().st_size > 5000 and (tmp_path / "sweep_params.png").exists()
