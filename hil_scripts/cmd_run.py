@@ -293,6 +293,15 @@ class HilRun:
             self._spawn("recorder", "hil_scripts.recorder",
                         ["--out", str(out / "trace.log"), "--counts", str(out / "recorder.json"),
                          "--timestamps", "virtual" if lock else "wall", *([] if lock or a.no_rt else ["--rt"])])
+            # the injector first: it waits for SimTime anyway, and started later next to the
+            # spinning realtime processes its start-up would be starved past the kill time
+            node_specs = [sp for sp in specs if sp.sender == "INJECTOR"]
+            if node_specs or kill_specs:
+                self._spawn("injector", "hil_scripts.injector",
+                            [*(x for sp in node_specs for x in ("--fault", sp.text)), "--seed", str(a.fault_seed),
+                             *(x for k in kill_specs for x in (f"--{k.action}", k.text)),
+                             "--pid-dir", str(out), "--restart-dir", str(out), "--events", str(out / "injector.json"),
+                             *([] if lock or a.no_rt else ["--rt"])])
             self._spawn("plant", "plant_emulator.runner",
                         ["--scenario", str(a.scenario), "--mode", a.mode, "--log", str(out / "plant.npz"),
                          "--stats", str(out / "plant.json"), "--max-duration", str(a.max_duration + 5.0), *rt,
@@ -302,12 +311,6 @@ class HilRun:
                         ["--controller", a.controller, "--mode", a.mode, "--log", str(out / "tcu.npz"),
                          "--stats", str(out / "tcu.json"), "--max-duration", str(a.max_duration),
                          "--after-shift", str(a.after_shift), *cal, *rt, *fault_argv])
-            node_specs = [sp for sp in specs if sp.sender == "INJECTOR"]
-            if node_specs or kill_specs:
-                self._spawn("injector", "hil_scripts.injector",
-                            [*(x for sp in node_specs for x in ("--fault", sp.text)), "--seed", str(a.fault_seed),
-                             *(x for k in kill_specs for x in (f"--{k.action}", k.text)),
-                             "--pid-dir", str(out), "--restart-dir", str(out), "--events", str(out / "injector.json")])
             limit = (a.max_duration + 5.0) * (30.0 if lock else 2.0) + 30.0
             while True:
                 for node in list(self.restarts):

@@ -19,8 +19,7 @@ and lockstep; a bare number is seconds)::
     flood:ID:R/s[@T[+D]]          a third node sends 8-byte frames with ID (0x000..0x7FF) at R/s
     unknown-id:ID:R/s[@T[+D]]     same, ID must not be in the DBC
     spoof:MSG[:R/s][@T[+D]]       a third node sends MSG (protected) at R/s (default 200/s) with
-                                  implausible values (every current 1.2 A), alternately a bad CRC
-                                  and a valid CRC with a stale (repeated) alive counter
+                                  implausible values (every current 1.2 A) and a bad CRC
 
 Window: no ``@``: the whole run. ``@T`` without ``+D``: from T to the end of the run, except
 ``nan`` and ``dlc``, where ``@T`` means the one frame sent first at or after T. A frame is
@@ -439,7 +438,9 @@ def faults_seen(record_or_frames, *, timeout_periods: int = 3, until_tcu_end: bo
 
     Returns dicts ``{kind, message, first_detected_s, flag, recovered_s, count, last_s}``:
     wire-level faults as a receiver judges them (``corrupt-crc``, ``counter``, ``dlc``,
-    ``out-of-range``, ``unknown-id``, ``timeout``/``node-silent``, ``plant-restart``) and the
+    ``out-of-range``, ``unknown-id``, ``timeout`` (a message missing for more than
+    `timeout_periods` periods), ``node-silent`` (no frame from PLANT/TCU for 20 ms),
+    ``plant-restart``) and the
     reactions the nodes report (``tcu-flag`` for TCU_Status fault flags, ``tcu-phase`` for
     abort_return/abort_ramp/fault, ``plant-deenergized``). ``recovered_s``: first normal
     frame / flag cleared after the last occurrence (None: not recovered by the end)."""
@@ -474,6 +475,8 @@ def faults_seen(record_or_frames, *, timeout_periods: int = 3, until_tcu_end: bo
     last_sim = -1.0
     last_seen: dict[int, float] = {}
     silent: dict[int, bool] = {}
+    node_last: dict[str, float] = {}
+    node_silent: dict[str, bool] = {}
     status_flags = ("Fault_SpeedTimeout", "Fault_SpeedE2E", "Fault_PowertrainTimeout", "Fault_PowertrainE2E",
                     "Fault_ShiftAborted", "ShiftInhibit")
     flags_on: dict[str, bool] = {}
@@ -503,18 +506,24 @@ def faults_seen(record_or_frames, *, timeout_periods: int = 3, until_tcu_end: bo
             m = by_id[mid]
             if m.cycle_time and not silent.get(mid) and t - seen > timeout_periods * m.cycle_time / 1000 + 1e-6:
                 silent[mid] = True
-                kind = "timeout"
-                if mid in (speeds_id, cmd_id):
-                    kind = "node-silent" if all(t - last_seen.get(o.frame_id, -1e9) > 0.02 for o in db.messages
-                                                if o.senders == m.senders and o.cycle_time == 1) else "timeout"
-                hit(kind, m.name, f"no {m.name} for > {timeout_periods} periods", seen + timeout_periods * m.cycle_time / 1000)
+                hit("timeout", m.name, f"no {m.name} for > {timeout_periods} periods", seen + timeout_periods * m.cycle_time / 1000)
+        # a node is silent when none of its frames came for 20 ms (killed, hung)
+        for node, seen in node_last.items():
+            if not node_silent.get(node) and t - seen > 0.020:
+                node_silent[node] = True
+                hit("node-silent", node, f"no frame from {node} for > 20 ms", seen + 0.020)
+        node = msg.senders[0] if msg is not None else None
+        if node is not None:
+            if node_silent.get(node):
+                node_silent[node] = False
+                clear("node-silent", node, t)
+            node_last[node] = t
         if msg is None:
             hit("unknown-id", f"0x{aid:03X}", "trace only (receivers filter it)", t)
             continue
         if silent.get(aid):
             silent[aid] = False
-            for kind in ("timeout", "node-silent"):
-                clear(kind, msg.name, t)
+            clear("timeout", msg.name, t)
         last_seen[aid] = t
         if len(data) != msg.length:
             hit("dlc", msg.name, "malformed_frames", t)

@@ -205,6 +205,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--restart-dir", type=Path, help="create restart-NODE here to ask for a restart")
     p.add_argument("--events", type=Path, help="write what was done here (.json)")
     p.add_argument("--ready-file", type=Path)
+    p.add_argument("--rt", action="store_true", help="SCHED_FIFO 60 (realtime runs: the TCU and plant spin at 80/70)")
     p.add_argument("--debug", action="store_true")
     add_bus_arguments(p)
     return p
@@ -240,14 +241,14 @@ class _Sender:
             data = bytes(self.rng.getrandbits(8) for _ in range(8)) if s.kind == "unknown-id" else bytes(8)
             return can.Message(arbitration_id=s.frame_id, data=data, is_extended_id=False)
         # spoof: implausible values (every non-E2E signal at its maximum: 1.2 A currents), then
-        # alternately a bad CRC and a valid CRC with the last genuine counter (a repeat)
+        # with the last genuine counter (a repeat) and always a bad CRC
         m = self.msg
         vals = {sg.name: (sg.maximum if sg.maximum is not None else 0) for sg in m.signals}
         vals[f"{m.name}_CRC"] = 0
         vals[f"{m.name}_Counter"] = self.last_counter
         data = bytearray(m.encode(vals, strict=False, padding=False))
         crc = compute_profile2_crc(bytes(data), data_id_of(m))
-        data[0] = crc ^ 0xFF if self.sent % 2 else crc
+        data[0] = crc ^ 0xFF  # always a bad CRC (a valid-CRC spoof can follow the sequence: see docs)
         self.own.add(bytes(data))
         return can.Message(arbitration_id=m.frame_id, data=bytes(data), is_extended_id=False)
 
@@ -282,26 +283,30 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
+    if args.rt:
+        from tcu.rt import harden
+        harden(PROG, fifo_priority=60, lock_memory=False, dma_latency=False)
     senders = [_Sender(s, _rng(args.seed, i, s)) for i, s in enumerate(specs) if s.kind in NODE_KINDS]
     time_msg = load_database().get_message_by_name("PLANT_Time")
     events: list[dict] = []
     print(f"{PROG}: bus {desc}; {len(senders)} injecting fault(s), {len(actions)} kill/restart action(s)",
           file=sys.stderr, flush=True)
     sim = None          # SimTime of the last PLANT_Time heard
-    base_wall = None    # monotonic time it was heard (realtime extrapolation while the plant is silent)
+    base_wall = None    # its bus timestamp (epoch s): realtime extrapolation, robust to a backlog
     plant_gone = False
     if args.ready_file:
         args.ready_file.touch()
     try:
         while not flag.stop:
             frame = bus.recv(0.002)
-            now = time.monotonic()
+            now = time.time()
             if frame is not None and not frame.is_extended_id:
                 if frame.arbitration_id == time_msg.frame_id and len(frame.data) == time_msg.length and not plant_gone:
                     try:
                         st = float(time_msg.decode(bytes(frame.data))["SimTime"])
                         if sim is None or st >= sim - 0.5:
-                            sim, base_wall = st, now
+                            ts = float(frame.timestamp or 0.0)
+                            sim, base_wall = st, (ts if abs(ts - now) < 60.0 else now)
                     except Exception:
                         pass
                 for s in senders:

@@ -74,11 +74,13 @@ class PlantProcess:
         self.n_max = int(round(args.max_duration / SAMPLE_S))
         self.end_reason = "running"
 
-    def publish(self, y: PlantOutputs, step: int, applied: ValveCommand, deen: bool) -> None:
+    def publish(self, y: PlantOutputs, step: int, applied: ValveCommand, deen: bool, between=None) -> None:
         r = self.rows
         r["wall_s"].append(time.time())  # sample time of this step's sensor frames
-        for f in self.io.frames(y, step, deen):
+        for i, f in enumerate(self.io.frames(y, step, deen)):
             self.bus.send(f)
+            if i == 0 and between is not None:
+                between()  # lockstep: after PLANT_Time, the TCU's late step (see run_lockstep)
         r["step"].append(step)
         r["cmd_a_a"].append(applied.valve_a_current_a)
         r["cmd_b_a"].append(applied.valve_b_current_a)
@@ -112,12 +114,13 @@ class PlantProcess:
         self.publish(self.plant.outputs(), 0, latest, False)
         speeds_sent = self._speeds_on_wire() > n0
         after = {-1: latest}  # TCU step -> latest valid command as of its TCU_Debug
-        n_debug = 0           # TCU steps seen (TCU_Debug frames)
-        last = time.monotonic()
-        while not self.flag.stop and k < self.n_max:
-            now = (k + 1) * SAMPLE_S
-            need = k + 1 if speeds_sent else k
-            if n_debug < need:
+        st = {"n_debug": 0, "latest": latest}  # TCU steps seen (TCU_Debug frames)
+
+        def wait_tcu(need: int, now: float) -> bool:
+            last = time.monotonic()
+            while st["n_debug"] < need:
+                if self.flag.stop:
+                    return False
                 frame = self.bus.recv(0.2)
                 if frame is None:
                     if time.monotonic() - last > self.args.lockstep_timeout:
@@ -126,19 +129,28 @@ class PlantProcess:
                 last = time.monotonic()
                 cmd = self.io.receive(frame, now)
                 if cmd is not None:
-                    latest = cmd
+                    st["latest"] = cmd
                 if frame.arbitration_id == self.debug_id and not frame.is_extended_id:
-                    after[n_debug] = latest
-                    n_debug += 1
-                continue
+                    after[st["n_debug"]] = st["latest"]
+                    st["n_debug"] += 1
+            return True
+
+        while not self.flag.stop and k < self.n_max:
+            now = (k + 1) * SAMPLE_S
+            # step k's speeds on the wire: wait for the TCU's step k. If not, the TCU takes step k
+            # on our next PLANT_Time: we wait for it right after sending that (publish below),
+            # so the frame order stays reproducible.
+            if speeds_sent and not wait_tcu(k + 1, now):
+                break
             t0 = time.perf_counter_ns()
             self.stats.ticks += 1
             deen = self.io.timed_out(now)
-            applied = ValveCommand(0.0, 0.0) if deen else after.pop(k - 1, latest)
+            applied = ValveCommand(0.0, 0.0) if deen else after.pop(k - 1, st["latest"])
             y = self.plant.step(applied, SAMPLE_S)
             k += 1
             n0 = self._speeds_on_wire()
-            self.publish(y, k, applied, deen)
+            late = None if speeds_sent else (lambda n=k, t=now: wait_tcu(n, t))
+            self.publish(y, k, applied, deen, between=late)
             speeds_sent = self._speeds_on_wire() > n0
             self.stats.compute_ns.append(time.perf_counter_ns() - t0)
         self.end_reason = f"signal {self.flag.signal}" if self.flag.stop else "max duration"

@@ -1,0 +1,401 @@
+"""Fault injection: the SPEC parser (one-line errors), the wire faults of FaultBus by hand, and
+the fault matrix end to end (`tcu-hil run --fault ...` in a private network namespace), each
+fault checked from the trace against its written reaction (hil_scripts.faults.REACTIONS,
+docs/faults.md): detection time, flag, safe state, recovery. Lockstep runs, short
+(--after-shift 0.1); the kills are realtime (lockstep has no clock without the peer).
+Timing is simulated time from the trace, never wall-clock time.
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from dbc import load_database
+from dbc.codec import Codec
+from dbc.netns import netns_command, netns_unavailable_reason
+from hil_scripts.faults import REACTIONS, faults_seen, parse_fault, parse_kill, check_kills
+from hil_scripts.injector import FaultBus
+
+ROOT = Path(__file__).resolve().parents[1]
+needs_netns = pytest.mark.skipif(netns_unavailable_reason() is not None,
+                                 reason=f"needs a private network namespace: {netns_unavailable_reason()}")
+DB = load_database()
+ID = {m.name: m.frame_id for m in DB.messages}
+# nominal / ofb-int lockstep: fill starts 2.62 s, inertia 2.891..3.272 s, shift done 3.372 s
+INERTIA = 2.95
+FILL = 2.70
+
+
+# --- parser -------------------------------------------------------------------------------
+@pytest.mark.parametrize("text, check", [
+    ("drop:PLANT_Speeds:0.05", lambda s: s.probability == 0.05 and s.start_s is None and s.sender == "PLANT"),
+    ("delay:TCU_ValveCmd:3ms", lambda s: abs(s.delay_s - 0.003) < 1e-12 and s.sender == "TCU"),
+    ("corrupt-crc:PLANT_Speeds:0.01", lambda s: s.probability == 0.01),
+    ("freeze-counter:TCU_ValveCmd@2.9s", lambda s: s.start_s == 2.9 and s.duration_s is None),
+    ("stop:PLANT_Speeds@2.95s+50ms", lambda s: s.start_s == 2.95 and abs(s.duration_s - 0.05) < 1e-12),
+    ("flood:0x000:1000/s", lambda s: s.frame_id == 0 and s.rate_per_s == 1000 and s.sender == "INJECTOR"),
+    ("nan:PLANT_Speeds.TurbineSpeed@3.0s", lambda s: s.signal == "TurbineSpeed" and s.one_shot),
+    ("dlc:PLANT_Speeds:4@3.0s", lambda s: s.dlc == 4 and s.one_shot),
+    ("unknown-id:0x7FF:100/s", lambda s: s.frame_id == 0x7FF),
+    ("spoof:TCU_ValveCmd@2.9s+100ms", lambda s: s.rate_per_s == 200 and s.message == "TCU_ValveCmd"),
+    ("spoof:TCU_ValveCmd:50/s", lambda s: s.rate_per_s == 50),
+    ("stop:PLANT_Speeds@2950ms", lambda s: abs(s.start_s - 2.95) < 1e-12),
+])
+def test_parse_good(text, check):
+    assert check(parse_fault(text))
+
+
+@pytest.mark.parametrize("text, words", [
+    ("", ["expected", "empty"]),
+    ("dorp:PLANT_Speeds:0.1", ["'dorp:PLANT_Speeds:0.1'", "fault kind", "'dorp'"]),
+    ("drop:PLANT_Sped:0.1", ["DBC message name", "'PLANT_Sped'"]),
+    ("drop:PLANT_Speeds:1.5", ["probability", "'1.5'"]),
+    ("drop:PLANT_Speeds", ["drop:MSG:P", "0 parameter"]),
+    ("delay:TCU_ValveCmd:3xs", ["delay", "'3xs'"]),
+    ("stop:PLANT_Speeds", ["start time", "no '@T'"]),
+    ("stop:PLANT_Speeds@abc", ["start time", "'abc'"]),
+    ("stop:PLANT_Speeds@1s+0ms", ["duration > 0"]),
+    ("corrupt-crc:PLANT_Truth:0.1", ["E2E-protected", "PLANT_Truth (not protected)"]),
+    ("flood:0x800:100/s", ["11-bit CAN ID", "0x800"]),
+    ("flood:0x000:fast", ["rate like 1000/s", "'fast'"]),
+    ("unknown-id:0x0A0:100/s", ["not in the DBC", "PLANT_Speeds"]),
+    ("nan:PLANT_Speeds.Turbine@1s", ["signal of PLANT_Speeds", "'Turbine'"]),
+    ("nan:PLANT_Speeds@1s", ["MSG.SIGNAL"]),
+    ("nan:TCU_Status.Fault_SpeedE2E@1s", ["outside its DBC range"]),
+    ("dlc:PLANT_Speeds:8@1s", ["DLC 0..8 other than PLANT_Speeds's 8", "'8'"]),
+])
+def test_parse_bad_one_line(text, words):
+    with pytest.raises(ValueError) as e:
+        parse_fault(text)
+    msg = str(e.value)
+    assert "\n" not in msg and msg.startswith("--fault")
+    for w in words:
+        assert w in msg, (w, msg)
+
+
+def test_lockstep_markers_and_kills_restricted():
+    with pytest.raises(ValueError, match="PLANT_Time and TCU_Debug in lockstep"):
+        parse_fault("stop:TCU_Debug@1s", "lockstep")
+    parse_fault("stop:TCU_Debug@1s", "realtime")
+    with pytest.raises(ValueError, match="--mode realtime"):
+        check_kills([parse_kill("tcu@3s")], "lockstep")
+    with pytest.raises(ValueError, match="--kill plant@T"):
+        check_kills([parse_kill("plant@3s", "restart")], "realtime")
+    with pytest.raises(ValueError, match="NODE tcu or plant"):
+        parse_kill("gearbox@3s")
+
+
+def test_reaction_table_covers_every_kind_and_docs():
+    from hil_scripts.faults import KINDS
+    assert set(KINDS) | {"kill-tcu", "kill-plant"} == set(REACTIONS)
+    doc = (ROOT / "docs" / "faults.md").read_text()
+    for kind in REACTIONS:
+        assert f"`{kind}" in doc, kind
+
+
+def test_cli_bad_spec_is_one_line():
+    done = subprocess.run([sys.executable, "-m", "hil_scripts.cli", "run", "--fault", "drop:PLANT_Speeds:2",
+                           "--no-netns", "--out", "/nonexistent/x"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "drop:PLANT_Speeds:2" in lines[0] and "probability" in lines[0], done.stderr
+
+
+# --- FaultBus by hand ----------------------------------------------------------------------
+class _Sink:
+    def __init__(self):
+        self.sent = []
+
+    def send(self, m, timeout=None):
+        self.sent.append(m)
+
+    def recv(self, timeout=None):
+        return None
+
+    def shutdown(self):
+        pass
+
+
+def _plant_frames(codec: Codec, step: int):
+    return [codec.frame("PLANT_Time", {"SimTime": step * 1e-3, "VehicleSpeed": 1.0}),
+            codec.frame("PLANT_Speeds", {"TurbineSpeed": 300.0, "ClutchBSlip": 100.0, "EngineSpeed": 310.0})]
+
+
+def _drive(specs, n=40, seed=0):
+    sink = _Sink()
+    bus = FaultBus(sink, [parse_fault(s) for s in specs], "PLANT", seed)
+    codec = Codec()
+    for k in range(n):
+        for f in _plant_frames(codec, k):
+            bus.send(f)
+    return [m for m in sink.sent if m.arbitration_id == ID["PLANT_Speeds"]], bus
+
+
+def _judge(frames):
+    rx = Codec(start_s=0.0)
+    return [rx.decode_frame(f, i * 1e-3) for i, f in enumerate(frames)]
+
+
+def test_faultbus_stop_window_and_wire_count():
+    sp, bus = _drive(["stop:PLANT_Speeds@0.010s+5ms"])
+    assert len(sp) == 35 and bus.wire_count(ID["PLANT_Speeds"]) == 35
+
+
+def test_faultbus_drop_is_seeded():
+    a, _ = _drive(["drop:PLANT_Speeds:0.3"], seed=1)
+    b, _ = _drive(["drop:PLANT_Speeds:0.3"], seed=1)
+    c, _ = _drive(["drop:PLANT_Speeds:0.3"], seed=2)
+    assert [bytes(m.data) for m in a] == [bytes(m.data) for m in b]
+    assert [bytes(m.data) for m in a] != [bytes(m.data) for m in c]
+
+
+def test_faultbus_corrupt_freeze_nan_dlc():
+    sp, _ = _drive(["corrupt-crc:PLANT_Speeds:1@0.005s+2ms"])
+    d = [Codec().decode_frame(f, 0.0) for f in sp[5:7]]
+    assert all(x is not None and x.e2e.value == "crc_error" for x in d)
+    sp, _ = _drive(["freeze-counter:PLANT_Speeds@0.010s"])
+    assert len({m.data[1] & 15 for m in sp[10:]}) == 1
+    v = _judge(sp)
+    assert all(x.valid for x in v[:11]) and not any(x.valid for x in v[11:])
+    sp, _ = _drive(["nan:PLANT_Speeds.TurbineSpeed@0.020s"])
+    v = _judge(sp)
+    assert all(x.valid for x in v)  # E2E intact ...
+    assert v[20].signals["TurbineSpeed"] > 1000 and v[21].signals["TurbineSpeed"] == pytest.approx(300, abs=0.05)
+    sp, _ = _drive(["dlc:PLANT_Speeds:4@0.020s"])
+    assert [len(m.data) for m in sp].count(4) == 1 and len(sp[20].data) == 4
+
+
+def test_faultbus_delay_fifo_keeps_order():
+    sp, _ = _drive(["delay:PLANT_Speeds:3ms@0.010s+10ms"])
+    counters = [m.data[1] & 15 for m in sp]
+    assert len(sp) == 40 and counters == [k % 16 for k in range(40)]
+    assert all(x.valid for x in _judge(sp))  # order and counter sequence intact
+
+
+def test_out_of_range_frame_is_dropped_by_the_tcu():
+    from tcu.can_io import TcuCanIO
+    sp, _ = _drive(["nan:PLANT_Speeds.TurbineSpeed@0.020s+10ms"])
+    io = TcuCanIO(start_s=0.0)
+    for i, f in enumerate(sp[:35]):
+        io.receive(f, i * 1e-3)
+        if i == 20:
+            assert io.latest.turbine == pytest.approx(300, abs=0.05)
+        if i == 26:
+            assert io.faults(i * 1e-3)["speed_timeout"]  # 3 ms of implausible frames only
+    assert io.counters.out_of_range["PLANT_Speeds"] == 10
+    assert not io.faults(34e-3)["speed_timeout"]
+
+
+def test_faults_seen_from_frames():
+    sp, _ = _drive(["stop:PLANT_Speeds@0.010s+8ms", "corrupt-crc:PLANT_Speeds:1@0.030s+1ms"], n=40)
+    frames = []
+    codec = Codec()
+    for k in range(40):
+        t, s = _plant_frames(codec, k)
+        t.timestamp = k * 1e-3
+        frames.append(t)
+    it = iter(sp)
+    out = []
+    j = 0
+    # rebuild a trace: every Time frame followed by the speeds frame that went on the wire at that step
+    for k in range(40):
+        out.append(frames[k])
+        if not 0.010 <= k * 1e-3 < 0.018 - 1e-9:
+            m = next(it)
+            m.timestamp = k * 1e-3 + 1e-6
+            out.append(m)
+            j += 1
+    seen = {(f["kind"], f["message"]): f for f in faults_seen(out)}
+    to = seen[("timeout", "PLANT_Speeds")]
+    assert to["first_detected_s"] == pytest.approx(0.012, abs=1e-5) and to["recovered_s"] == pytest.approx(0.018, abs=1e-5)
+    assert seen[("counter", "PLANT_Speeds")]["first_detected_s"] == pytest.approx(0.018, abs=1e-5)
+    assert seen[("corrupt-crc", "PLANT_Speeds")]["first_detected_s"] == pytest.approx(0.030, abs=1e-5)
+
+
+# --- end to end: the fault matrix ----------------------------------------------------------
+def hil_run(out: Path, *extra, mode="lockstep", timeout=150) -> dict:
+    argv = [sys.executable, "-m", "hil_scripts.cli", "run", "--mode", mode, "--out", str(out), "--no-netns",
+            "--no-plots", "--after-shift", "0.1", *extra]
+    done = subprocess.run(netns_command(argv), cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+    assert done.returncode == 0, f"run failed ({done.returncode}):\n{done.stdout}\n{done.stderr}"
+    s = json.loads((out / "summary.json").read_text())
+    s["_stdout"] = done.stdout
+    return s
+
+
+def seen(s, kind, message=None):
+    return [f for f in s["faults"] if f["kind"] == kind and (message is None or f["message"] == message)]
+
+
+def first(s, kind, message=None):
+    hits = seen(s, kind, message)
+    assert hits, f"no {kind} {message} in {s['faults']}"
+    return hits[0]
+
+
+def trace(out: Path):
+    return list(can.LogReader(str(out / "trace.log")))
+
+
+def decoded(frames, name):
+    m = DB.get_message_by_name(name)
+    rows = []
+    for f in frames:
+        if f.arbitration_id == m.frame_id and len(f.data) == m.length:
+            rows.append((f.timestamp, m.decode(bytes(f.data), decode_choices=False)))
+    return rows
+
+
+def no_trace_loss(s):
+    """Every frame a node put on the wire is in the trace (the wrapper's wire count = sent - suppressed)."""
+    for name, row in s["frames"].items():
+        if name.startswith("_"):
+            continue
+        assert row["in_trace"] <= row["sent"] + 1, (name, row)
+    assert s["frames"]["PLANT_Speeds"]["in_trace"] > 1000
+
+
+@pytest.fixture(scope="module")
+def matrix(tmp_path_factory):
+    if netns_unavailable_reason() is not None:
+        pytest.skip(netns_unavailable_reason())
+    return tmp_path_factory.mktemp("faults")
+
+
+@needs_netns
+def test_stop_speeds_in_inertia_aborts_by_ramp_and_recovers(matrix):
+    out = matrix / "stop"
+    s = hil_run(out, "--fault", f"stop:PLANT_Speeds@{INERTIA}s+50ms")
+    to = first(s, "timeout", "PLANT_Speeds")
+    assert INERTIA <= to["first_detected_s"] <= INERTIA + 0.004 + 1e-6
+    assert to["recovered_s"] == pytest.approx(INERTIA + 0.050, abs=0.0015)
+    fl = first(s, "tcu-flag", "Fault_SpeedTimeout")
+    assert 0 < fl["first_detected_s"] - INERTIA <= 0.014 + 1e-3  # written: <= 14 ms
+    assert fl["recovered_s"] is not None and fl["recovered_s"] <= INERTIA + 0.050 + 0.012
+    ramp = first(s, "tcu-phase", "abort_ramp")  # safe state for a fault in the inertia phase
+    assert ramp["recovered_s"] is not None
+    assert not seen(s, "tcu-phase", "abort_return")
+    assert s["shift_completed"]  # the ramp finished the engagement, 2nd gear
+    assert s["injected"]["by_plant"][0]["injected"] == 50
+    no_trace_loss(s)
+
+
+@needs_netns
+def test_stop_speeds_in_fill_returns_to_first_then_shifts_again(matrix):
+    s = hil_run(matrix / "stop_fill", "--fault", f"stop:PLANT_Speeds@{FILL}s+30ms")
+    ret = first(s, "tcu-phase", "abort_return")
+    assert 0 < ret["first_detected_s"] - FILL <= 0.015
+    assert ret["recovered_s"] is not None
+    assert s["shift_completed"]  # re-requested by the shift map once speeds are back
+
+
+@needs_netns
+def test_freeze_valve_counter_deenergizes_valves(matrix):
+    out = matrix / "freeze"
+    s = hil_run(out, "--fault", f"freeze-counter:TCU_ValveCmd@{INERTIA}s+40ms")
+    de = first(s, "plant-deenergized")
+    assert 0 < de["first_detected_s"] - INERTIA <= 0.006 + 1e-6  # timeout 4 ms after T + the next PLANT_Truth
+    assert de["recovered_s"] is not None and de["recovered_s"] - (INERTIA + 0.040) <= 0.003
+    assert first(s, "counter", "TCU_ValveCmd")["count"] >= 39
+    # safe state: the plant applied 0 A while de-energized
+    p = np.load(out / "plant.npz")
+    deen = p["deenergized"].astype(bool)
+    assert deen.any() and np.all(p["cmd_a_a"][deen] == 0) and np.all(p["cmd_b_a"][deen] == 0)
+    assert s["frames"]["TCU_ValveCmd"]["e2e_rejected"] >= 39
+    no_trace_loss(s)
+
+
+@needs_netns
+def test_random_drop_and_corrupt_reproducible(matrix):
+    args = ("--fault", "drop:PLANT_Speeds:0.02", "--fault", "corrupt-crc:PLANT_Speeds:0.01", "--fault-seed", "7")
+    a = hil_run(matrix / "drop1", *args)
+    b = hil_run(matrix / "drop2", *args)
+    pa = [(m.arbitration_id, bytes(m.data)) for m in trace(matrix / "drop1")]
+    pb = [(m.arbitration_id, bytes(m.data)) for m in trace(matrix / "drop2")]
+    assert pa == pb  # seeded, lockstep: bit for bit
+    crc = first(a, "corrupt-crc", "PLANT_Speeds")
+    inj = {d["fault"]: d["injected"] for d in a["injected"]["by_plant"]}
+    assert crc["count"] == inj["corrupt-crc:PLANT_Speeds:0.01"] > 5
+    # each lost frame makes the next one a counter jump, seen by the TCU and in the trace
+    assert first(a, "counter", "PLANT_Speeds")["count"] >= inj["drop:PLANT_Speeds:0.02"] // 2
+    assert first(a, "tcu-flag", "Fault_SpeedE2E")
+    rej = a["frames"]["PLANT_Speeds"]["e2e_rejected"]
+    assert rej == first(a, "corrupt-crc", "PLANT_Speeds")["count"] + first(a, "counter", "PLANT_Speeds")["count"]
+
+
+@needs_netns
+def test_nan_dlc_delay_held_without_timeout(matrix):
+    out = matrix / "nan"
+    s = hil_run(out, "--fault", f"nan:PLANT_Speeds.TurbineSpeed@{INERTIA}s", "--fault", "dlc:PLANT_Speeds:4@3.0s",
+                "--fault", "delay:TCU_ValveCmd:2ms@3.1s+50ms")
+    oor = first(s, "out-of-range", "PLANT_Speeds.TurbineSpeed")
+    assert oor["first_detected_s"] == pytest.approx(INERTIA, abs=0.0011) and oor["count"] == 1
+    assert s["frames"]["PLANT_Speeds"]["out_of_range"] == 1  # the TCU dropped it
+    assert first(s, "dlc", "PLANT_Speeds")["first_detected_s"] == pytest.approx(3.0, abs=0.0011)
+    assert s["frames"]["_tcu"]["malformed_frames"] == 1
+    assert not seen(s, "timeout") and not seen(s, "tcu-flag", "Fault_SpeedTimeout")
+    assert not seen(s, "plant-deenergized")  # 2 ms delay: inside the 3 ms timeout
+    assert not seen(s, "tcu-phase")
+    assert s["shift_completed"] and s["max_abs_slip_error_rad_s"] < 15
+    tcu = np.load(out / "tcu.npz")
+    assert np.all(tcu["in_turbine_speed_rad_s"] < 1000)  # the implausible value was never used
+
+
+@needs_netns
+def test_spoof_flood_unknown_never_move_a_valve(matrix):
+    out = matrix / "spoof"
+    s = hil_run(out, "--fault", "spoof:TCU_ValveCmd@2.7s+0.5s", "--fault", "flood:0x000:1000/s@2.6s+0.8s",
+                "--fault", "unknown-id:0x7FF:100/s")
+    frames = trace(out)
+    ids = [m.arbitration_id for m in frames]
+    assert ids.count(0x000) > 500 and ids.count(0x7FF) > 100
+    assert first(s, "unknown-id", "0x000") and first(s, "unknown-id", "0x7FF")
+    n_spoof = s["injected"]["by_injector"][0]["frames"]
+    assert n_spoof > 50
+    assert s["frames"]["TCU_ValveCmd"]["e2e_rejected"] >= n_spoof - 2  # every spoofed frame rejected by the plant
+    p = np.load(out / "plant.npz")
+    assert p["cmd_a_a"].max() <= 1.0 + 1e-9 and p["cmd_b_a"].max() <= 1.0 + 1e-9  # spoof carries 1.2 A
+    # every applied command is one the TCU sent
+    tcu = np.load(out / "tcu.npz")
+    sent = set(np.round(tcu["valve_b_current_a"], 4)) | {0.0}
+    assert set(np.round(p["cmd_b_a"], 4)) <= sent
+    assert not seen(s, "plant-deenergized") and not seen(s, "tcu-flag", "Fault_SpeedTimeout")
+    assert s["shift_completed"]
+
+
+@needs_netns
+def test_kill_tcu_deenergizes_then_restart(matrix):
+    out = matrix / "kill_tcu"
+    s = hil_run(out, "--kill", "tcu@2.95s", "--restart", "tcu@3.25s", "--max-duration", "4.5", mode="realtime")
+    assert s["injected"]["killed"] == ["tcu"] and s["injected"]["restarted"] == ["tcu"]
+    kill_t = s["injected"]["events"][0]["at_s"]
+    de = first(s, "plant-deenergized")
+    assert 0 < de["first_detected_s"] - kill_t <= 0.010  # written: 4 ms after the last command (+ scheduling)
+    assert de["recovered_s"] is not None and de["recovered_s"] > kill_t + 0.2
+    assert first(s, "node-silent", "TCU")
+    # the recorder kept everything: trace reviews; the plant kept its 1 ms frames through the kill
+    t = [ts for ts, _ in decoded(trace(out), "PLANT_Time")]
+    assert len(t) > 3000
+    from hil_scripts.cmd_review import review
+    rs, _ = review(out / "trace.log", out / "review")
+    assert rs["duration_s"] > 3.0
+
+
+@needs_netns
+def test_kill_plant_tcu_aborts_and_survives(matrix):
+    out = matrix / "kill_plant"
+    s = hil_run(out, "--kill", "plant@2.95s", "--restart", "plant@3.2s", "--max-duration", "4.5", mode="realtime")
+    kill_t = s["injected"]["events"][0]["at_s"]
+    fl = first(s, "tcu-flag", "Fault_SpeedTimeout")
+    assert 0 < fl["first_detected_s"] - kill_t <= 0.030
+    assert first(s, "tcu-phase")["message"] in ("abort_ramp", "abort_return", "fault")
+    assert first(s, "node-silent", "PLANT")
+    assert first(s, "plant-restart")
+    assert fl["recovered_s"] is not None  # speeds back from the new plant
+    assert s["end_reason"] in ("shift completed", "max duration") and "metrics_unavailable" in s
