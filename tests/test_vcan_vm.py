@@ -1,0 +1,152 @@
+"""End to end: `hil_scripts/vcan-vm -- COMMAND` on a real SocketCAN vcan0 in a QEMU guest.
+
+The machine's kernel has no SocketCAN (DESIGN.md section 3); vcan-vm boots Debian's stock
+kernel under TCG with the host's root shared read-only, so the host's Python, venv and
+can-utils run in the guest. Skipped with the reason where qemu, busybox-static or the kernel
+package cannot be had (.ci/run installs them; this test never runs apt-get: it forbids
+vcan-vm to download the kernel and uses only what is cached).
+
+Boot time and run times are printed (run pytest with -s to see them).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+VCAN_VM = ROOT / "hil_scripts" / "vcan-vm"
+PY = Path(sys.executable)
+
+pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="vcan-vm needs Linux")
+
+
+def _run_vm(args, *, cwd=ROOT, timeout=600, env=None):
+    e = dict(os.environ)
+    e["VCAN_VM_NO_DOWNLOAD"] = "1"
+    if env:
+        e.update(env)
+    t0 = time.monotonic()
+    proc = subprocess.run(
+        [str(VCAN_VM), *args],
+        cwd=cwd,
+        env=e,
+        stdin=subprocess.DEVNULL,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+    wall = time.monotonic() - t0
+    m = re.search(r"vcan-vm: boot ([\d.]+) s .*COMMAND ([\d.]+) s, total ([\d.]+) s", proc.stderr)
+    times = (
+        {"boot_s": float(m[1]), "command_s": float(m[2]), "total_s": float(m[3])}
+        if m
+        else {"total_s": wall}
+    )
+    return proc, times
+
+
+@pytest.fixture(scope="module")
+def vm_ready():
+    if shutil.which("qemu-system-x86_64") is None:
+        pytest.skip("qemu-system-x86_64 not installed (apt-get install -y qemu-system-x86)")
+    proc, _ = _run_vm(["--prepare"], timeout=300)
+    if proc.returncode == 77:
+        pytest.skip(proc.stderr.strip().splitlines()[-1])
+    assert proc.returncode == 0, proc.stderr
+
+
+def _need_candump():
+    if shutil.which("candump") is None or shutil.which("cansend") is None:
+        pytest.skip("can-utils not installed (apt-get install -y can-utils)")
+
+
+def _frames(path: Path) -> list[tuple[int, str]]:
+    """(arbitration id, payload hex) of every frame of a candump -L log, in order."""
+    out = []
+    for line in path.read_text().splitlines():
+        m = re.match(r"\(\s*[\d.]+\)\s+\S+\s+([0-9A-Fa-f]+)#(\S*)", line)
+        if m:
+            out.append((int(m[1], 16), m[2].split()[0].upper() if m[2] else ""))
+    return out
+
+
+ROUND_TRIP = textwrap.dedent(
+    """
+    import json, statistics, sys, time
+    import can
+    a = can.Bus(interface="socketcan", channel="vcan0")
+    b = can.Bus(interface="socketcan", channel="vcan0")
+    rtt = []
+    for i in range(50):
+        t0 = time.perf_counter()
+        a.send(can.Message(arbitration_id=0x100 + i, data=bytes([i, 0xAA]), is_extended_id=False))
+        m = b.recv(2.0)
+        assert m is not None and m.arbitration_id == 0x100 + i and m.data == bytes([i, 0xAA]), m
+        b.send(can.Message(arbitration_id=0x200 + i, data=bytes([i]), is_extended_id=False))
+        r = a.recv(2.0)
+        assert r is not None and r.arbitration_id == 0x200 + i, r
+        rtt.append(time.perf_counter() - t0)
+    a.shutdown(); b.shutdown()
+    json.dump({"n": len(rtt), "p50_ms": 1e3 * statistics.median(rtt),
+               "max_ms": 1e3 * max(rtt)}, open(sys.argv[1], "w"))
+    """
+)
+
+
+def test_vcan_vm_socketcan_round_trip_candump_and_exit_code(vm_ready, tmp_path):
+    """One boot: vcan0 exists, python-can round trips on it, can-utils' candump records
+    frames sent by cansend and by python-can, and COMMAND's exit code (3) comes back."""
+    _need_candump()
+    res = tmp_path / "res"
+    (tmp_path / "rt.py").write_text(ROUND_TRIP)
+    script = tmp_path / "guest.sh"
+    script.write_text(
+        textwrap.dedent(
+            f"""\
+            set -e
+            R="$VCAN_VM_RESULTS"
+            ip -details link show vcan0 > "$R/link.txt"
+            candump -L vcan0 > "$R/candump.log" &
+            CD=$!
+            sleep 0.3
+            cansend vcan0 123#DEADBEEF
+            cansend vcan0 7FF#
+            {PY} {tmp_path / 'rt.py'} "$R/rt.json"
+            cansend vcan0 0A0#0102030405060708
+            sleep 0.3
+            kill $CD
+            wait $CD || true
+            echo guest-stdout-ok
+            echo guest-stderr-ok >&2
+            exit 3
+            """
+        )
+    )
+    proc, times = _run_vm(["--results", str(res), "--", "bash", str(script)], cwd=tmp_path)
+    print(f"\nvcan-vm basic: {times}", proc.stderr.splitlines()[-1])
+    assert proc.returncode == 3, proc.stderr[-3000:]
+    assert "guest-stdout-ok" in proc.stdout
+    assert "guest-stderr-ok" in proc.stderr
+    link = (res / "link.txt").read_text()
+    assert "vcan0" in link and "vcan" in link.split("link/can", 1)[-1], link
+    assert "UP" in link
+    rt = json.loads((res / "rt.json").read_text())
+    print(f"python-can round trip on vcan0 in the guest: {rt}")
+    assert rt["n"] == 50
+    frames = _frames(res / "candump.log")
+    expected = [(0x123, "DEADBEEF"), (0x7FF, "")]
+    for i in range(50):
+        expected += [(0x100 + i, f"{i:02X}AA"), (0x200 + i, f"{i:02X}")]
+    expected += [(0x0A0, "0102030405060708")]
+    assert frames == expected
+
