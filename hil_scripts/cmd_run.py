@@ -56,6 +56,15 @@ SAMPLE_S = 0.001
 _BUS_KEYS = ("interface", "channel", "bitrate", "udp_hop_limit", "udp_port")
 
 
+# How long a node may take to open its bus and say so. Python under software emulation
+# (the QEMU/vcan0 guest) starts 30-60x slower than on the host: the guest raises this.
+def _ready_timeout_s() -> float:
+    text = os.environ.get("TCU_HIL_READY_TIMEOUT", "30")
+    try:
+        return float(text)
+    except ValueError:
+        raise ValueError(f"TCU_HIL_READY_TIMEOUT: expected seconds, got {text!r}") from None
+
 class ProcessFailed(ChildProcessError):
     """A child process failed: one line naming it (exit code non-zero)."""
 
@@ -214,12 +223,13 @@ class HilRun:
                              stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
         self.procs[name] = p
         (self.out / f"{name}.pid").write_text(f"{p.pid}\n")
-        t_end = time.monotonic() + 30.0
+        ready_s = _ready_timeout_s()
+        t_end = time.monotonic() + ready_s
         while not ready.exists():
             if p.poll() is not None:
                 raise ProcessFailed(f"{name} exited with code {p.returncode} at start: {self._tail(name)}")
             if time.monotonic() > t_end:
-                raise ProcessFailed(f"{name} not ready within 30 s")
+                raise ProcessFailed(f"{name} not ready within {ready_s:g} s (TCU_HIL_READY_TIMEOUT)")
             time.sleep(0.01)
         ready.unlink(missing_ok=True)
         return p
