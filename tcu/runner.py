@@ -222,10 +222,22 @@ class Tcu:
         age_ns = int((time.time() - first.timestamp) * 1e9) if first.timestamp else 0
         loop.start(time.monotonic_ns() - max(age_ns, 0) + int(self.args.phase_us * 1000))
         io = self.io
+        target_ns = int(self.args.phase_us * 1000)
+        last_step = None
         while not self.flag.stop:
             k = loop.wait()
             now = time.monotonic()
+            woke_wall = time.time()
             drain(self.bus, lambda f: io.receive(f, now))
+            # Keep the phase: the plant's publish time moves with its load (a late tick
+            # publishes late), and a TCU tick that drifts onto the plant's edge sees samples
+            # twice or not at all and doubles the loop delay. Nudge our deadlines (at most
+            # 20 us per tick) so that a fresh PLANT_Speeds is phase_us old when we wake.
+            ts, st = io.latest.speeds_rx_ts, io.latest.speeds_step
+            if ts and st != last_step:
+                err_ns = int((woke_wall - ts) * 1e9) - target_ns
+                loop.t0_ns -= max(-20_000, min(20_000, err_ns // 8))
+                last_step = st
             go = self.step(k, now, loop.stats.overruns)
             dt = loop.done()
             self._tmax_ns = max(self._tmax_ns, dt)
