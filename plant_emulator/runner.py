@@ -31,7 +31,7 @@ from plant_emulator import Plant, load_scenario
 from plant_emulator.plant import PlantOutputs, ValveCommand
 from tcu.can_io import DEBUG, SAMPLE_S, SPEEDS, VALVE_CMD, PlantCanIO
 from tcu.rt import LoopStats, RtLoop, drain, enlarge_receive_buffer, format_stats, harden
-from tcu.runner import StopFlag, set_parent_death_signal
+from tcu.runner import StopFlag, run_process
 
 PROG = "plant-emulator"
 _SKIP = {"energy"}
@@ -194,17 +194,7 @@ class PlantProcess:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    set_parent_death_signal()
-    try:
-        return _main(args)
-    except KeyboardInterrupt:
-        return 130
-    except (ValueError, OSError, TimeoutError) as exc:
-        if args.debug:
-            raise
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
+    return run_process(PROG, build_parser().parse_args(argv), _main)
 
 
 def _main(args) -> int:

@@ -48,6 +48,22 @@ def set_parent_death_signal(sig: int = signal.SIGTERM) -> None:
         pass
 
 
+def run_process(prog: str, args, body) -> int:
+    """Entry point shared by the node processes (tcu, plant-emulator): die with the parent,
+    one error line on bad input or an unusable bus (traceback only with --debug), 130 on
+    Ctrl-C."""
+    set_parent_death_signal()
+    try:
+        return body(args)
+    except KeyboardInterrupt:
+        return 130
+    except (ValueError, OSError, TimeoutError) as exc:
+        if getattr(args, "debug", False):
+            raise
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+
+
 class StopFlag:
     def __init__(self) -> None:
         self.stop = False
@@ -268,17 +284,7 @@ class Tcu:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    set_parent_death_signal()
-    try:
-        return _main(args)
-    except KeyboardInterrupt:
-        return 130
-    except (ValueError, OSError, TimeoutError) as exc:
-        if args.debug:
-            raise
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
+    return run_process(PROG, build_parser().parse_args(argv), _main)
 
 
 def _main(args) -> int:
