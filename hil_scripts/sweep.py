@@ -102,7 +102,13 @@ def run_sweep(base: PlantParams, cal: Calibration, n: int, seed: int, out: Path,
             "max_error_max_rad_s": float(finite.max()) if len(finite) else None,
             "failing_cases": failing,
             "worst": worst,
+            # per case, in draw order: for error-vs-parameter studies without re-running
+            "results": [{"max_abs_slip_error_rad_s": x.get("max_abs_slip_error_rad_s"),
+                         "inertia_phase_s": x.get("inertia_phase_s"),
+                         "lockup_jerk_max_m_s3": x.get("lockup_jerk_max_m_s3"),
+                         "shift_completed": x.get("shift_completed"), "fails": w} for x, w in zip(summ, why)],
         }
+    report["cases"] = cases
     (out / "sweep.json").write_text(json.dumps(report, indent=2) + "\n")
     (out / "sweep.md").write_text(sweep_markdown(report))
     plot_sweep(cases, errors, out)
