@@ -28,12 +28,15 @@ pytestmark = pytest.mark.skipif(netns_unavailable_reason() is not None,
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def hil_run(out: Path, *, mode: str, scenario="nominal", controller="ofb-int", extra=()) -> dict:
+def hil_run(out: Path, *, mode: str, scenario="nominal", controller="ofb-int", extra=(), check=True) -> dict:
     argv = [sys.executable, "-m", "hil_scripts.cli", "run", "--scenario", scenario, "--controller", controller,
             "--mode", mode, "--out", str(out), "--no-netns", "--no-plots", *extra]
     done = subprocess.run(netns_command(argv), cwd=ROOT, capture_output=True, text=True, timeout=150)
-    assert done.returncode == 0, f"run failed ({done.returncode}):\n{done.stdout}\n{done.stderr}"
-    return json.loads((out / "summary.json").read_text())
+    if check:
+        assert done.returncode == 0, f"run failed ({done.returncode}):\n{done.stdout}\n{done.stderr}"
+    summary = json.loads((out / "summary.json").read_text())
+    summary["_returncode"] = done.returncode
+    return summary
 
 
 def offline_error(scenario, controller) -> float:
@@ -114,10 +117,12 @@ def test_realtime_completes_shift(tmp_path, lockstep_runs, scenario):
     # once, then skip with what was seen rather than fail on a slow run.
     for attempt in (1, 2):
         out = tmp_path / f"try{attempt}"
-        s = hil_run(out, mode="realtime", scenario=scenario)
+        # not checked here: a starved run may end with the shift aborted (exit 1)
+        s = hil_run(out, mode="realtime", scenario=scenario, check=False)
         starved = [f"{f['kind']} {f['message']} x{f.get('count', 1)}" for f in s.get("faults", [])
                    if f["kind"] in ("timeout", "node-silent")]
         if not starved:
+            assert s["_returncode"] == 0, s.get("end_reason")
             break
     else:
         pytest.skip(f"realtime run starved twice by the machine ({', '.join(starved[:4])}); "
