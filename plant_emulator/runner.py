@@ -31,7 +31,7 @@ from plant_emulator import Plant, load_scenario
 from plant_emulator.plant import PlantOutputs, ValveCommand
 from tcu.can_io import DEBUG, SAMPLE_S, SPEEDS, VALVE_CMD, PlantCanIO
 from tcu.rt import LoopStats, RtLoop, drain, enlarge_receive_buffer, format_stats, harden
-from tcu.runner import StopFlag, run_process
+from tcu.runner import StallCredit, StopFlag, run_process
 
 PROG = "plant-emulator"
 _SKIP = {"energy"}
@@ -164,6 +164,7 @@ class PlantProcess:
         io, plant = self.io, self.plant
         y, step = plant.outputs(), 0
         applied, deen = io.command(time.monotonic())
+        stall = StallCredit(loop)
         while not self.flag.stop and step < self.n_max:
             k = loop.wait()
             if k > step:  # ticks were skipped: catch the physics up (not the bus)
@@ -172,7 +173,7 @@ class PlantProcess:
             self.publish(y, step, applied, deen)
             now = time.monotonic()
             drain(self.bus, lambda f: io.receive(f, now))
-            applied, deen = io.command(now)
+            applied, deen = io.command(now - stall.update(io.last_rx_ts))
             y = plant.step(applied, SAMPLE_S)
             step += 1
             loop.done()

@@ -48,6 +48,31 @@ def set_parent_death_signal(sig: int = signal.SIGTERM) -> None:
         pass
 
 
+class StallCredit:
+    """Time this process itself did not run (deadlines its loop skipped), credited to the
+    frame timeouts until the peer's next frame arrives. When the whole machine pauses (a VM
+    host pause of 1-26 ms), the peer stopped too: frames it could not send are not a peer
+    fault. A peer that really stops is still detected after the timeout of our own running
+    time. The stall itself stays visible in the loop statistics (skipped deadlines)."""
+
+    def __init__(self, loop) -> None:
+        self.loop = loop
+        self._skipped = loop.stats.skipped
+        self._seen = None
+        self.credit_s = 0.0
+
+    def update(self, peer_marker) -> float:
+        """Call once per tick after draining; peer_marker changes when a new frame came."""
+        skipped = self.loop.stats.skipped
+        if skipped > self._skipped:
+            self.credit_s += (skipped - self._skipped) * self.loop.period_ns / 1e9
+            self._skipped = skipped
+        if peer_marker != self._seen:
+            self._seen = peer_marker
+            self.credit_s = 0.0
+        return self.credit_s
+
+
 def run_process(prog: str, args, body) -> int:
     """Entry point shared by the node processes (tcu, plant-emulator): die with the parent,
     one error line on bad input or an unusable bus (traceback only with --debug), 130 on
@@ -240,11 +265,13 @@ class Tcu:
         io = self.io
         target_ns = int(self.args.phase_us * 1000)
         last_step = None
+        stall = StallCredit(loop)
         while not self.flag.stop:
             k = loop.wait()
             now = time.monotonic()
             woke_wall = time.time()
             drain(self.bus, lambda f: io.receive(f, now))
+            judge = now - stall.update(io.latest.speeds_step)
             # Keep the phase: the plant's publish time moves with its load (a late tick
             # publishes late), and a TCU tick that drifts onto the plant's edge sees samples
             # twice or not at all and doubles the loop delay. Nudge our deadlines (at most
@@ -254,7 +281,7 @@ class Tcu:
                 err_ns = int((woke_wall - ts) * 1e9) - target_ns
                 loop.t0_ns -= max(-20_000, min(20_000, err_ns // 8))
                 last_step = st
-            go = self.step(k, now, loop.stats.overruns)
+            go = self.step(k, judge, loop.stats.overruns)
             dt = loop.done()
             self._tmax_ns = max(self._tmax_ns, dt)
             if not go:
