@@ -45,3 +45,20 @@ def test_bad_scenario_is_one_line():
     assert r.returncode == 2 and "Traceback" not in r.stderr and "no_such_scenario" in r.stderr
     r = _run(["plant_emulator.runner", "--scenario", "no_such_scenario"])
     assert r.returncode == 2 and "Traceback" not in r.stderr
+
+
+def test_stall_credit_covers_own_stall_until_the_peer_speaks():
+    """A node that skipped deadlines (it did not run) does not blame its peer for the frames
+    missing over that time; the credit ends with the peer's next frame."""
+    from types import SimpleNamespace
+
+    from tcu.runner import StallCredit
+    loop = SimpleNamespace(stats=SimpleNamespace(skipped=0), period_ns=1_000_000)
+    c = StallCredit(loop)
+    assert c.update(peer_marker=1) == 0.0
+    loop.stats.skipped = 20  # a 20 ms pause of the whole machine
+    assert c.update(peer_marker=1) == pytest.approx(0.020)
+    assert c.update(peer_marker=1) == pytest.approx(0.020)  # still no new frame: credit kept
+    assert c.update(peer_marker=2) == 0.0  # the peer is back: judged on the clock again
+    loop.stats.skipped = 21
+    assert c.update(peer_marker=2) == pytest.approx(0.001)
