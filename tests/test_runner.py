@@ -4,6 +4,8 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import pytest
+
 from tcu.rt import LoopStats, RtLoop, format_stats, percentiles_us
 
 
