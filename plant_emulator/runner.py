@@ -18,20 +18,17 @@ It starts stepping when the TCU's first valid TCU_ValveCmd (the power-on command
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from dataclasses import fields
 from pathlib import Path
 
-import numpy as np
-
-from dbc.bus import add_bus_arguments, open_bus
+from dbc.bus import add_bus_arguments
 from plant_emulator import Plant, load_scenario
 from plant_emulator.plant import PlantOutputs, ValveCommand
 from tcu.can_io import DEBUG, SAMPLE_S, SPEEDS, VALVE_CMD, PlantCanIO
-from tcu.rt import LoopStats, RtLoop, drain, enlarge_receive_buffer, format_stats, harden
-from tcu.runner import StallCredit, StopFlag, run_process
+from tcu.rt import LoopStats, RtLoop, drain, harden
+from tcu.runner import StallCredit, StopFlag, open_node_bus, run_process, write_node_outputs
 
 PROG = "plant-emulator"
 _SKIP = {"energy"}
@@ -186,12 +183,7 @@ class PlantProcess:
         rep = {"loop": loop, "frames": self.io.report(), "end_reason": self.end_reason}
         if hasattr(self.bus, "report"):
             rep["injected"] = self.bus.report()  # hil_scripts.injector.FaultBus
-        if self.args.log:
-            n = min(len(v) for v in self.rows.values())
-            np.savez(self.args.log, **{c: np.asarray(v[:n], dtype=float) for c, v in self.rows.items()})
-        if self.args.stats:
-            self.args.stats.write_text(json.dumps(rep, indent=2) + "\n")
-        print(format_stats(PROG, loop), file=sys.stderr, flush=True)
+        write_node_outputs(PROG, self.args, self.rows, rep)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -200,11 +192,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(args) -> int:
     params = load_scenario(args.scenario)
-    bus, desc = open_bus(args, node="PLANT")
-    enlarge_receive_buffer(bus)
-    if args.fault:
-        from hil_scripts.injector import wrap_bus
-        bus = wrap_bus(bus, args.fault, "PLANT", args.fault_seed, args.mode)
+    bus, desc = open_node_bus(args, "PLANT")
     print(f"{PROG}: bus {desc}; scenario {params.name}; mode {args.mode}", file=sys.stderr, flush=True)
     proc = PlantProcess(args, bus, params)
     rt = {}

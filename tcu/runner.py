@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dbc.bus import BusError, add_bus_arguments, open_bus
+from dbc.bus import add_bus_arguments, open_bus
 from tcu.calibration import load_calibration
 from tcu.can_io import SAMPLE_S, SPEEDS, TIME, TcuCanIO
 from tcu.logic import TcuLogic
@@ -71,6 +71,28 @@ class StallCredit:
             self._seen = peer_marker
             self.credit_s = 0.0
         return self.credit_s
+
+
+def open_node_bus(args, node: str):
+    """The node's bus: opened as the command line says, receive buffer enlarged, and wrapped
+    in the fault injector when --fault was given."""
+    bus, desc = open_bus(args, node=node)
+    enlarge_receive_buffer(bus)
+    if args.fault:
+        from hil_scripts.injector import wrap_bus
+        bus = wrap_bus(bus, args.fault, node, args.fault_seed, args.mode)
+    return bus, desc
+
+
+def write_node_outputs(prog: str, args, rows: dict, rep: dict) -> None:
+    """Per-step log (.npz, columns cut to a common length), statistics (.json), one summary
+    line block on stderr: what every node leaves behind, also on SIGTERM."""
+    if args.log:
+        n = min(len(v) for v in rows.values())
+        np.savez(args.log, **{c: np.asarray(v[:n], dtype=float) for c, v in rows.items()})
+    if args.stats:
+        args.stats.write_text(json.dumps(rep, indent=2) + "\n")
+    print(format_stats(prog, rep["loop"]), file=sys.stderr, flush=True)
 
 
 def run_process(prog: str, args, body) -> int:
@@ -301,12 +323,7 @@ class Tcu:
 
     def write(self, rt_applied: dict) -> dict:
         rep = self.report(rt_applied)
-        if self.args.log:
-            n = min(len(v) for v in self.rows.values())
-            np.savez(self.args.log, **{c: np.asarray(v[:n], dtype=float) for c, v in self.rows.items()})
-        if self.args.stats:
-            self.args.stats.write_text(json.dumps(rep, indent=2) + "\n")
-        print(format_stats(PROG, rep["loop"]), file=sys.stderr, flush=True)
+        write_node_outputs(PROG, self.args, self.rows, rep)
         return rep
 
 
@@ -316,11 +333,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(args) -> int:
     cal = load_calibration(args.calibration)
-    bus, desc = open_bus(args, node="TCU")
-    enlarge_receive_buffer(bus)
-    if args.fault:
-        from hil_scripts.injector import wrap_bus
-        bus = wrap_bus(bus, args.fault, "TCU", args.fault_seed, args.mode)
+    bus, desc = open_node_bus(args, "TCU")
     print(f"{PROG}: bus {desc}; controller {args.controller}; mode {args.mode}", file=sys.stderr, flush=True)
     tcu = Tcu(args, bus, cal)
     rt = {}
