@@ -30,7 +30,7 @@ import numpy as np
 
 from dbc.bus import receive_filters
 from tcu.calibration import Calibration
-from tcu.can_io import SAMPLE_S, SPEEDS, STATUS, DEBUG, VALVE_CMD, TcuCanIO
+from tcu.can_io import DEBUG, SAMPLE_S, SPEEDS, STATUS, TIME, VALVE_CMD, TcuCanIO
 from tcu.logic import TcuLogic
 from tcu.phases import ControllerKind
 
@@ -149,11 +149,13 @@ def replay(trace: Trace, cal: Calibration, controller: ControllerKind, db, *, mo
     by_id = {m.frame_id: m for m in db.messages}
     frames = trace.frames
     n_speeds = sum(1 for m in frames if m.arbitration_id == speeds_id and not m.is_extended_id)
+    time_id = db.get_message_by_name(TIME).frame_id
+    n_steps = max(n_speeds, sum(1 for m in frames if m.arbitration_id == time_id and not m.is_extended_id))
     logic = TcuLogic(cal, controller)
     io = TcuCanIO(controller, timeout_periods=timeout_periods, start_s=0.0 if mode == "lockstep" else None,
                   valve_max_a=cal.valve.current_max_a, valve_min_a=cal.valve.current_min_a)
     if mode == "lockstep":
-        n = n_speeds + 1  # slot 0: power-on command; slot k+1: step k
+        n = n_steps + 1  # slot 0: power-on command; slot k+1: step k
         rec, rep = Steps.empty(n), Steps.empty(n)
         rep.put(by_id, 0, io.command_frame(cal.shift.hold_a_current_a, 0.0))  # Tcu.power_on
         k = 0
@@ -164,18 +166,28 @@ def replay(trace: Trace, cal: Calibration, controller: ControllerKind, db, *, mo
             if not _passes(filters, msg):
                 continue
             now = k * SAMPLE_S
-            io.receive(msg, now)
+            name = io.receive(msg, now)
+            if name == TIME and io.latest.sim_step > k:
+                # tcu.runner.Tcu.run_lockstep: the speeds frame of step k never came (a fault on
+                # the wire): step k now, on the step boundary, without it
+                while io.latest.sim_step > k:
+                    _lockstep_step(logic, io, k, k * SAMPLE_S, rep, by_id)
+                    k += 1
+                continue
             if msg.arbitration_id != speeds_id or msg.is_extended_id:
                 continue
-            # tcu.runner.Tcu.step, lockstep branch
-            out = logic.step(io.inputs(k * SAMPLE_S, now))
-            sent = io.output_frames(out, k, now, loop_overruns=0, loop_time_max_us=0.0)
-            for f in sent:
-                rep.put(by_id, k + 1, f)
+            _lockstep_step(logic, io, k, now, rep, by_id)
             k += 1
         t = (np.arange(n) - 1) * SAMPLE_S
         return ReplayResult(mode, controller.label, cal.source, t, rec, rep, k)
     return _replay_realtime(frames, io, logic, cal, controller, own, filters, by_id, speeds_id)
+
+
+def _lockstep_step(logic, io, k: int, now: float, rep, by_id) -> None:
+    """tcu.runner.Tcu.step, lockstep branch: one step at t = k ms, its frames into slot k+1."""
+    out = logic.step(io.inputs(k * SAMPLE_S, now))
+    for f in io.output_frames(out, k, now, loop_overruns=0, loop_time_max_us=0.0):
+        rep.put(by_id, k + 1, f)
 
 
 def _replay_realtime(frames, io, logic, cal, controller, own, filters, by_id, speeds_id) -> ReplayResult:

@@ -91,3 +91,17 @@ def test_cli_exit_codes_and_errors(tmp_path, capsys):
     assert main(["replay", str(GOLDEN), "--out", str(tmp_path / "c"), "--calibration", str(bad_cal)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "unknown section" in err[0]
+
+
+@pytest.mark.skipif(__import__("dbc.netns", fromlist=["x"]).netns_unavailable_reason() is not None,
+                    reason="needs a private network namespace for the lockstep run")
+def test_lockstep_trace_with_lost_speed_frames_replays_exactly(tmp_path):
+    """Frames dropped on the wire: the TCU took those steps on the next PLANT_Time, and so
+    does the replay, so the commands still match one for one."""
+    from tests.test_hil_run import hil_run
+    run = tmp_path / "run"
+    hil_run(run, mode="lockstep", extra=("--fault", "drop:PLANT_Speeds:0.02", "--after-shift", "0.1"))
+    rep = run_replay(run / "trace.log", tmp_path / "replay")
+    assert rep["mode"] == "lockstep" and rep["first_divergence_s"] is None, rep["first_divergence_s"]
+    assert all(v == 0.0 for v in rep["max_abs_diff"].values()), rep["max_abs_diff"]
+    assert rep["recorded_steps_without_replay"] == 0
