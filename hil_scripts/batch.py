@@ -17,7 +17,7 @@ from tcu.logic import TcuInputs, TcuLogic
 from tcu.phases import ControllerKind, ShiftPhase
 
 from .metrics import summarize
-from .offline import BUS_DELAY_SAMPLES, POWERTRAIN_PERIOD_SAMPLES, SAMPLE_S, SimOptions
+from .offline import POWERTRAIN_PERIOD_SAMPLES, SAMPLE_S, SimOptions
 from .record import RunRecord
 
 # Robustness ranges for random variants: the DESIGN scenario keys between light and heavy,

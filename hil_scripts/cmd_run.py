@@ -471,7 +471,6 @@ def build_summary(out: Path, a, bus_desc: str, wall_s: float, *, killed=(), rest
     specs = getattr(a, "fault_specs", None) or []
     kills = getattr(a, "kill_specs", None) or []
     if specs or kills:
-        from .faults import faults_seen
         inj = _read_json(out / "injector.json")
         summary["injected"] = {
             "specs": [sp.as_dict() for sp in specs], "seed": getattr(a, "fault_seed", 0),

@@ -36,11 +36,10 @@ frames): ``--kill tcu@T``, ``--kill plant@T`` (SIGKILL at SimTime T), ``--restar
 from __future__ import annotations
 
 import math
-import random
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import can
 
@@ -481,8 +480,6 @@ def faults_seen(record_or_frames, *, timeout_periods: int = 3, until_tcu_end: bo
                     "Fault_ShiftAborted", "ShiftInhibit")
     flags_on: dict[str, bool] = {}
     pending_clear: list[tuple[str, str]] = []
-    speeds_id = db.get_message_by_name("PLANT_Speeds").frame_id
-    cmd_id = db.get_message_by_name("TCU_ValveCmd").frame_id
     for f in frames:
         aid = f.arbitration_id
         data = bytes(f.data)

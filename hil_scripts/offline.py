@@ -6,9 +6,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
-
-from plant_emulator import BatchPlant, Plant, PlantParams, ValveCommand
+from plant_emulator import Plant, PlantParams, ValveCommand
 from tcu.calibration import Calibration
 from tcu.logic import TcuInputs, TcuLogic
 from tcu.phases import ControllerKind, ShiftPhase

@@ -83,7 +83,7 @@ class TcuLogic:
         self.cal = cal
         self.kind = ControllerKind.parse(controller) if isinstance(controller, str) else controller
         self.n = n
-        self.xp = xp = ScalarOps if n is None else ArrayOps
+        self.xp = ScalarOps if n is None else ArrayOps
         zero = 0.0 if n is None else np.zeros(n)
         izero = 0 if n is None else np.zeros(n, dtype=np.int64)
         self.model = DesignModel.from_calibration(cal)
@@ -112,7 +112,6 @@ class TcuLogic:
         self._valve_phi = math.exp(-self.T / cal.valve.tau_cv_s)
         self._lock_count = izero + 0
         self._ramp_from = zero + 0.0
-        del xp
 
     # --- helpers ------------------------------------------------------------------------
     def _current_for_kpa(self, p_kpa):
