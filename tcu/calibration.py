@@ -96,19 +96,40 @@ class ObserverCal:
 
 @dataclass(frozen=True)
 class SlipControllerCal:
-    # kappa1 is the paper's. kappa2 and h are raised from the paper's 15 and 1000: with the
-    # plant's valve dead time and slower lag, kappa2 = 15 leaves the pressure loop slower
-    # than the valve itself (1/tau = 50 1/s) and the Fig. 4-6 figures out of reach (see
-    # paper_gains.toml to reproduce those runs).
-    kappa1_per_s: float = 82.0
-    kappa2_per_s: float = 200.0
-    h_per_s2: float = 5000.0
-    tau2_s: float = 0.006  # dynamic-surface filter (eq. 15)
+    # Gains for ofb-int, the controller the TCU runs. kappa1 is lowered from the paper's 82
+    # and h from 5000 earlier: the plant's drive shaft puts an antiresonance near 75 rad/s
+    # above which the clutch-slip loop gain rises ~3x, and with 4-6 ms of valve dead time
+    # (unknown to the controller, DESIGN section 5) kappa1 = 82 made the loop ring at
+    # ~145 rad/s over half of the issue-5 envelope. The integral carries the feedforward
+    # mismatch instead. kappa2 (pressure loop) is raised from the paper's 15: kappa2 = 15
+    # leaves it slower than the valve itself (1/tau = 50 1/s) and the Fig. 4-6 figures out
+    # of reach (paper_gains.toml reproduces those runs).
+    kappa1_per_s: float = 28.0
+    kappa2_per_s: float = 250.0
+    h_per_s2: float = 1470.0
+    # sf and ofb have no integral: with kappa1 = 28 alone they cannot hold the slip against
+    # the feedforward mismatch (sf light ends its inertia phase at 0.32 s), so they run a
+    # proportional gain above the paper's 82 (at 82 sf light ends at 0.345 s).
+    kappa1_without_integral_per_s: float = 100.0
+    tau2_s: float = 0.003  # dynamic-surface filter (eq. 15)
     mu_min: float = 0.05  # floor in the division of eq. (9)
     pressure_des_max_kpa: float = 1500.0
     # Control the state the command will meet: predict slip and pressure over the known
     # bus delay (timing.actuation_delay_samples) with the design model before the law.
     predict_bus_delay: bool = True
+    # Limit-cycle guard. The valve's dead time is unknown to the controller (its model has
+    # none) and with a fast, strong valve 4-6 ms of it make the pressure loop ring at
+    # ~200-250 rad/s. The guard high-passes the commanded current twice (a ramp passes
+    # neither), and while the envelope of that exceeds oscillation_threshold_a it lowers
+    # kappa2 (gain_scale, from 1 at the inertia-phase start, by detune_rate_per_s down to
+    # detune_min), for the rest of the shift. It starts oscillation_blank_s into the phase.
+    # oscillation_threshold_a = 0 disables it.
+    oscillation_threshold_a: float = 0.07
+    oscillation_blank_s: float = 0.01
+    oscillation_highpass_rad_s: float = 60.0
+    oscillation_envelope_rad_s: float = 50.0
+    detune_rate_per_s: float = 25.0
+    detune_min: float = 0.4
 
 
 @dataclass(frozen=True)
@@ -123,17 +144,27 @@ class ShiftCal:
     upshift_speed_kmh: tuple[float, ...] = (15.0, 18.0, 28.0, 40.0, 42.0)
     hold_a_current_a: float = 1.0  # brake A fully applied in 1st gear
     fast_fill_current_a: float = 0.8
-    fast_fill_s: float = 0.045
+    fast_fill_s: float = 0.049
     fill_s: float = 0.15  # fast fill + hold at kiss point
-    fill_hold_margin_kpa: float = 60.0  # above nominal kiss point while filling
+    # above the nominal kiss point while filling: high enough that a weak valve or a
+    # stiffer spring (issue-5 envelope: gain x0.85, spring x1.3) still strokes the piston
+    fill_hold_margin_kpa: float = 130.0
     torque_phase_s: float = 0.12
-    b_torque_overlap: float = 1.05  # clutch B takes this much of the turbine torque by the end of the torque phase
     # Torque hand-over estimate: the engine's reported torque (PLANT_Powertrain.EngineTorque)
     # times the converter torque ratio, rather than the converter tables alone, which are
     # off by the converter/engine characteristic scatter (+-15 % in the heavy/light cases).
     handover_uses_engine_torque: bool = True
-    b_torque_overlap: float = 1.12  # clutch B takes this much of the turbine torque by the end of the torque phase
+    # clutch B takes this much of the turbine torque by the end of the torque phase (its
+    # model's; with mu x0.85 and gain x0.85 B has ~0.75 of that, the flare adder below helps)
+    b_torque_overlap: float = 1.34
     a_release_margin: float = 1.3  # brake A capacity kept this much above its reaction torque
+    # Closed-loop torque phase. Brake A slipping backwards (ring speed w_t - (1+gamma)*slip
+    # below zero: the engine flares) means clutch B carries less than its model says
+    # (weak valve, low mu, stiff spring, late fill): B's pressure gets an integral and a
+    # proportional adder on the flare beyond the threshold, and A stops releasing.
+    flare_threshold_rad_s: float = 3.0
+    flare_integral_kpa_per_rad: float = 500.0
+    flare_proportional_kpa_s_per_rad: float = 10.0
     lockup_slip_rad_s: float = 2.0
     lockup_ramp_s: float = 0.10
     # No lock-up this long after the reference reached zero -> finish by the lock-up ramp
@@ -236,7 +267,10 @@ def _coerce(default, val, where):
 # own gains next to the tuned ones). Tables: values in TABLE_BOUNDS.
 ENVELOPE_FACTOR = 20.0
 BOUNDS = {"valve.current_min_a": (0.0, 10.0), "timing.actuation_delay_samples": (0, 20),
-          "slip_controller.mu_min": (0.001, 1.0)}
+          "slip_controller.mu_min": (0.001, 1.0),
+          # 0 switches these off
+          "slip_controller.oscillation_threshold_a": (0.0, 1.0), "slip_controller.detune_min": (0.05, 1.0),
+          "shift.flare_integral_kpa_per_rad": (0.0, 1e4), "shift.flare_proportional_kpa_s_per_rad": (0.0, 1e3)}
 TABLE_BOUNDS = {"mu_slip_rad_s": (0.0, 2000.0), "mu": (0.001, 1.0), "speed_ratio": (0.0, 1.0),
                 "k_factor_rad_s_per_sqrt_nm": (1.0, 1e4), "torque_ratio_sr": (0.0, 2.0),
                 "torque_ratio": (0.5, 5.0), "upshift_throttle_pct": (0.0, 100.0),

@@ -92,7 +92,8 @@ class TcuLogic:
         self.observer = PressureObserver(m, cal.observer.l1, cal.observer.l2, self.T, zero)
         self.reference = SlipReference(cal.reference.duration_s, zero)
         self.slip_ctl = SlipController(
-            a1=m.a1, a2_per_s=m.a22_per_s, b22=m.b2_kpa_per_a_s, kappa1_per_s=sc.kappa1_per_s,
+            a1=m.a1, a2_per_s=m.a22_per_s, b22=m.b2_kpa_per_a_s,
+            kappa1_per_s=sc.kappa1_per_s if self.kind is ControllerKind.OFB_INT else sc.kappa1_without_integral_per_s,
             kappa2_per_s=sc.kappa2_per_s, h_per_s2=sc.h_per_s2, tau2_s=sc.tau2_s, sample_s=self.T,
             u_min_a=v.current_min_a, u_max_a=v.current_max_a, x2_max_kpa=min(sc.pressure_des_max_kpa, v.line_pressure_kpa),
             integral=self.kind is ControllerKind.OFB_INT, zero=zero)
@@ -112,6 +113,14 @@ class TcuLogic:
         self._valve_phi = math.exp(-self.T / cal.valve.tau_cv_s)
         self._lock_count = izero + 0
         self._ramp_from = zero + 0.0
+        self._flare_int = zero + 0.0  # integral of the torque-phase flare [rad]
+        # limit-cycle guard (SlipControllerCal.oscillation_*): high-pass state, envelope, gain scale
+        self._osc_lp = zero + 0.0
+        self._osc_lp2 = zero + 0.0
+        self._osc_env = zero + 0.0
+        self.gain_scale = zero + 1.0
+        self._osc_a_hp = 1.0 - math.exp(-sc.oscillation_highpass_rad_s * self.T)
+        self._osc_a_env = 1.0 - math.exp(-sc.oscillation_envelope_rad_s * self.T)
 
     # --- helpers ------------------------------------------------------------------------
     def _current_for_kpa(self, p_kpa):
@@ -191,16 +200,21 @@ class TcuLogic:
         u_b = W(here, W(s < sh.fast_fill_s, sh.fast_fill_current_a, hold_b), u_b)
         done = AND(here, s >= sh.fill_s)
         self._enter(done, ShiftPhase.TORQUE, t)
+        self._flare_int = W(done, 0.0, self._flare_int)
         s = W(done, 0.0, s)
 
         # TORQUE: B's torque ramps up to overlap x turbine torque, A follows what is left.
         here = self._is(ShiftPhase.TORQUE)
         r = xp.minimum(s / sh.torque_phase_s, 1.0)
         tb = r * sh.b_torque_overlap * tt_ho
+        flare = self._flare_rad_s(inp)
+        self._flare_int = W(here, self._flare_int + flare * self.T, self._flare_int)
+        p_flare = sh.flare_integral_kpa_per_rad * self._flare_int + sh.flare_proportional_kpa_s_per_rad * flare
         ub_t = self._current_for_kpa(xp.maximum(self._b_pressure_for_torque(tb, mu),
-                                                cal.clutch_b.kiss_pressure_kpa + sh.fill_hold_margin_kpa))
+                                                cal.clutch_b.kiss_pressure_kpa + sh.fill_hold_margin_kpa) + p_flare)
         ta = sh.a_release_margin * xp.maximum(tt_ho - tb, 0.0) / cal.design_model.gamma
-        u_a = W(here, W(r < 1.0, self._current_for_kpa(self._a_pressure_for_torque(ta)), 0.0), u_a)
+        ua_t = W(r < 1.0, self._current_for_kpa(self._a_pressure_for_torque(ta)), 0.0)
+        u_a = W(here, W(AND(flare > 0.0, r < 1.0), xp.maximum(ua_t, self._u_a), ua_t), u_a)
         u_b = W(here, ub_t, u_b)
         done = AND(here, r >= 1.0)
         self._start_inertia(done, t, x1)
@@ -218,7 +232,8 @@ class TcuLogic:
             if cal.slip_controller.predict_bus_delay and self._delay:
                 x1c, x2c = self._predict(x1, x2, mu, f2)
                 ref_c, ref_dot_c, _ = self.reference.evaluate(s + self._delay * self.T)
-            u_i = self.slip_ctl.step(x1c, ref_c, ref_dot_c, mu, f2, x2c, active=here)
+            self._guard_oscillation(here, s >= cal.slip_controller.oscillation_blank_s)
+            u_i = self.slip_ctl.step(x1c, ref_c, ref_dot_c, mu, f2, x2c, active=here, gain_scale=self.gain_scale)
             u_a = W(here, 0.0, u_a)
             u_b = W(here, u_i, u_b)
             ref, ref_dot = W(here, ref_i, ref), W(here, ref_dot_i, ref_dot)
@@ -266,6 +281,28 @@ class TcuLogic:
             fault_speed=invalid, shift_inhibit=OR(self._is(ShiftPhase.FAULT), self._is(ShiftPhase.ABORT_RETURN)),
             shift_aborted=self.shift_aborted)
 
+    def _guard_oscillation(self, here, armed):
+        """Lower the loop gains while the commanded current rings (see SlipControllerCal)."""
+        sc, W = self.cal.slip_controller, self.xp.where
+        if not sc.oscillation_threshold_a:
+            return
+        u = self._u_b  # the last command
+        hp1 = u - self._osc_lp  # two first-order high-passes: a ramp in the current passes neither
+        self._osc_lp = W(here, self._osc_lp + self._osc_a_hp * hp1, self._osc_lp)
+        hp = hp1 - self._osc_lp2
+        self._osc_lp2 = W(here, self._osc_lp2 + self._osc_a_hp * hp, self._osc_lp2)
+        self._osc_env = W(here, self._osc_env + self._osc_a_env * (abs(hp) - self._osc_env), self._osc_env)
+        ringing = self.xp.logical_and(self.xp.logical_and(here, armed), self._osc_env > sc.oscillation_threshold_a)
+        self.gain_scale = W(ringing, self.xp.maximum(self.gain_scale - sc.detune_rate_per_s * self.T, sc.detune_min),
+                            self.gain_scale)
+
+    def _flare_rad_s(self, inp: TcuInputs):
+        """How far brake A's ring turns backwards beyond the threshold (0 while A holds).
+        Ring speed from the 1 ms speeds: w_r = (1+gamma) w_out - gamma w_t = w_t - (1+gamma) slip."""
+        g = self.cal.design_model.gamma
+        ring = inp.turbine_speed_rad_s - (1.0 + g) * inp.clutch_b_slip_rad_s
+        return self.xp.maximum(-ring - self.cal.shift.flare_threshold_rad_s, 0.0)
+
     def _handover_torque(self, inp: TcuInputs, tt_tables):
         """Turbine torque for the A-to-B hand-over (see ShiftCal.handover_uses_engine_torque)."""
         if not self.cal.shift.handover_uses_engine_torque:
@@ -295,5 +332,9 @@ class TcuLogic:
         self.reference.start(x1, v0, where=where)
         self.slip_ctl.reset(where=where)  # integral reset at the inertia-phase start
         self.observer.engage(where=where)
+        self._osc_lp = self.xp.where(where, self._u_b, self._osc_lp)
+        self._osc_lp2 = self.xp.where(where, 0.0, self._osc_lp2)
+        self._osc_env = self.xp.where(where, 0.0, self._osc_env)
+        self.gain_scale = self.xp.where(where, 1.0, self.gain_scale)
         self._lock_count = self.xp.where(where, 0, self._lock_count)
         self._enter(where, ShiftPhase.INERTIA, t)

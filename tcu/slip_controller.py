@@ -73,17 +73,19 @@ class SlipController:
     def freeze_integral(self, where=True):
         self.frozen = ops_for(self._zero).logical_or(self.frozen, where)
 
-    def step(self, x1, x1d, x1d_dot, mu, f2, x2_kpa, active=True):
+    def step(self, x1, x1d, x1d_dot, mu, f2, x2_kpa, active=True, gain_scale=1.0):
         """One sample: measured slip x1, reference, mu(x1), f2, pressure x2 (true or
-        estimated). Returns the saturated valve current; state advances where active."""
+        estimated). Returns the saturated valve current; state advances where active.
+        gain_scale s < 1 detunes the pressure loop: kappa2 times s."""
         xp = ops_for(self._zero)
+        k1, k2, h = self.k1, self.k2 * gain_scale, self.h
         e1 = x1 - x1d
         a1mu = self.a1 * mu
-        x2_bar = xp.clip((-self.k1 * e1 - f2 + x1d_dot - self.h * self.chi) / a1mu, 0.0, self.x2_max)
+        x2_bar = xp.clip((-k1 * e1 - f2 + x1d_dot - h * self.chi) / a1mu, 0.0, self.x2_max)
         x2d = xp.where(self.initialized, self.x2d, x2_bar)  # eq. (15) initial condition
         x2d_dot = (x2_bar - x2d) / self.tau2
         e2 = x2_kpa - x2d
-        u_raw = (-self.k2 * e2 - a1mu * e1 - self.a2 * x2_kpa + x2d_dot) / self.b22
+        u_raw = (-k2 * e2 - a1mu * e1 - self.a2 * x2_kpa + x2d_dot) / self.b22
         u = xp.clip(u_raw, self.u_min, self.u_max)
         saturated = u != u_raw
         if self.h:

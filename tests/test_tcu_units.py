@@ -171,10 +171,11 @@ def test_printed_eq27_does_not_converge():
 # --- calibration files ------------------------------------------------------------------
 def test_shipped_calibrations_load():
     cal = load_calibration()
-    assert cal.slip_controller.kappa1_per_s == 82.0 and (cal.observer.l1, cal.observer.l2) == (-1607.0, -2689.0)
+    assert (cal.observer.l1, cal.observer.l2) == (-1607.0, -2689.0)  # the paper's L
     assert dataclasses.replace(cal, source="") == dataclasses.replace(Calibration(), source="")  # file == dataclass defaults
     paper = load_calibration(PAPER_GAINS)
     assert (paper.slip_controller.kappa1_per_s, paper.slip_controller.kappa2_per_s, paper.slip_controller.h_per_s2) == (82.0, 15.0, 1000.0)
+    assert paper.slip_controller.oscillation_threshold_a == 0.0  # the paper's law, no guard
     # the shipped gains satisfy the conditions the paper's own choice violates
     assert all(c.holds for c in check_gain_conditions(cal))
 
