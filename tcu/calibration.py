@@ -134,7 +134,9 @@ class SlipControllerCal:
 
 @dataclass(frozen=True)
 class ReferenceCal:
-    duration_s: float = 0.40
+    # The inertia phase ends at lock-up (slip below lockup_slip_rad_s), some 20-30 ms before
+    # the cubic reaches zero: 0.42 s puts the measured phase at ~0.40 s.
+    duration_s: float = 0.42
 
 
 @dataclass(frozen=True)
@@ -168,8 +170,8 @@ class ShiftCal:
     lockup_slip_rad_s: float = 2.0
     lockup_ramp_s: float = 0.10
     # No lock-up this long after the reference reached zero -> finish by the lock-up ramp
-    # (a TCU bounds its shift time; the summary reports the slip left at lock-up).
-    inertia_overrun_s: float = 0.04
+    # (a TCU bounds its shift time, here to 0.445 s; the summary reports the slip left).
+    inertia_overrun_s: float = 0.025
 
 
 @dataclass(frozen=True)

@@ -75,6 +75,7 @@ class TcuOutputs:
     fault_speed: bool
     shift_inhibit: bool
     shift_aborted: bool
+    loop_gain_scale: float = 1.0  # the limit-cycle guard's kappa2 factor (1: not detuned)
 
 
 class TcuLogic:
@@ -279,7 +280,7 @@ class TcuLogic:
             slip_error_rad_s=W(in_inertia, inp.clutch_b_slip_rad_s - ref, 0.0), pressure_b_est_kpa=z_hat,
             pressure_b_des_kpa=W(in_inertia, x2d, 0.0), integral_state=W(in_inertia, terms.chi, 0.0),
             fault_speed=invalid, shift_inhibit=OR(self._is(ShiftPhase.FAULT), self._is(ShiftPhase.ABORT_RETURN)),
-            shift_aborted=self.shift_aborted)
+            shift_aborted=self.shift_aborted, loop_gain_scale=self.gain_scale)
 
     def _guard_oscillation(self, here, armed):
         """Lower the loop gains while the commanded current rings (see SlipControllerCal)."""

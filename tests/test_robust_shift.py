@@ -1,0 +1,67 @@
+"""The two robustness mechanisms of the shift, each on a sweep case it was built for
+(scenario files the sweep wrote, under tests/data/), and each shown to matter: switched
+off by calibration, the same case fails. Simulated time only, deterministic.
+
+- closed-loop torque phase (flare adder): weak valve x0.86, spring x1.21, mu x0.92 -> clutch
+  B under-filled at the hand-over, the engine flares as brake A lets go;
+- limit-cycle guard: fast strong valve (tau 17 ms, gain x1.14) with 4.6 ms dead time -> the
+  pressure loop rings unless kappa2 is lowered (6.0 rad/s with the guard, 20.9 without).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from hil_scripts.metrics import summarize
+from hil_scripts.offline import _Held, simulate, tcu_inputs
+from hil_scripts.sweep import verdict
+from plant_emulator import Plant, ValveCommand, load_scenario
+from tcu.calibration import load_calibration
+from tcu.logic import TcuLogic
+from tcu.phases import ShiftPhase
+
+DATA = Path(__file__).parent / "data"
+
+
+def run(scenario: str, **overrides):
+    cal = load_calibration().replace(**overrides) if overrides else load_calibration()
+    return summarize(simulate(load_scenario(DATA / scenario), cal, "ofb-int"))
+
+
+def test_flare_adder_rescues_an_underfilled_handover():
+    on = run("sweep_weak_fill.toml")
+    off = run("sweep_weak_fill.toml", shift={"flare_integral_kpa_per_rad": 0.0, "flare_proportional_kpa_s_per_rad": 0.0})
+    assert verdict(on) == [], on
+    assert off["max_abs_slip_error_rad_s"] > on["max_abs_slip_error_rad_s"] + 2.0, (on, off)
+
+
+def test_guard_stops_the_dead_time_limit_cycle():
+    on = run("sweep_dead_time_fast_valve.toml")
+    off = run("sweep_dead_time_fast_valve.toml", slip_controller={"oscillation_threshold_a": 0.0})
+    assert verdict(on) == [], on
+    assert verdict(off) != [] and off["max_abs_slip_error_rad_s"] > 1.5 * on["max_abs_slip_error_rad_s"], (on, off)
+
+
+def min_gain_scale(params) -> float:
+    """Smallest kappa2 factor the guard applied in the inertia phase of one shift."""
+    cal = load_calibration()
+    plant, tcu = Plant(params), TcuLogic(cal, "ofb-int")
+    pending, y, lowest, held = ValveCommand(cal.shift.hold_a_current_a, 0.0), plant.outputs(), 1.0, _Held()
+    for k in range(9000):
+        held.update(k, y)
+        out = tcu.step(tcu_inputs(k * cal.timing.sample_s, y, held))
+        if out.shift_phase is ShiftPhase.INERTIA:
+            lowest = min(lowest, out.loop_gain_scale)
+        if out.current_gear == 2 and out.shift_phase is ShiftPhase.IDLE:
+            break
+        # the command acts one sample late, as over the bus (hil_scripts.offline)
+        y, pending = plant.step(pending, cal.timing.sample_s), ValveCommand(out.valve_a_current_a, out.valve_b_current_a)
+    return lowest
+
+
+@pytest.mark.parametrize("scenario, fires", [("nominal", False), ("heavy", False), ("light", False),
+                                             (DATA / "sweep_dead_time_fast_valve.toml", True)])
+def test_guard_fires_only_on_a_limit_cycle(scenario, fires):
+    s = min_gain_scale(load_scenario(scenario))
+    assert (s < 0.95) is fires, s
