@@ -97,7 +97,7 @@ class ObserverCal:
 @dataclass(frozen=True)
 class SlipControllerCal:
     # Gains for ofb-int, the controller the TCU runs. kappa1 is lowered from the paper's 82
-    # and h from 5000 earlier: the plant's drive shaft puts an antiresonance near 75 rad/s
+    # (and h from an earlier 5000): the plant's drive shaft puts an antiresonance near 75 rad/s
     # above which the clutch-slip loop gain rises ~3x, and with 4-6 ms of valve dead time
     # (unknown to the controller, DESIGN section 5) kappa1 = 82 made the loop ring at
     # ~145 rad/s over half of the issue-5 envelope. The integral carries the feedforward
@@ -108,8 +108,8 @@ class SlipControllerCal:
     kappa2_per_s: float = 250.0
     h_per_s2: float = 1470.0
     # sf and ofb have no integral: with kappa1 = 28 alone they cannot hold the slip against
-    # the feedforward mismatch (sf light ends its inertia phase at 0.32 s), so they run a
-    # proportional gain above the paper's 82 (at 82 sf light ends at 0.345 s).
+    # the feedforward mismatch (sf light ended its inertia phase at 0.32 s), so they run a
+    # higher proportional gain (the paper's 82 left sf light at the edge of 0.40 +- 0.05 s).
     kappa1_without_integral_per_s: float = 100.0
     tau2_s: float = 0.003  # dynamic-surface filter (eq. 15)
     mu_min: float = 0.05  # floor in the division of eq. (9)
@@ -270,7 +270,7 @@ def _coerce(default, val, where):
 ENVELOPE_FACTOR = 20.0
 BOUNDS = {"valve.current_min_a": (0.0, 10.0), "timing.actuation_delay_samples": (0, 20),
           "slip_controller.mu_min": (0.001, 1.0),
-          # 0 switches these off
+          # the guard and the flare adder: 0 switches them off
           "slip_controller.oscillation_threshold_a": (0.0, 1.0), "slip_controller.detune_min": (0.05, 1.0),
           "shift.flare_integral_kpa_per_rad": (0.0, 1e4), "shift.flare_proportional_kpa_s_per_rad": (0.0, 1e3)}
 TABLE_BOUNDS = {"mu_slip_rad_s": (0.0, 2000.0), "mu": (0.001, 1.0), "speed_ratio": (0.0, 1.0),

@@ -283,7 +283,7 @@ class TcuLogic:
             shift_aborted=self.shift_aborted, loop_gain_scale=self.gain_scale)
 
     def _guard_oscillation(self, here, armed):
-        """Lower the loop gains while the commanded current rings (see SlipControllerCal)."""
+        """Lower kappa2 while the commanded current rings (see SlipControllerCal)."""
         sc, W = self.cal.slip_controller, self.xp.where
         if not sc.oscillation_threshold_a:
             return

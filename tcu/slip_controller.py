@@ -78,10 +78,10 @@ class SlipController:
         estimated). Returns the saturated valve current; state advances where active.
         gain_scale s < 1 detunes the pressure loop: kappa2 times s."""
         xp = ops_for(self._zero)
-        k1, k2, h = self.k1, self.k2 * gain_scale, self.h
+        k2 = self.k2 * gain_scale
         e1 = x1 - x1d
         a1mu = self.a1 * mu
-        x2_bar = xp.clip((-k1 * e1 - f2 + x1d_dot - h * self.chi) / a1mu, 0.0, self.x2_max)
+        x2_bar = xp.clip((-self.k1 * e1 - f2 + x1d_dot - self.h * self.chi) / a1mu, 0.0, self.x2_max)
         x2d = xp.where(self.initialized, self.x2d, x2_bar)  # eq. (15) initial condition
         x2d_dot = (x2_bar - x2d) / self.tau2
         e2 = x2_kpa - x2d
