@@ -1,9 +1,10 @@
 """The two robustness mechanisms of the shift, each on a sweep case it was built for
 (scenario files the sweep wrote, under tests/data/), and each shown to matter: switched
-off by calibration, the same case fails. Simulated time only, deterministic.
+off by calibration, the same case tracks worse or fails. Simulated time only, deterministic.
 
 - closed-loop torque phase (flare adder): weak valve x0.86, spring x1.21, mu x0.92 -> clutch
-  B under-filled at the hand-over, the engine flares as brake A lets go;
+  B under-filled at the hand-over, the engine flares as brake A lets go (6.6 rad/s with the
+  adder, 11.8 without);
 - limit-cycle guard: fast strong valve (tau 17 ms, gain x1.14) with 4.6 ms dead time -> the
   pressure loop rings unless kappa2 is lowered (6.0 rad/s with the guard, 20.9 without).
 """
