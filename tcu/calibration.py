@@ -137,6 +137,10 @@ class ReferenceCal:
     # The inertia phase ends at lock-up (slip below lockup_slip_rad_s), some 20-30 ms before
     # the cubic reaches zero: 0.42 s puts the measured phase at ~0.40 s.
     duration_s: float = 0.42
+    # The cubic starts with the slip rate measured over this window (a difference quotient).
+    # 20 ms fixes 16 of the 28 sweep failures, where 10 ms took the rebound of a torque-phase
+    # flare for the slip rate, but fails 14 others: 97.4 % against 97.2 %, kept at 10 ms.
+    start_rate_window_s: float = 0.01
 
 
 @dataclass(frozen=True)

@@ -44,7 +44,6 @@ from .reference import SlipReference
 from .slip_controller import SlipController
 from .tables import Table1D
 
-_SLIP_RATE_WINDOW = 10  # samples for the slip-rate estimate at the inertia-phase start
 
 
 @dataclass(frozen=True)
@@ -110,7 +109,8 @@ class TcuLogic:
         # B currents commanded at the last ticks; [-1] is the newest (for the bus delay).
         self._delay = cal.timing.actuation_delay_samples
         self._u_b_hist = deque([zero + 0.0] * (self._delay + 1), maxlen=self._delay + 1)
-        self._slip_hist = deque(maxlen=_SLIP_RATE_WINDOW + 1)
+        window = max(1, round(cal.reference.start_rate_window_s / self.T))  # samples for the start slip rate
+        self._slip_hist = deque(maxlen=window + 1)
         self._valve_phi = math.exp(-self.T / cal.valve.tau_cv_s)
         self._lock_count = izero + 0
         self._ramp_from = zero + 0.0
