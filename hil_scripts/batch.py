@@ -5,7 +5,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import multiprocessing
+import os
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from types import SimpleNamespace
 
@@ -76,8 +79,11 @@ class _PerVariantLogic:
     """One scalar TcuLogic per variant (when each variant has its own calibration), with
     the vectorized logic's array interface."""
 
-    def __init__(self, cals, controller):
-        self.logics = [TcuLogic(c, controller) for c in cals]
+    def __init__(self, cals, controller, logics=None):
+        self.logics = logics if logics is not None else [TcuLogic(c, controller) for c in cals]
+
+    def select(self, keep):
+        return _PerVariantLogic(None, None, [self.logics[i] for i in keep])
 
     def step(self, inp: TcuInputs):
         vals = [np.asarray(v, float) for v in (inp.turbine_speed_rad_s, inp.clutch_b_slip_rad_s, inp.engine_speed_rad_s,
@@ -89,6 +95,12 @@ class _PerVariantLogic:
             "pressure_b_est_kpa")})
 
 
+# Drop finished variants from the batch once this share of those still stepping is done:
+# the launch to the shift point takes 1.5-8 s across the envelope, and stepping the done
+# ones until the slowest finishes was most of a sweep's time.
+RETIRE_SHARE = 0.125
+
+
 def simulate_batch(params_list: list[PlantParams], cal: Calibration | list[Calibration],
                    controller: ControllerKind | str | list, options: SimOptions = SimOptions(),
                    dtype=np.float64) -> BatchResult:
@@ -96,26 +108,29 @@ def simulate_batch(params_list: list[PlantParams], cal: Calibration | list[Calib
     (``TcuLogic(..., n=N)``: the same code as the 1 ms loop, on arrays); with one
     calibration per variant (gain sweeps) each variant gets its own scalar TcuLogic.
     ``controller`` may be a list: every variant then runs once per controller, all in one
-    plant batch (summaries ordered controller by controller)."""
+    plant batch (summaries ordered controller by controller).
+    Each variant's record ends ``after_shift_s`` after its shift completed (or at
+    ``max_duration_s``), as in the offline simulation; finished variants leave the batch."""
     controllers = list(controller) if isinstance(controller, (list, tuple)) else [controller]
     n1 = len(params_list)
     per_variant = isinstance(cal, (list, tuple))
     cals = list(cal) if per_variant else [cal] * n1
     if len(cals) != n1:
         raise ValueError(f"simulate_batch: {n1} plant variants but {len(cals)} calibrations")
-    n = n1 * len(controllers)
-    plant = BatchPlant(list(params_list) * len(controllers))
-    groups = [(slice(j * n1, (j + 1) * n1),
-               _PerVariantLogic(cals, ctl) if per_variant else TcuLogic(cal, ctl, n=n1))
-              for j, ctl in enumerate(controllers)]
+    nc = len(controllers)
+    n = n1 * nc
+    plant = BatchPlant(list(params_list) * nc)
+    logics = [_PerVariantLogic(cals, ctl) if per_variant else TcuLogic(cal, ctl, n=n1) for ctl in controllers]
+    ids = np.arange(n)  # variant (controller j, case i -> j * n1 + i) of each row still stepping; sorted
     delay = options.bus_delay_samples
-    pend_a = [np.array([c.shift.hold_a_current_a for c in cals] * len(controllers))] * delay
+    pend_a = [np.array([c.shift.hold_a_current_a for c in cals] * nc)] * delay
     pend_b = [np.zeros(n)] * delay
     y = plant.outputs()
     n_max = int(round(options.max_duration_s / SAMPLE_S))
-    rows = []
+    after = options.after_shift_s / SAMPLE_S
+    segments, rows, seg_k0 = [], [], 0  # (first step, ids, data[steps, columns, rows]) per stretch
     done_at = np.full(n, -1)
-    ua, ub, phase, gear, ref, p_est = (np.empty(n) for _ in range(6))
+    end_at = np.full(n, n_max)  # last recorded step of each variant
     t_wall = time.perf_counter()
     k = 0
     for k in range(n_max + 1):
@@ -123,35 +138,90 @@ def simulate_batch(params_list: list[PlantParams], cal: Calibration | list[Calib
         if k % POWERTRAIN_PERIOD_SAMPLES == 0:  # the 10 ms frame's signals, held
             held = (y.output_speed_rad_s.copy(), y.throttle_pct.copy(), y.engine_torque_nm.copy())
         meas = (y.turbine_speed_rad_s, y.clutch_b_slip_rad_s, y.engine_speed_rad_s, *held, y.pressure_b_kpa)
-        for sl, logic in groups:
+        m = len(ids)
+        ua, ub, phase, gear, ref, p_est = (np.empty(m) for _ in range(6))
+        bounds = np.searchsorted(ids, np.arange(nc + 1) * n1)  # rows of each controller's logic
+        for j, logic in enumerate(logics):
+            sl = slice(bounds[j], bounds[j + 1])
+            if sl.start == sl.stop:
+                continue
             out = logic.step(TcuInputs(t, *(v[sl] for v in meas)))
             ua[sl], ub[sl] = out.valve_a_current_a, out.valve_b_current_a
             phase[sl], gear[sl] = out.shift_phase, out.current_gear
             ref[sl], p_est[sl] = out.slip_ref_rad_s, out.pressure_b_est_kpa
-        rows.append(np.array([np.full(n, t), phase, gear, y.clutch_b_slip_rad_s, ref, p_est, y.pressure_b_kpa,
+        rows.append(np.array([np.full(m, t), phase, gear, y.clutch_b_slip_rad_s, ref, p_est, y.pressure_b_kpa,
                               y.vehicle_accel_m_s2, y.clutch_b_power_w, y.turbine_speed_rad_s, y.output_torque_nm],
                              dtype=dtype))
-        newly = (done_at < 0) & (gear == 2) & (phase == int(ShiftPhase.IDLE))
-        done_at[newly] = k
-        if (done_at >= 0).all() and k - done_at.max() >= options.after_shift_s / SAMPLE_S:
+        d = done_at[ids]
+        newly = (d < 0) & (gear == 2) & (phase == int(ShiftPhase.IDLE))
+        done_at[ids[newly]] = k
+        d = done_at[ids]
+        finished = (d >= 0) & (k - d >= after)
+        end_at[ids[finished & (end_at[ids] > k)]] = k
+        if finished.all():
             break
         pend_a.append(ua.copy())
         pend_b.append(ub.copy())
+        if finished.sum() >= max(1.0, RETIRE_SHARE * m):
+            segments.append((seg_k0, ids, np.stack(rows)))
+            rows, seg_k0 = [], k + 1
+            keep = np.nonzero(~finished)[0]
+            logics = [lg.select(keep[(keep >= bounds[j]) & (keep < bounds[j + 1])] - bounds[j])
+                      for j, lg in enumerate(logics)]
+            plant = plant.select(keep)
+            pend_a, pend_b = [x[keep] for x in pend_a], [x[keep] for x in pend_b]
+            ids = ids[keep]
         y = plant.step(pend_a.pop(0), pend_b.pop(0), SAMPLE_S)
     wall = time.perf_counter() - t_wall
-    data = np.stack(rows)  # (steps, columns, variants)
+    segments.append((seg_k0, ids, np.stack(rows)))
     del rows
     summaries = []
     for j, ctl in enumerate(controllers):
         label = ControllerKind.parse(ctl).label if isinstance(ctl, str) else ctl.label
         for i in range(n1):
             v = j * n1 + i
-            rec = RunRecord({c: data[:, ci, v].astype(np.float64) for ci, c in enumerate(BATCH_COLUMNS)},
+            parts = [data[:end_at[v] + 1 - k0, :, np.searchsorted(sids, v)]
+                     for k0, sids, data in segments if k0 <= end_at[v] and v in sids]
+            col = np.concatenate(parts)
+            rec = RunRecord({c: col[:, ci].astype(np.float64) for ci, c in enumerate(BATCH_COLUMNS)},
                             {"scenario": params_list[i].name, "controller": label, "mode": "offline-batch"})
             summ = summarize(rec)
             summ["shift_completed"] = bool(summ.get("shift_completed") and done_at[v] >= 0)
             summaries.append(summ)
     return BatchResult(summaries, wall, (k + 1) * SAMPLE_S)
+
+
+def default_jobs() -> int:
+    """Worker processes for a batch: the CPUs this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def simulate_batch_parallel(params_list: list[PlantParams], cal: Calibration, controller: list,
+                            options: SimOptions = SimOptions(), dtype=np.float64, jobs: int = 1) -> BatchResult:
+    """simulate_batch split over ``jobs`` worker processes, each stepping its own share
+    of the variants (all controllers). The variants are independent, so the summaries are
+    the same as one batch gives, in the same order (controller by controller)."""
+    controllers = list(controller) if isinstance(controller, (list, tuple)) else [controller]
+    n1 = len(params_list)
+    jobs = max(1, min(jobs, n1))
+    if jobs == 1:
+        return simulate_batch(params_list, cal, controllers, options, dtype)
+    bounds = np.linspace(0, n1, jobs + 1).astype(int)
+    chunks = [params_list[a:b] for a, b in zip(bounds[:-1], bounds[1:])]
+    t0 = time.perf_counter()
+    # spawn: workers start clean (no inherited bus sockets, locks or signal handlers)
+    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        parts = list(pool.map(simulate_batch, chunks, [cal] * jobs, [controllers] * jobs,
+                              [options] * jobs, [dtype] * jobs))
+    wall = time.perf_counter() - t0
+    summaries = []
+    for j in range(len(controllers)):
+        for chunk, part in zip(chunks, parts):
+            summaries += part.summaries[j * len(chunk):(j + 1) * len(chunk)]
+    return BatchResult(summaries, wall, max(p.simulated_s for p in parts))
 
 
 def run_batch_command(args, cal: Calibration, opts: SimOptions) -> int:

@@ -17,16 +17,20 @@ def add_parser(sub):
     p.add_argument("--scenario", default="nominal", help="base scenario the envelope is drawn around")
     p.add_argument("--calibration", help="TCU calibration TOML (default: the shipped one)")
     p.add_argument("--out", type=Path, default=Path("runs/sweep"))
+    p.add_argument("--jobs", type=int, default=None,
+                   help="worker processes, each stepping a share of the cases (default: one per CPU)")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     if args.n < 1:
         raise ValueError(f"--n must be >= 1, got {args.n}")
+    if args.jobs is not None and args.jobs < 1:
+        raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
     cal = load_calibration(args.calibration)
-    rep = run_sweep(load_scenario(args.scenario), cal, args.n, args.seed, args.out)
+    rep = run_sweep(load_scenario(args.scenario), cal, args.n, args.seed, args.out, jobs=args.jobs)
     print(f"sweep of {args.n} cases x {len(rep['controllers'])} controllers in {rep['wall_s']:.1f} s "
-          f"({len(rep['controllers']) * args.n / rep['wall_s']:.1f} shifts/s)")
+          f"({len(rep['controllers']) * args.n / rep['wall_s']:.1f} shifts/s, {rep['jobs']} worker processes)")
     for ctl, c in rep["controllers"].items():
         print(f"  {ctl:8s} pass {100 * c['pass_rate']:5.1f} %  max err p50 {c['max_error_p50_rad_s']:.2f}  "
               f"p95 {c['max_error_p95_rad_s']:.2f}  max {c['max_error_max_rad_s']:.2f} rad/s")

@@ -15,7 +15,7 @@ import numpy as np
 from plant_emulator import PlantParams
 from tcu.calibration import Calibration
 
-from .batch import simulate_batch, with_overrides
+from .batch import default_jobs, simulate_batch_parallel, with_overrides
 from .offline import SimOptions
 
 # Issue 5's envelope: dotted scenario key -> (low, high), uniform.
@@ -64,16 +64,18 @@ def verdict(summary: dict) -> list[str]:
 
 
 def run_sweep(base: PlantParams, cal: Calibration, n: int, seed: int, out: Path,
-              controllers=CONTROLLERS, options: SimOptions = SimOptions(max_duration_s=9.0)) -> dict:
+              controllers=CONTROLLERS, options: SimOptions = SimOptions(max_duration_s=9.0),
+              jobs: int | None = None) -> dict:
     cases = draw_cases(n, seed)
     params = [with_overrides(base, c, name=f"sweep-{seed}-{i}") for i, c in enumerate(cases)]
     t0 = time.perf_counter()
-    res = simulate_batch(params, cal, list(controllers), options, dtype=np.float32)
+    jobs = default_jobs() if jobs is None else jobs
+    res = simulate_batch_parallel(params, cal, list(controllers), options, dtype=np.float32, jobs=jobs)
     wall = time.perf_counter() - t0
     report = {"n": n, "seed": seed, "base_scenario": base.name, "calibration": cal.source, "envelope": ENVELOPE,
               "limits": {"inertia_phase_s": INERTIA_WINDOW_S, "max_abs_slip_error_rad_s": MAX_ERROR_LIMIT_RAD_S,
                          "lockup_jerk_max_m_s3": LOCKUP_JERK_LIMIT_M_S3},
-              "wall_s": wall, "simulated_s": res.simulated_s, "controllers": {}}
+              "wall_s": wall, "jobs": min(jobs, n), "simulated_s": res.simulated_s, "controllers": {}}
     errors = {}
     out.mkdir(parents=True, exist_ok=True)
     for j, ctl in enumerate(controllers):
@@ -145,7 +147,8 @@ def sweep_markdown(r: dict) -> str:
     lim = r["limits"]
     lines += ["", f"Pass: shift completes, inertia phase {lim['inertia_phase_s'][0]}–{lim['inertia_phase_s'][1]} s, "
               f"max slip error ≤ {lim['max_abs_slip_error_rad_s']} rad/s, lock-up jerk ≤ {lim['lockup_jerk_max_m_s3']} m/s³.",
-              f"Wall time {r['wall_s']:.1f} s for {3 * r['n'] if len(r['controllers']) == 3 else r['n']} shifts.", "",
+              f"Wall time {r['wall_s']:.1f} s for {len(r['controllers']) * r['n']} shifts "
+              f"({r.get('jobs', 1)} worker processes).", "",
               "| controller | pass rate | p50 max err [rad/s] | p95 | max | worst case (params) |", "|---|---|---|---|---|---|"]
     for ctl, c in r["controllers"].items():
         w = c["worst"][0] if c["worst"] else None

@@ -134,6 +134,13 @@ class ArrayTable:
         self.shared = bool((xp2 == xp2[0]).all() and (fp2 == fp2[0]).all())
         self.xp0, self.fp0 = xp2[0].copy(), fp2[0].copy()
 
+    def select(self, keep) -> "ArrayTable":
+        """The rows at indices ``keep``."""
+        t = ArrayTable.__new__(ArrayTable)
+        t.xp, t.fp, t.slope, t.k = self.xp[keep], self.fp[keep], self.slope[keep], self.k
+        t.rows, t.shared, t.xp0, t.fp0 = np.arange(len(keep)), self.shared, self.xp0, self.fp0
+        return t
+
 
 class ArrayDelay:
     __slots__ = ("buf", "d", "w", "L", "rows")
@@ -144,6 +151,12 @@ class ArrayDelay:
         self.buf = np.repeat(np.asarray(init_list, dtype=float)[:, None], self.L, axis=1)
         self.w = 0
         self.rows = np.arange(len(self.d))
+
+    def select(self, keep) -> "ArrayDelay":
+        """The lines at indices ``keep``, with what they hold."""
+        dl = ArrayDelay.__new__(ArrayDelay)
+        dl.d, dl.buf, dl.w, dl.L, dl.rows = self.d[keep], self.buf[keep], self.w, self.L, np.arange(len(keep))
+        return dl
 
     def push(self, x):
         self.buf[:, self.w] = x

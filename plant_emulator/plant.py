@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from types import SimpleNamespace
 from typing import Sequence
 
 import numpy as np
@@ -205,6 +206,26 @@ class BatchPlant:
         self._K = physics.build_constants(ARRAY, ds)
         self._S = physics.initial_state(ARRAY, self._K, ds)
         self.n = len(ds)
+
+    def select(self, keep) -> "BatchPlant":
+        """The variants at indices ``keep``, in that order, state and all: a batch drops the
+        variants it has finished with and steps on with the rest, bit for bit the same."""
+        keep = np.asarray(keep, dtype=np.int64)
+        new = BatchPlant.__new__(BatchPlant)
+        new.params_list = [self.params_list[i] for i in keep]
+        new._h_nom, new.n = self._h_nom, len(keep)
+        new._K, new._S = SimpleNamespace(), SimpleNamespace()
+        for src, dst in ((self._K, new._K), (self._S, new._S)):
+            for name, v in vars(src).items():
+                if hasattr(v, "select"):  # ArrayTable, ArrayDelay
+                    v = v.select(keep)
+                elif isinstance(v, np.ndarray) and v.shape == (self.n,):
+                    v = v[keep]
+                else:
+                    raise TypeError(f"BatchPlant.select: {name} is {type(v).__name__}{getattr(v, 'shape', '')}, "
+                                    f"expected an array of {self.n} variants")
+                setattr(dst, name, v)
+        return new
 
     def step(self, valve_a_current_a, valve_b_current_a, dt_s: float = NOMINAL_DT_S) -> BatchPlantOutputs:
         K, S = self._K, self._S

@@ -138,9 +138,13 @@ class ReferenceCal:
     # the cubic reaches zero: 0.42 s puts the measured phase at ~0.40 s.
     duration_s: float = 0.42
     # The cubic starts with the slip rate measured over this window (a difference quotient).
-    # 20 ms fixes 16 of the 28 sweep failures, where 10 ms took the rebound of a torque-phase
-    # flare for the slip rate, but fails 14 others: 97.4 % against 97.2 %, kept at 10 ms.
     start_rate_window_s: float = 0.01
+    # ... measured on min(slip, w_t/(1+gamma)): the slip with brake A's backward turning (a
+    # torque-phase flare) taken out. A flare's rebound ends the torque phase with the slip
+    # falling at ~1000 rad/s^2 only because brake A is stopping the ring; a cubic started at
+    # that rate asks for a slip rate the clutch cannot keep once the ring is stopped. With
+    # the ring held or turning forward (a normal hand-over) this is the measured slip rate.
+    start_rate_without_flare: bool = True
 
 
 @dataclass(frozen=True)
@@ -168,9 +172,13 @@ class ShiftCal:
     # below zero: the engine flares) means clutch B carries less than its model says
     # (weak valve, low mu, stiff spring, late fill): B's pressure gets an integral and a
     # proportional adder on the flare beyond the threshold, and A stops releasing.
+    # 250 / 5: the issue-5 sweep (N = 1000, seed 1) passes 99.1 % of ofb-int shifts, against
+    # 98.5 % with no adder and 97.4 % with twice these gains. Stronger, the adder leaves B's
+    # pressure far above what the inertia-phase law asks for at the hand-over, and its first
+    # samples dump it (commands near 0 A): the slip flares back and the loop rings.
     flare_threshold_rad_s: float = 3.0
-    flare_integral_kpa_per_rad: float = 500.0
-    flare_proportional_kpa_s_per_rad: float = 10.0
+    flare_integral_kpa_per_rad: float = 250.0
+    flare_proportional_kpa_s_per_rad: float = 5.0
     lockup_slip_rad_s: float = 2.0
     lockup_ramp_s: float = 0.10
     # No lock-up this long after the reference reached zero -> finish by the lock-up ramp

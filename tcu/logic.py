@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -41,7 +41,7 @@ from .observer import PressureObserver
 from .ops import ArrayOps, ScalarOps
 from .phases import ControllerKind, ShiftPhase
 from .reference import SlipReference
-from .slip_controller import SlipController
+from .slip_controller import SlipControlTerms, SlipController
 from .tables import Table1D
 
 
@@ -123,6 +123,19 @@ class TcuLogic:
         self._osc_a_hp = 1.0 - math.exp(-sc.oscillation_highpass_rad_s * self.T)
         self._osc_a_env = 1.0 - math.exp(-sc.oscillation_envelope_rad_s * self.T)
 
+    def select(self, keep) -> "TcuLogic":
+        """For N variants: the variants at indices ``keep``, in that order, with all their
+        state (a batch drops the variants it has finished with)."""
+        keep = np.asarray(keep, dtype=np.int64)
+        new = TcuLogic(self.cal, self.kind, n=len(keep))
+        for src, dst in ((self, new), (self.observer, new.observer), (self.reference, new.reference),
+                         (self.slip_ctl, new.slip_ctl)):
+            for name, v in vars(src).items():
+                if name in ("n", "observer", "reference", "slip_ctl"):
+                    continue
+                setattr(dst, name, _select_rows(v, keep, self.n))
+        return new
+
     # --- helpers ------------------------------------------------------------------------
     def _current_for_kpa(self, p_kpa):
         v = self.cal.valve
@@ -152,7 +165,10 @@ class TcuLogic:
         mu = m.mu_of_slip(x1)
         tt = m.turbine_torque_nm(inp.engine_speed_rad_s, inp.turbine_speed_rad_s)
         tl = m.load_torque_nm(inp.output_speed_rad_s)
-        self._slip_hist.append(x1)
+        if cal.reference.start_rate_without_flare:  # the slip with brake A's backward turning taken out
+            self._slip_hist.append(xp.minimum(x1, inp.turbine_speed_rad_s / (1.0 + cal.design_model.gamma)))
+        else:
+            self._slip_hist.append(x1)
 
         # Observer first: it advances to this sample with the current that acted over the
         # last one (our command from delay+1 ticks ago).
@@ -339,3 +355,17 @@ class TcuLogic:
         self.gain_scale = self.xp.where(where, 1.0, self.gain_scale)
         self._lock_count = self.xp.where(where, 0, self._lock_count)
         self._enter(where, ShiftPhase.INERTIA, t)
+
+
+def _select_rows(v, keep, n):
+    """Per-variant state (arrays of n, and deques/tuples of them) at rows ``keep``; the rest
+    (calibration, model, tables, scalars) is shared and passes unchanged."""
+    if isinstance(v, np.ndarray) and v.shape == (n,):
+        return v[keep]
+    if isinstance(v, deque):
+        return deque((_select_rows(x, keep, n) for x in v), maxlen=v.maxlen)
+    if isinstance(v, tuple) and not hasattr(v, "_fields"):
+        return tuple(_select_rows(x, keep, n) for x in v)
+    if isinstance(v, SlipControlTerms):
+        return SlipControlTerms(*(_select_rows(getattr(v, f.name), keep, n) for f in fields(v)))
+    return v

@@ -90,13 +90,16 @@ def test_clutch_energy_and_jerk_are_physical(comparison):
 
 
 def test_batch_path_matches_scalar_runs():
-    """Same plant and controller code over N variants at once == N scalar runs."""
+    """Same plant and controller code over N variants at once == N scalar runs. Light
+    shifts first and leaves the batch (BatchPlant/TcuLogic.select) while nominal steps on;
+    each record ends after_shift_s after its own shift, as the scalar run's does."""
     cal = load_calibration()
     params = [load_scenario("nominal"), load_scenario("light")]
     batch = simulate_batch(params, cal, "ofb-int")
     for p, bs in zip(params, batch.summaries):
         s = summarize(simulate(p, cal, "ofb-int"))
-        for k in ("max_abs_slip_error_rad_s", "inertia_phase_s", "clutch_b_energy_kj"):
+        for k in ("max_abs_slip_error_rad_s", "inertia_phase_s", "clutch_b_energy_kj", "lockup_jerk_max_m_s3",
+                  "shift_start_s", "duration_s"):
             assert bs[k] == pytest.approx(s[k], rel=1e-9, abs=1e-9), k
     assert batch.shifts_per_s > 0
 

@@ -1,10 +1,13 @@
-"""The two robustness mechanisms of the shift, each on a sweep case it was built for
+"""The robustness mechanisms of the shift, each on a sweep case it was built for
 (scenario files the sweep wrote, under tests/data/), and each shown to matter: switched
 off by calibration, the same case tracks worse or fails. Simulated time only, deterministic.
 
 - closed-loop torque phase (flare adder): weak valve x0.86, spring x1.21, mu x0.92 -> clutch
   B under-filled at the hand-over, the engine flares as brake A lets go (6.6 rad/s with the
   adder, 11.8 without);
+- start slip rate without the flare: slow valve (tau 34 ms, 5.9 ms dead time), mu x0.85,
+  turbine inertia 0.103 -> B lags, A slips backwards at the end of the torque phase and its
+  rebound would set the cubic's start rate (14.5 rad/s with the flare taken out, 20.7 without);
 - limit-cycle guard: fast strong valve (tau 17 ms, gain x1.14) with 4.6 ms dead time -> the
   pressure loop rings unless kappa2 is lowered (6.0 rad/s with the guard, 20.9 without).
 """
@@ -35,6 +38,13 @@ def test_flare_adder_rescues_an_underfilled_handover():
     off = run("sweep_weak_fill.toml", shift={"flare_integral_kpa_per_rad": 0.0, "flare_proportional_kpa_s_per_rad": 0.0})
     assert verdict(on) == [], on
     assert off["max_abs_slip_error_rad_s"] > on["max_abs_slip_error_rad_s"] + 2.0, (on, off)
+
+
+def test_start_rate_ignores_a_flare_rebound():
+    on = run("sweep_flare_rebound.toml")
+    off = run("sweep_flare_rebound.toml", reference={"start_rate_without_flare": False})
+    assert verdict(on) == [], on
+    assert verdict(off) != [] and off["max_abs_slip_error_rad_s"] > on["max_abs_slip_error_rad_s"] + 3.0, (on, off)
 
 
 def test_guard_stops_the_dead_time_limit_cycle():
