@@ -170,6 +170,7 @@ def simulate_batch(params_list: list[PlantParams], cal: Calibration | list[Calib
                       for j, lg in enumerate(logics)]
             plant = plant.select(keep)
             pend_a, pend_b = [x[keep] for x in pend_a], [x[keep] for x in pend_b]
+            held = tuple(x[keep] for x in held)
             ids = ids[keep]
         y = plant.step(pend_a.pop(0), pend_b.pop(0), SAMPLE_S)
     wall = time.perf_counter() - t_wall

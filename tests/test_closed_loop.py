@@ -13,9 +13,9 @@ import sys
 import numpy as np
 import pytest
 
-from hil_scripts.batch import simulate_batch
+from hil_scripts.batch import simulate_batch, with_overrides
 from hil_scripts.metrics import summarize
-from hil_scripts.offline import simulate
+from hil_scripts.offline import SimOptions, simulate
 from plant_emulator import load_scenario
 from tcu.calibration import load_calibration
 
@@ -90,14 +90,18 @@ def test_clutch_energy_and_jerk_are_physical(comparison):
 
 
 def test_batch_path_matches_scalar_runs():
-    """Same plant and controller code over N variants at once == N scalar runs. Light
-    shifts first and leaves the batch (BatchPlant/TcuLogic.select) while nominal steps on;
-    each record ends after_shift_s after its own shift, as the scalar run's does."""
-    cal = load_calibration()
-    params = [load_scenario("nominal"), load_scenario("light")]
-    batch = simulate_batch(params, cal, "ofb-int")
+    """Same plant and controller code over N variants at once == N scalar runs. A light,
+    strong car (1100 kg, engine x1.2) locks up at ~2.87 s; 0.25 s later it is done and leaves
+    the batch (BatchPlant/TcuLogic.select) while light is in its torque phase, where the
+    held engine torque sets the hand-over: any per-variant state left unselected would hand
+    light the other car's signals. Each record ends after_shift_s after its own shift, as
+    the scalar run's does."""
+    cal, opts = load_calibration(), SimOptions(after_shift_s=0.25)
+    params = [with_overrides(load_scenario("nominal"), {"vehicle.mass_kg": 1100.0, "engine.torque_scale": 1.2}),
+              load_scenario("light")]
+    batch = simulate_batch(params, cal, "ofb-int", opts)
     for p, bs in zip(params, batch.summaries):
-        s = summarize(simulate(p, cal, "ofb-int"))
+        s = summarize(simulate(p, cal, "ofb-int", opts))
         for k in ("max_abs_slip_error_rad_s", "inertia_phase_s", "clutch_b_energy_kj", "lockup_jerk_max_m_s3",
                   "shift_start_s", "duration_s"):
             assert bs[k] == pytest.approx(s[k], rel=1e-9, abs=1e-9), k
