@@ -98,7 +98,7 @@ class _PerVariantLogic:
 # Drop finished variants from the batch once this share of those still stepping is done:
 # the launch to the shift point takes 1.5-8 s across the envelope, and stepping the done
 # ones until the slowest finishes was most of a sweep's time.
-RETIRE_SHARE = 0.125
+RETIRE_SHARE = 0.05
 
 
 def simulate_batch(params_list: list[PlantParams], cal: Calibration | list[Calibration],

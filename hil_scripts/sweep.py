@@ -38,6 +38,10 @@ MAX_ERROR_LIMIT_RAD_S = 15.0
 # scenarios land at 15-45 m/s^3 with the filter of metrics.py.
 LOCKUP_JERK_LIMIT_M_S3 = 60.0
 WORST_CASES = 5
+# The slowest launch (2200 kg, +8 deg, engine x0.8) shifts at ~8 s. The verdict reads up to
+# 0.3 s past lock-up (the jerk window, metrics.JERK_WINDOW_S): 0.25 s after the 0.1 s
+# lock-up ramp covers it, and each case leaves the batch then.
+SWEEP_OPTIONS = SimOptions(max_duration_s=9.0, after_shift_s=0.25)
 
 
 def draw_cases(n: int, seed: int) -> list[dict[str, float]]:
@@ -64,7 +68,7 @@ def verdict(summary: dict) -> list[str]:
 
 
 def run_sweep(base: PlantParams, cal: Calibration, n: int, seed: int, out: Path,
-              controllers=CONTROLLERS, options: SimOptions = SimOptions(max_duration_s=9.0),
+              controllers=CONTROLLERS, options: SimOptions = SWEEP_OPTIONS,
               jobs: int | None = None) -> dict:
     cases = draw_cases(n, seed)
     params = [with_overrides(base, c, name=f"sweep-{seed}-{i}") for i, c in enumerate(cases)]

@@ -2,9 +2,9 @@
 (scenario files the sweep wrote, under tests/data/), and each shown to matter: switched
 off by calibration, the same case tracks worse or fails. Simulated time only, deterministic.
 
-- closed-loop torque phase (flare adder): weak valve x0.86, spring x1.21, mu x0.92 -> clutch
-  B under-filled at the hand-over, the engine flares as brake A lets go (6.6 rad/s with the
-  adder, 11.8 without);
+- closed-loop torque phase (flare adder): weak valve x0.89, spring x1.28, 5 ms dead time ->
+  clutch B under-filled at the hand-over, the engine flares as brake A lets go (8.1 rad/s
+  with the adder, 16.0 without);
 - start slip rate without the flare: slow valve (tau 34 ms, 5.9 ms dead time), mu x0.85,
   turbine inertia 0.103 -> B lags, A slips backwards at the end of the torque phase and its
   rebound would set the cubic's start rate (14.5 rad/s with the flare taken out, 20.7 without);
@@ -34,8 +34,8 @@ def run(scenario: str, **overrides):
 
 
 def test_flare_adder_rescues_an_underfilled_handover():
-    on = run("sweep_weak_fill.toml")
-    off = run("sweep_weak_fill.toml", shift={"flare_integral_kpa_per_rad": 0.0, "flare_proportional_kpa_s_per_rad": 0.0})
+    on = run("sweep_weak_fill_seed1.toml")
+    off = run("sweep_weak_fill_seed1.toml", shift={"flare_integral_kpa_per_rad": 0.0, "flare_proportional_kpa_s_per_rad": 0.0})
     assert verdict(on) == [], on
     assert off["max_abs_slip_error_rad_s"] > on["max_abs_slip_error_rad_s"] + 2.0, (on, off)
 
