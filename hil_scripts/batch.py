@@ -108,29 +108,41 @@ def simulate_batch(params_list: list[PlantParams], cal: Calibration | list[Calib
     (``TcuLogic(..., n=N)``: the same code as the 1 ms loop, on arrays); with one
     calibration per variant (gain sweeps) each variant gets its own scalar TcuLogic.
     ``controller`` may be a list: every variant then runs once per controller, all in one
-    plant batch (summaries ordered controller by controller).
+    plant batch (summaries ordered controller by controller). Until its shift starts a
+    variant is stepped once for all controllers (the launch in 1st gear does not depend on
+    the controller); at the shift it is handed over to each (TcuLogic.gather).
     Each variant's record ends ``after_shift_s`` after its shift completed (or at
     ``max_duration_s``), as in the offline simulation; finished variants leave the batch."""
     controllers = list(controller) if isinstance(controller, (list, tuple)) else [controller]
+    kinds = [ControllerKind.parse(c) if isinstance(c, str) else c for c in controllers]
     n1 = len(params_list)
     per_variant = isinstance(cal, (list, tuple))
     cals = list(cal) if per_variant else [cal] * n1
     if len(cals) != n1:
         raise ValueError(f"simulate_batch: {n1} plant variants but {len(cals)} calibrations")
-    nc = len(controllers)
+    nc = len(kinds)
     n = n1 * nc
-    plant = BatchPlant(list(params_list) * nc)
-    logics = [_PerVariantLogic(cals, ctl) if per_variant else TcuLogic(cal, ctl, n=n1) for ctl in controllers]
-    ids = np.arange(n)  # variant (controller j, case i -> j * n1 + i) of each row still stepping; sorted
+    # Rows of the batch, identified by record id: j * n1 + i for case i under controller j,
+    # n + i for case i still launching (shared). Rows stay sorted by id, so each logic's
+    # rows are one slice.
+    shared = not per_variant and nc > 1
+    if shared:
+        rec = n + np.arange(n1)
+        logics = [TcuLogic(cal, k, n=0) for k in kinds] + [TcuLogic(cal, kinds[-1], n=n1)]
+    else:
+        rec = np.arange(n)
+        logics = [_PerVariantLogic(cals, k) if per_variant else TcuLogic(cal, k, n=n1) for k in kinds]
+    plant = BatchPlant([params_list[i % n1] for i in rec])
     delay = options.bus_delay_samples
-    pend_a = [np.array([c.shift.hold_a_current_a for c in cals] * nc)] * delay
-    pend_b = [np.zeros(n)] * delay
+    pend_a = [np.array([cals[i % n1].shift.hold_a_current_a for i in rec])] * delay
+    pend_b = [np.zeros(len(rec))] * delay
     y = plant.outputs()
     n_max = int(round(options.max_duration_s / SAMPLE_S))
     after = options.after_shift_s / SAMPLE_S
-    segments, rows, seg_k0 = [], [], 0  # (first step, ids, data[steps, columns, rows]) per stretch
+    segments, rows, seg_k0 = [], [], 0  # (first step, record ids, data[steps, columns, rows]) per stretch
     done_at = np.full(n, -1)
-    end_at = np.full(n, n_max)  # last recorded step of each variant
+    end_at = np.full(n + n1, n_max)  # last recorded step of each record
+    fork_at = np.full(n1, -1)  # last step of case i's shared launch record
     t_wall = time.perf_counter()
     k = 0
     for k in range(n_max + 1):
@@ -138,9 +150,9 @@ def simulate_batch(params_list: list[PlantParams], cal: Calibration | list[Calib
         if k % POWERTRAIN_PERIOD_SAMPLES == 0:  # the 10 ms frame's signals, held
             held = (y.output_speed_rad_s.copy(), y.throttle_pct.copy(), y.engine_torque_nm.copy())
         meas = (y.turbine_speed_rad_s, y.clutch_b_slip_rad_s, y.engine_speed_rad_s, *held, y.pressure_b_kpa)
-        m = len(ids)
+        m = len(rec)
         ua, ub, phase, gear, ref, p_est = (np.empty(m) for _ in range(6))
-        bounds = np.searchsorted(ids, np.arange(nc + 1) * n1)  # rows of each controller's logic
+        bounds = np.searchsorted(rec, np.arange(nc + 2) * n1)  # rows of each logic (controllers, launch)
         for j, logic in enumerate(logics):
             sl = slice(bounds[j], bounds[j + 1])
             if sl.start == sl.stop:
@@ -152,41 +164,79 @@ def simulate_batch(params_list: list[PlantParams], cal: Calibration | list[Calib
         rows.append(np.array([np.full(m, t), phase, gear, y.clutch_b_slip_rad_s, ref, p_est, y.pressure_b_kpa,
                               y.vehicle_accel_m_s2, y.clutch_b_power_w, y.turbine_speed_rad_s, y.output_torque_nm],
                              dtype=dtype))
-        d = done_at[ids]
-        newly = (d < 0) & (gear == 2) & (phase == int(ShiftPhase.IDLE))
-        done_at[ids[newly]] = k
-        d = done_at[ids]
-        finished = (d >= 0) & (k - d >= after)
-        end_at[ids[finished & (end_at[ids] > k)]] = k
+        own = rec < n  # rows with their own controller
+        d = np.where(own, done_at[np.minimum(rec, n - 1)], 0)
+        newly = own & (d < 0) & (gear == 2) & (phase == int(ShiftPhase.IDLE))
+        done_at[rec[newly]] = k
+        d = np.where(own, done_at[np.minimum(rec, n - 1)], -1)
+        finished = own & (d >= 0) & (k - d >= after)
+        end_at[rec[finished & (end_at[rec] > k)]] = k
+        # Shift started: the controllers part from here. Fill and torque phase (0.27 s) do not
+        # depend on the controller either, so hand-overs are gathered to every 10th step.
+        forking = ~own & (phase != int(ShiftPhase.IDLE)) & (k % POWERTRAIN_PERIOD_SAMPLES == 0)
         if finished.all():
             break
         pend_a.append(ua.copy())
         pend_b.append(ub.copy())
-        if finished.sum() >= max(1.0, RETIRE_SHARE * m):
-            segments.append((seg_k0, ids, np.stack(rows)))
+        if forking.any() or finished.sum() >= max(1.0, RETIRE_SHARE * m):
+            segments.append((seg_k0, rec, np.stack(rows)))
             rows, seg_k0 = [], k + 1
-            keep = np.nonzero(~finished)[0]
-            logics = [lg.select(keep[(keep >= bounds[j]) & (keep < bounds[j + 1])] - bounds[j])
-                      for j, lg in enumerate(logics)]
-            plant = plant.select(keep)
-            pend_a, pend_b = [x[keep] for x in pend_a], [x[keep] for x in pend_b]
-            held = tuple(x[keep] for x in held)
-            ids = ids[keep]
+            cases = rec[forking] - n
+            end_at[rec[forking]] = k
+            fork_at[cases] = k
+            keep = np.nonzero(~finished & ~forking)[0]
+            src = np.concatenate([keep] + [np.nonzero(forking)[0]] * nc)
+            new_rec = np.concatenate([rec[keep]] + [j * n1 + cases for j in range(nc)])
+            order = np.argsort(new_rec, kind="stable")
+            src, new_rec = src[order], new_rec[order]
+            # each new logic: its rows from its own old logic or from the launch logic
+            old_bounds = bounds
+            launch = len(logics) - 1 if shared else None
+            new_logics = []
+            for j, lg in enumerate(logics):
+                mine = (new_rec >= j * n1) & (new_rec < (j + 1) * n1) if j < nc else new_rec >= n
+                rows_j = src[mine]
+                if j == launch or not shared:
+                    new_logics.append(lg.select(rows_j - old_bounds[j]))
+                else:  # rows of logic j, then of the launch logic, laid end to end
+                    from_launch = rows_j >= old_bounds[launch]
+                    idx = np.where(from_launch, rows_j - old_bounds[launch] + lg.n, rows_j - old_bounds[j])
+                    new_logics.append(TcuLogic.gather(cal, kinds[j], [lg, logics[launch]], idx))
+            logics = new_logics
+            plant = plant.select(src)
+            pend_a, pend_b = [x[src] for x in pend_a], [x[src] for x in pend_b]
+            held = tuple(x[src] for x in held)
+            rec = new_rec
         y = plant.step(pend_a.pop(0), pend_b.pop(0), SAMPLE_S)
     wall = time.perf_counter() - t_wall
-    segments.append((seg_k0, ids, np.stack(rows)))
+    segments.append((seg_k0, rec, np.stack(rows)))
     del rows
+
+    def piece(r, k_from, k_to):  # steps k_from..k_to of record r
+        out = []
+        for k0, sids, data in segments:
+            lo, hi = max(k_from, k0), min(k_to, k0 + len(data) - 1)
+            if lo > hi:
+                continue
+            hit = np.nonzero(sids == r)[0]
+            if len(hit):
+                out.append(data[lo - k0:hi - k0 + 1, :, hit[0]])
+        return out
+
     summaries = []
-    for j, ctl in enumerate(controllers):
-        label = ControllerKind.parse(ctl).label if isinstance(ctl, str) else ctl.label
+    for j, kind in enumerate(kinds):
         for i in range(n1):
             v = j * n1 + i
-            parts = [data[:end_at[v] + 1 - k0, :, np.searchsorted(sids, v)]
-                     for k0, sids, data in segments if k0 <= end_at[v] and v in sids]
+            if not shared:
+                parts = piece(v, 0, end_at[v])
+            elif fork_at[i] < 0:  # never shifted: the launch is the whole run
+                parts = piece(n + i, 0, end_at[n + i])
+            else:
+                parts = piece(n + i, 0, fork_at[i]) + piece(v, fork_at[i] + 1, end_at[v])
             col = np.concatenate(parts)
-            rec = RunRecord({c: col[:, ci].astype(np.float64) for ci, c in enumerate(BATCH_COLUMNS)},
-                            {"scenario": params_list[i].name, "controller": label, "mode": "offline-batch"})
-            summ = summarize(rec)
+            r = RunRecord({c: col[:, ci].astype(np.float64) for ci, c in enumerate(BATCH_COLUMNS)},
+                          {"scenario": params_list[i].name, "controller": kind.label, "mode": "offline-batch"})
+            summ = summarize(r)
             summ["shift_completed"] = bool(summ.get("shift_completed") and done_at[v] >= 0)
             summaries.append(summ)
     return BatchResult(summaries, wall, (k + 1) * SAMPLE_S)

@@ -126,14 +126,31 @@ class TcuLogic:
     def select(self, keep) -> "TcuLogic":
         """For N variants: the variants at indices ``keep``, in that order, with all their
         state (a batch drops the variants it has finished with)."""
-        keep = np.asarray(keep, dtype=np.int64)
-        new = TcuLogic(self.cal, self.kind, n=len(keep))
-        for src, dst in ((self, new), (self.observer, new.observer), (self.reference, new.reference),
-                         (self.slip_ctl, new.slip_ctl)):
-            for name, v in vars(src).items():
+        return TcuLogic.gather(self.cal, self.kind, [self], keep)
+
+    @staticmethod
+    def gather(cal: Calibration, kind: ControllerKind, sources: list["TcuLogic"], rows) -> "TcuLogic":
+        """A logic for ``kind`` whose variants are ``rows`` of the sources' variants laid end
+        to end, with all their state; constants are the new kind's own. Before the inertia
+        phase the state does not depend on the kind, so one launch logic can hand each of
+        its variants over to every controller when its shift starts."""
+        rows = np.asarray(rows, dtype=np.int64)
+        new = TcuLogic(cal, kind, n=len(rows))
+        live = [s for s in sources if s.n]  # a logic with no variants was never stepped: nothing to carry
+        if not live:
+            return new
+        ns = [s.n for s in live]
+        if len(rows) and rows.max() >= sum(ns):
+            raise IndexError(f"TcuLogic.gather: row {rows.max()} of {sum(ns)} variants")
+        for attr in (None, "observer", "reference", "slip_ctl"):
+            objs = [s if attr is None else getattr(s, attr) for s in live]
+            dst = new if attr is None else getattr(new, attr)
+            for name in vars(objs[0]):
                 if name in ("n", "observer", "reference", "slip_ctl"):
                     continue
-                setattr(dst, name, _select_rows(v, keep, self.n))
+                v = _stack_rows([vars(o)[name] for o in objs], rows, ns)
+                if v is not _SHARED:
+                    setattr(dst, name, v)
         return new
 
     # --- helpers ------------------------------------------------------------------------
@@ -357,15 +374,19 @@ class TcuLogic:
         self._enter(where, ShiftPhase.INERTIA, t)
 
 
-def _select_rows(v, keep, n):
-    """Per-variant state (arrays of n, and deques/tuples of them) at rows ``keep``; the rest
-    (calibration, model, tables, scalars) is shared and passes unchanged."""
-    if isinstance(v, np.ndarray) and v.shape == (n,):
-        return v[keep]
+_SHARED = object()  # marks what is not per-variant state (calibration, model, constants)
+
+
+def _stack_rows(vals, rows, ns):
+    """Per-variant state of several logics (arrays of their n, deques/tuples of them),
+    laid end to end and taken at ``rows``; _SHARED for anything else."""
+    v = vals[0]
+    if isinstance(v, np.ndarray) and v.shape == (ns[0],):
+        return np.concatenate(vals)[rows]
     if isinstance(v, deque):
-        return deque((_select_rows(x, keep, n) for x in v), maxlen=v.maxlen)
+        return deque((_stack_rows(list(xs), rows, ns) for xs in zip(*vals, strict=True)), maxlen=v.maxlen)
     if isinstance(v, tuple) and not hasattr(v, "_fields"):
-        return tuple(_select_rows(x, keep, n) for x in v)
+        return tuple(_stack_rows(list(xs), rows, ns) for xs in zip(*vals, strict=True))
     if isinstance(v, SlipControlTerms):
-        return SlipControlTerms(*(_select_rows(getattr(v, f.name), keep, n) for f in fields(v)))
-    return v
+        return SlipControlTerms(*(_stack_rows([getattr(x, f.name) for x in vals], rows, ns) for f in fields(v)))
+    return _SHARED

@@ -94,14 +94,16 @@ def test_batch_path_matches_scalar_runs():
     strong car (1100 kg, engine x1.2) locks up at ~2.87 s; 0.25 s later it is done and leaves
     the batch (BatchPlant/TcuLogic.select) while light is in its torque phase, where the
     held engine torque sets the hand-over: any per-variant state left unselected would hand
-    light the other car's signals. Each record ends after_shift_s after its own shift, as
-    the scalar run's does."""
+    light the other car's signals. With two controllers each car launches once and is handed
+    over to both at its shift (TcuLogic.gather). Each record ends after_shift_s after its
+    own shift, as the scalar run's does."""
     cal, opts = load_calibration(), SimOptions(after_shift_s=0.25)
     params = [with_overrides(load_scenario("nominal"), {"vehicle.mass_kg": 1100.0, "engine.torque_scale": 1.2}),
               load_scenario("light")]
-    batch = simulate_batch(params, cal, "ofb-int", opts)
-    for p, bs in zip(params, batch.summaries):
-        s = summarize(simulate(p, cal, "ofb-int", opts))
+    batch = simulate_batch(params, cal, ["sf", "ofb-int"], opts)  # one shared launch, then one row each
+    for (p, ctl), bs in zip([(p, c) for c in ("sf", "ofb-int") for p in params], batch.summaries):
+        s = summarize(simulate(p, cal, ctl, opts))
+        assert bs["controller"] == s["controller"]
         for k in ("max_abs_slip_error_rad_s", "inertia_phase_s", "clutch_b_energy_kj", "lockup_jerk_max_m_s3",
                   "shift_start_s", "duration_s"):
             assert bs[k] == pytest.approx(s[k], rel=1e-9, abs=1e-9), k
