@@ -315,12 +315,14 @@ class HilRun:
             self._spawn("plant", "plant_emulator.runner",
                         ["--scenario", str(a.scenario), "--mode", a.mode, "--log", str(out / "plant.npz"),
                          "--stats", str(out / "plant.json"), "--max-duration", str(a.max_duration + 5.0), *rt,
-                         *fault_argv])
+                         # the TCU's power-on command may take as long as the TCU's own start-up
+                         "--start-timeout", str(max(30.0, _ready_timeout_s())), *fault_argv])
             cal = ["--calibration", str(a.calibration)] if a.calibration else []
             self._spawn("tcu", "tcu.runner",
                         ["--controller", a.controller, "--mode", a.mode, "--log", str(out / "tcu.npz"),
                          "--stats", str(out / "tcu.json"), "--max-duration", str(a.max_duration),
-                         "--after-shift", str(a.after_shift), *cal, *rt, *fault_argv])
+                         "--after-shift", str(a.after_shift), "--start-timeout", str(max(30.0, _ready_timeout_s())),
+                         *cal, *rt, *fault_argv])
             limit = (a.max_duration + 5.0) * (30.0 if lock else 2.0) + 30.0
             while True:
                 for node in list(self.restarts):

@@ -76,6 +76,16 @@ class Steps:
         names = COMMAND_SIGNALS + DEBUG_SIGNALS + STATUS_SIGNALS
         return cls(n, {s: np.full(n, np.nan) for s in names}, [None] * n)
 
+    def has(self, db_msgs, i: int, msg: can.Message) -> bool:
+        """Slot i already holds a frame of msg's message."""
+        m = db_msgs.get(msg.arbitration_id)
+        if m is None or not 0 <= i < self.n:
+            return True
+        if m.name == VALVE_CMD:
+            return self.payload[i] is not None
+        names = [sg.name for sg in m.signals if sg.name in self.values]
+        return not names or not np.isnan(self.values[names[0]][i])
+
     def put(self, db_msgs, i: int, msg: can.Message):
         if not 0 <= i < self.n:
             return
@@ -159,9 +169,14 @@ def replay(trace: Trace, cal: Calibration, controller: ControllerKind, db, *, mo
         rec, rep = Steps.empty(n), Steps.empty(n)
         rep.put(by_id, 0, io.command_frame(cal.shift.hold_a_current_a, 0.0))  # Tcu.power_on
         k = 0
+        on_time = set()  # slots of steps taken on PLANT_Time (their PLANT_Speeds was lost)
         for msg in frames:
             if not msg.is_extended_id and msg.arbitration_id in own:
-                rec.put(by_id, k, msg)  # k = slot of the last step (0 before the first)
+                # k = slot of the last step (0 before the first). The plant does not wait for
+                # the answer to a step taken on PLANT_Time, so that answer may reach the trace
+                # after the next step's PLANT_Speeds: it belongs to the slot that lacks it.
+                slot = k - 1 if k - 1 in on_time and not rec.has(by_id, k - 1, msg) else k
+                rec.put(by_id, slot, msg)
                 continue
             if not _passes(filters, msg):
                 continue
@@ -173,6 +188,7 @@ def replay(trace: Trace, cal: Calibration, controller: ControllerKind, db, *, mo
                 while io.latest.sim_step > k:
                     _lockstep_step(logic, io, k, k * SAMPLE_S, rep, by_id)
                     k += 1
+                    on_time.add(k)
                 continue
             if msg.arbitration_id != speeds_id or msg.is_extended_id:
                 continue

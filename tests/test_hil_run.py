@@ -48,6 +48,16 @@ def payloads(trace: Path) -> list[tuple[int, bytes]]:
     return [(m.arbitration_id, bytes(m.data)) for m in can.LogReader(str(trace))]
 
 
+def per_message(frames: list[tuple[int, bytes]]) -> dict[int, list[bytes]]:
+    """Each message's payloads in order. Lockstep fixes what every node sends, step by
+    step; how two nodes' frames interleave in the recorder's socket is up to the kernel
+    (a VM pause can let the plant's next PLANT_Time overtake the TCU's TCU_Debug)."""
+    out: dict[int, list[bytes]] = {}
+    for i, d in frames:
+        out.setdefault(i, []).append(d)
+    return out
+
+
 @pytest.fixture(scope="module")
 def lockstep_runs(tmp_path_factory):
     base = tmp_path_factory.mktemp("lockstep")
@@ -81,7 +91,7 @@ def test_two_lockstep_runs_identical_payloads(lockstep_runs):
     (a, _), (b, _) = lockstep_runs
     pa, pb = payloads(a / "trace.log"), payloads(b / "trace.log")
     assert len(pa) > 10000
-    assert pa == pb
+    assert per_message(pa) == per_message(pb)
 
 
 def test_lockstep_sf_heavy_vs_offline(tmp_path):
