@@ -190,17 +190,16 @@ def simulate_batch(params_list: list[PlantParams], cal: Calibration | list[Calib
             order = np.argsort(new_rec, kind="stable")
             src, new_rec = src[order], new_rec[order]
             # each new logic: its rows from its own old logic or from the launch logic
-            old_bounds = bounds
             launch = len(logics) - 1 if shared else None
             new_logics = []
             for j, lg in enumerate(logics):
                 mine = (new_rec >= j * n1) & (new_rec < (j + 1) * n1) if j < nc else new_rec >= n
                 rows_j = src[mine]
                 if j == launch or not shared:
-                    new_logics.append(lg.select(rows_j - old_bounds[j]))
+                    new_logics.append(lg.select(rows_j - bounds[j]))
                 else:  # rows of logic j, then of the launch logic, laid end to end
-                    from_launch = rows_j >= old_bounds[launch]
-                    idx = np.where(from_launch, rows_j - old_bounds[launch] + lg.n, rows_j - old_bounds[j])
+                    from_launch = rows_j >= bounds[launch]
+                    idx = np.where(from_launch, rows_j - bounds[launch] + lg.n, rows_j - bounds[j])
                     new_logics.append(TcuLogic.gather(cal, kinds[j], [lg, logics[launch]], idx))
             logics = new_logics
             plant = plant.select(src)
