@@ -299,6 +299,8 @@ class HilRun:
             raise KeyboardInterrupt  # SIGTERM: the same clean stop as Ctrl-C
         signal.signal(signal.SIGTERM, _on_term)
         rcs: dict[str, int | None] = {}
+        # a node's wait for its peer's first frame may last as long as the peer's start-up
+        start_timeout = ["--start-timeout", str(max(30.0, _ready_timeout_s()))]
         try:
             self._spawn("recorder", "hil_scripts.recorder",
                         ["--out", str(out / "trace.log"), "--counts", str(out / "recorder.json"),
@@ -315,14 +317,12 @@ class HilRun:
             self._spawn("plant", "plant_emulator.runner",
                         ["--scenario", str(a.scenario), "--mode", a.mode, "--log", str(out / "plant.npz"),
                          "--stats", str(out / "plant.json"), "--max-duration", str(a.max_duration + 5.0), *rt,
-                         # the TCU's power-on command may take as long as the TCU's own start-up
-                         "--start-timeout", str(max(30.0, _ready_timeout_s())), *fault_argv])
+                         *start_timeout, *fault_argv])
             cal = ["--calibration", str(a.calibration)] if a.calibration else []
             self._spawn("tcu", "tcu.runner",
                         ["--controller", a.controller, "--mode", a.mode, "--log", str(out / "tcu.npz"),
                          "--stats", str(out / "tcu.json"), "--max-duration", str(a.max_duration),
-                         "--after-shift", str(a.after_shift), "--start-timeout", str(max(30.0, _ready_timeout_s())),
-                         *cal, *rt, *fault_argv])
+                         "--after-shift", str(a.after_shift), *start_timeout, *cal, *rt, *fault_argv])
             limit = (a.max_duration + 5.0) * (30.0 if lock else 2.0) + 30.0
             while True:
                 for node in list(self.restarts):
