@@ -314,16 +314,17 @@ class HilRun:
                              *(x for k in kill_specs for x in (f"--{k.action}", k.text)),
                              "--pid-dir", str(out), "--restart-dir", str(out), "--events", str(out / "injector.json"),
                              *([] if lock or a.no_rt else ["--rt"])])
+            plant_max_s = plant_max_duration_s(a.max_duration, self.restarts.get("tcu"))
             self._spawn("plant", "plant_emulator.runner",
                         ["--scenario", str(a.scenario), "--mode", a.mode, "--log", str(out / "plant.npz"),
-                         "--stats", str(out / "plant.json"), "--max-duration", str(a.max_duration + 5.0), *rt,
+                         "--stats", str(out / "plant.json"), "--max-duration", str(plant_max_s), *rt,
                          *start_timeout, *fault_argv])
             cal = ["--calibration", str(a.calibration)] if a.calibration else []
             self._spawn("tcu", "tcu.runner",
                         ["--controller", a.controller, "--mode", a.mode, "--log", str(out / "tcu.npz"),
                          "--stats", str(out / "tcu.json"), "--max-duration", str(a.max_duration),
                          "--after-shift", str(a.after_shift), *start_timeout, *cal, *rt, *fault_argv])
-            limit = (a.max_duration + 5.0) * (30.0 if lock else 2.0) + 30.0
+            limit = plant_max_s * (30.0 if lock else 2.0) + 30.0
             while True:
                 for node in list(self.restarts):
                     if node in self.killed and node not in self.restarted and (out / f"restart-{node}").exists():
@@ -373,6 +374,13 @@ class HilRun:
         if specs or kill_specs:
             return 0  # the reactions are in summary["faults"]; only a failed process fails a fault run
         return 0 if summary["shift_completed"] else 1
+
+
+def plant_max_duration_s(tcu_max_s: float, tcu_restart=None) -> float:
+    """The plant's end is a safety net (the launcher stops it): it must outlast the TCU, and a
+    restarted TCU runs its --max-duration again from its own, possibly slow, start."""
+    extra = tcu_restart.at_s + _ready_timeout_s() if tcu_restart is not None else 0.0
+    return tcu_max_s + 5.0 + extra
 
 
 def _bus_opts(bus_argv: list[str]) -> dict:

@@ -109,6 +109,11 @@ def run_process(prog: str, args, body) -> int:
             raise
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
+    finally:
+        # Outputs are written. Python's shutdown puts SIGTERM back to its default action, so
+        # the launcher's stop arriving now would turn this clean exit into -15: ignore it.
+        for s in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(s, signal.SIG_IGN)
 
 
 class StopFlag:

@@ -64,3 +64,33 @@ def test_stall_credit_covers_own_stall_until_the_peer_speaks():
     assert c.update(peer_marker=2) == 0.0  # the peer is back: judged on the clock again
     loop.stats.skipped = 21
     assert c.update(peer_marker=2) == pytest.approx(0.001)
+
+
+def test_node_ignores_stop_signals_once_outputs_are_written():
+    """Python's shutdown resets SIGTERM to its default action: the launcher's stop arriving
+    then would turn a clean exit (outputs written) into exit code -15."""
+    import signal
+    from tcu.runner import run_process
+    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        seen = {}
+
+        def body(_args):
+            seen["during"] = signal.getsignal(signal.SIGTERM)
+            return 0
+        assert run_process("x", object(), body) == 0
+        assert seen["during"] is not signal.SIG_IGN
+        assert signal.getsignal(signal.SIGTERM) is signal.SIG_IGN
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        for s, h in saved.items():
+            signal.signal(s, h)
+
+
+def test_plant_outlasts_a_restarted_tcu():
+    from hil_scripts.cmd_run import plant_max_duration_s
+    from hil_scripts.faults import parse_kill
+    plain = plant_max_duration_s(4.5)
+    assert plain == pytest.approx(9.5)
+    # restarted at 3.25 s, the new TCU runs 4.5 s from its own start: 7.75 s + its start-up
+    assert plant_max_duration_s(4.5, parse_kill("tcu@3.25s", "restart")) >= 3.25 + 4.5 + 30.0
