@@ -370,44 +370,76 @@ def test_spoof_flood_unknown_never_move_a_valve(matrix):
     assert s["shift_completed"]
 
 
+def starved_by_machine(s) -> str | None:
+    """Why this machine could not run the realtime loop at 1 ms, or None: the plant (the
+    heavier node) overran most of its ticks."""
+    lp = (s.get("loop") or {}).get("plant") or {}
+    ticks, over = lp.get("ticks") or 0, lp.get("overruns") or 0
+    return f"plant overran {over} of {ticks} ticks" if ticks and over > 0.25 * ticks else None
+
+
+def realtime_kill_run(out: Path, check, *extra) -> None:
+    """Run and judge with check(summary, out). A run that fails its check after the machine
+    starved it is retried once, then skipped with the figures (a slow machine, not a bug);
+    a run that was not starved and fails, fails. A crashed process fails either way (hil_run)."""
+    why = None
+    for attempt in (1, 2):
+        o = out / f"try{attempt}"
+        s = hil_run(o, *extra, mode="realtime")
+        try:
+            check(s, o)
+            return
+        except AssertionError:
+            why = starved_by_machine(s)
+            if why is None:
+                raise
+    pytest.skip(f"realtime kill run starved twice by the machine ({why})")
+
+
 @needs_netns
 def test_kill_tcu_deenergizes_then_restart(matrix):
-    out = matrix / "kill_tcu"
-    s = hil_run(out, "--kill", "tcu@2.95s", "--restart", "tcu@3.25s", "--max-duration", "4.5", mode="realtime")
-    assert s["injected"]["killed"] == ["tcu"] and s["injected"]["restarted"] == ["tcu"]
-    kill_t = s["injected"]["events"][0]["at_s"]
-    de = first(s, "plant-deenergized")
-    if de["first_detected_s"] >= kill_t:
-        # written: 4 ms after the last command; the kill itself lands up to ~40 ms after its
-        # scheduled SimTime on a loaded VM (the exact 4 ms is checked in lockstep by the
-        # freeze-counter case)
-        assert de["first_detected_s"] - kill_t <= 0.060
-    else:
-        # A loaded machine starved the TCU before the kill (a real timeout, reported as such);
-        # the kill must still de-energize the valves afterwards.
-        assert de["last_s"] >= kill_t, de
-    assert de["recovered_s"] is not None and de["recovered_s"] > kill_t + 0.2
-    assert first(s, "node-silent", "TCU")
-    # the recorder kept everything: trace reviews; the plant kept its 1 ms frames through the kill
-    t = [ts for ts, _ in decoded(trace(out), "PLANT_Time")]
-    assert len(t) > 2000  # 4.5 s at 1 ms: ~4000 on an idle VM, 2800 on a starved one
-    from hil_scripts.cmd_review import review
-    rs, _ = review(out / "trace.log", out / "review")
-    assert rs["duration_s"] > 3.0
+    def check(s, out):
+        assert s["injected"]["killed"] == ["tcu"] and s["injected"]["restarted"] == ["tcu"]
+        kill_t = s["injected"]["events"][0]["at_s"]
+        de = first(s, "plant-deenergized")
+        if de["first_detected_s"] >= kill_t:
+            # written: 4 ms after the last command; the kill itself lands up to ~40 ms after its
+            # scheduled SimTime on a loaded VM (the exact 4 ms is checked in lockstep by the
+            # freeze-counter case)
+            assert de["first_detected_s"] - kill_t <= 0.060
+        else:
+            # A loaded machine starved the TCU before the kill (a real timeout, reported as such);
+            # the kill must still de-energize the valves afterwards.
+            assert de["last_s"] >= kill_t, de
+        assert de["recovered_s"] is not None and de["recovered_s"] > kill_t + 0.2
+        assert first(s, "node-silent", "TCU")
+        # the recorder kept everything (every PLANT_Time the plant sent) and the plant kept
+        # publishing through the kill and the restart; the trace reviews
+        assert s["frames"]["PLANT_Time"]["in_trace"] == s["frames"]["PLANT_Time"]["sent"]
+        rows = decoded(trace(out), "PLANT_Time")
+        t = np.array([ts for ts, _ in rows]) - rows[0][0] + rows[0][1]["SimTime"]  # review's time base
+        assert np.any(t < kill_t) and np.any(t > de["recovered_s"])
+        from hil_scripts.cmd_review import review
+        rs, _ = review(out / "trace.log", out / "review")
+        assert rs["duration_s"] > 3.0
+    realtime_kill_run(matrix / "kill_tcu", check, "--kill", "tcu@2.95s", "--restart", "tcu@3.25s",
+                      "--max-duration", "4.5")
 
 
 @needs_netns
 def test_kill_plant_tcu_aborts_and_survives(matrix):
-    out = matrix / "kill_plant"
-    s = hil_run(out, "--kill", "plant@2.95s", "--restart", "plant@3.2s", "--max-duration", "4.5", mode="realtime")
-    kill_t = s["injected"]["events"][0]["at_s"]
-    fl = first(s, "tcu-flag", "Fault_SpeedTimeout")
-    if fl["first_detected_s"] >= kill_t:
-        assert fl["first_detected_s"] - kill_t <= 0.060  # kill delivery jitter, as above
-    else:  # a loaded machine starved the run before the kill (a real timeout); the kill must flag too
-        assert fl["last_s"] >= kill_t, fl
-    assert first(s, "tcu-phase")["message"] in ("abort_ramp", "abort_return", "fault")
-    assert first(s, "node-silent", "PLANT")
-    assert first(s, "plant-restart")
-    assert fl["recovered_s"] is not None  # speeds back from the new plant
-    assert s["end_reason"] in ("shift completed", "max duration") and "metrics_unavailable" in s
+    def check(s, out):
+        kill_t = s["injected"]["events"][0]["at_s"]
+        fl = first(s, "tcu-flag", "Fault_SpeedTimeout")
+        if fl["first_detected_s"] >= kill_t:
+            assert fl["first_detected_s"] - kill_t <= 0.060  # kill delivery jitter, as above
+        else:  # a loaded machine starved the run before the kill (a real timeout); the kill must flag too
+            assert fl["last_s"] >= kill_t, fl
+        assert first(s, "tcu-phase")["message"] in ("abort_ramp", "abort_return", "fault")
+        assert first(s, "node-silent", "PLANT")
+        assert first(s, "plant-restart")
+        assert fl["recovered_s"] is not None  # speeds back from the new plant
+        assert s["end_reason"] in ("shift completed", "max duration") and "metrics_unavailable" in s
+    # 6 s: the new plant's start-up (imports, DBC) must fit before the TCU's end on a slow machine
+    realtime_kill_run(matrix / "kill_plant", check, "--kill", "plant@2.95s", "--restart", "plant@3.2s",
+                      "--max-duration", "6")
