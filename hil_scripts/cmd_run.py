@@ -208,7 +208,9 @@ class HilRun:
         self.restarted: set[str] = set()
         self.end_at: float | None = None
 
-    def _spawn(self, name: str, module: str, argv: list[str], log_name: str | None = None) -> subprocess.Popen:
+    def _spawn(self, name: str, module: str, argv: list[str], log_name: str | None = None,
+               wait: bool = True) -> subprocess.Popen:
+        """Start a node; wait (unless `wait` is False: then _wait_ready) until its bus is open."""
         ready = self.out / f".{name}.ready"
         ready.unlink(missing_ok=True)
         log_name = log_name or name
@@ -223,6 +225,12 @@ class HilRun:
                              stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
         self.procs[name] = p
         (self.out / f"{name}.pid").write_text(f"{p.pid}\n")
+        if wait:
+            self._wait_ready(name)
+        return p
+
+    def _wait_ready(self, name: str) -> None:
+        p, ready = self.procs[name], self.out / f".{name}.ready"
         ready_s = _ready_timeout_s()
         t_end = time.monotonic() + ready_s
         while not ready.exists():
@@ -232,7 +240,6 @@ class HilRun:
                 raise ProcessFailed(f"{name} not ready within {ready_s:g} s (TCU_HIL_READY_TIMEOUT)")
             time.sleep(0.01)
         ready.unlink(missing_ok=True)
-        return p
 
     def _tail(self, name: str) -> str:
         try:
@@ -278,7 +285,7 @@ class HilRun:
         a, out = self.args, self.out
         out.mkdir(parents=True, exist_ok=True)
         for f in ("trace.log", "summary.json", "tcu.npz", "plant.npz", "tcu.json", "plant.json", "recorder.json",
-                  "injector.json", "restart-tcu", "restart-plant"):
+                  "injector.json", "restart-tcu", "restart-plant", ".go"):
             (out / f).unlink(missing_ok=True)
         # Check the bus once here: one clear error line instead of three failing children.
         bus, _ = open_bus({k: v for k, v in _bus_opts(self.bus_argv).items()})
@@ -302,28 +309,36 @@ class HilRun:
         # a node's wait for its peer's first frame may last as long as the peer's start-up
         start_timeout = ["--start-timeout", str(max(30.0, _ready_timeout_s()))]
         try:
+            # All nodes start together (their Python start-up is most of a short run's wall
+            # time, and under TCG minutes). Nothing is sent before the TCU powers on: the plant
+            # waits for its first command, the injector for SimTime, and the TCU for the go
+            # file, created once every other node listens.
             self._spawn("recorder", "hil_scripts.recorder",
                         ["--out", str(out / "trace.log"), "--counts", str(out / "recorder.json"),
-                         "--timestamps", "virtual" if lock else "wall", *([] if lock or a.no_rt else ["--rt"])])
-            # the injector first: it waits for SimTime anyway, and started later next to the
-            # spinning realtime processes its start-up would be starved past the kill time
+                         "--timestamps", "virtual" if lock else "wall", *([] if lock or a.no_rt else ["--rt"])],
+                        wait=False)
             node_specs = [sp for sp in specs if sp.sender == "INJECTOR"]
             if node_specs or kill_specs:
                 self._spawn("injector", "hil_scripts.injector",
                             [*(x for sp in node_specs for x in ("--fault", sp.text)), "--seed", str(a.fault_seed),
                              *(x for k in kill_specs for x in (f"--{k.action}", k.text)),
                              "--pid-dir", str(out), "--restart-dir", str(out), "--events", str(out / "injector.json"),
-                             *([] if lock or a.no_rt else ["--rt"])])
+                             *([] if lock or a.no_rt else ["--rt"])], wait=False)
             plant_max_s = plant_max_duration_s(a.max_duration, self.restarts.get("tcu"))
             self._spawn("plant", "plant_emulator.runner",
                         ["--scenario", str(a.scenario), "--mode", a.mode, "--log", str(out / "plant.npz"),
                          "--stats", str(out / "plant.json"), "--max-duration", str(plant_max_s), *rt,
-                         *start_timeout, *fault_argv])
+                         *start_timeout, *fault_argv], wait=False)
             cal = ["--calibration", str(a.calibration)] if a.calibration else []
+            go = out / ".go"
             self._spawn("tcu", "tcu.runner",
                         ["--controller", a.controller, "--mode", a.mode, "--log", str(out / "tcu.npz"),
                          "--stats", str(out / "tcu.json"), "--max-duration", str(a.max_duration),
-                         "--after-shift", str(a.after_shift), *start_timeout, *cal, *rt, *fault_argv])
+                         "--after-shift", str(a.after_shift), "--go-file", str(go), *start_timeout, *cal, *rt,
+                         *fault_argv], wait=False)
+            for name in list(self.procs):
+                self._wait_ready(name)
+            go.touch()
             limit = plant_max_s * (30.0 if lock else 2.0) + 30.0
             while True:
                 for node in list(self.restarts):

@@ -139,6 +139,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log", type=Path, help="write the per-step log here (.npz)")
     p.add_argument("--stats", type=Path, help="write loop statistics and frame counters here (.json)")
     p.add_argument("--ready-file", type=Path, help="create this file once the bus is open")
+    p.add_argument("--go-file", type=Path,
+                   help="power on only once this file exists (a launcher that starts the nodes together "
+                        "creates it when the plant and the recorder listen)")
     p.add_argument("--start-timeout", type=float, default=30.0, help="give up if no PLANT_Speeds within this (s)")
     p.add_argument("--lockstep-timeout", type=float, default=10.0, help="lockstep: give up after this long without frames (s)")
     p.add_argument("--no-rt", action="store_true", help="do not request SCHED_FIFO/affinity/mlockall/cpu_dma_latency")
@@ -176,6 +179,18 @@ class Tcu:
     def send(self, frames) -> None:
         for f in frames:
             self.bus.send(f)
+
+    def wait_go(self) -> bool:
+        """Wait for --go-file (False: stopped by a signal meanwhile)."""
+        go = self.args.go_file
+        t_end = time.monotonic() + self.args.start_timeout
+        while go is not None and not go.exists():
+            if self.flag.stop:
+                return False
+            if time.monotonic() > t_end:
+                raise TimeoutError(f"no go file {go} within {self.args.start_timeout:g} s of start")
+            time.sleep(0.005)
+        return True
 
     def power_on(self) -> None:
         self.send([self.io.command_frame(self.cal.shift.hold_a_current_a, 0.0)])
@@ -350,10 +365,13 @@ def _main(args) -> int:
             rt = harden(PROG, fifo_priority=None, lock_memory=False, dma_latency=False)
         if args.ready_file:
             args.ready_file.touch()
-        tcu.power_on()
-        if args.mode == "lockstep":
+        if not tcu.wait_go():
+            tcu.end_reason = f"signal {tcu.flag.signal}"
+        elif args.mode == "lockstep":
+            tcu.power_on()
             tcu.run_lockstep()
         else:
+            tcu.power_on()
             tcu.run_realtime()
     finally:
         tcu.write(rt)

@@ -21,7 +21,7 @@ from dbc.codec import Codec
 from dbc.netns import netns_command, netns_unavailable_reason
 from hil_scripts.faults import REACTIONS, faults_seen, parse_fault, parse_kill, check_kills
 from hil_scripts.injector import FaultBus
-from tests.test_hil_run import per_message
+from tests.test_hil_run import per_message, starved_by_machine
 
 ROOT = Path(__file__).resolve().parents[1]
 needs_netns = pytest.mark.skipif(netns_unavailable_reason() is not None,
@@ -368,14 +368,6 @@ def test_spoof_flood_unknown_never_move_a_valve(matrix):
     assert set(np.round(p["cmd_b_a"], 4)) <= sent
     assert not seen(s, "plant-deenergized") and not seen(s, "tcu-flag", "Fault_SpeedTimeout")
     assert s["shift_completed"]
-
-
-def starved_by_machine(s) -> str | None:
-    """Why this machine could not run the realtime loop at 1 ms, or None: the plant (the
-    heavier node) overran most of its ticks."""
-    lp = (s.get("loop") or {}).get("plant") or {}
-    ticks, over = lp.get("ticks") or 0, lp.get("overruns") or 0
-    return f"plant overran {over} of {ticks} ticks" if ticks and over > 0.25 * ticks else None
 
 
 def realtime_kill_run(out: Path, check, *extra) -> None:

@@ -48,6 +48,14 @@ def payloads(trace: Path) -> list[tuple[int, bytes]]:
     return [(m.arbitration_id, bytes(m.data)) for m in can.LogReader(str(trace))]
 
 
+def starved_by_machine(s) -> str | None:
+    """Why this machine could not run the realtime loop at 1 ms, or None: the plant (the
+    heavier node) overran more than a quarter of its ticks."""
+    lp = (s.get("loop") or {}).get("plant") or {}
+    ticks, over = lp.get("ticks") or 0, lp.get("overruns") or 0
+    return f"plant overran {over} of {ticks} ticks" if ticks and over > 0.25 * ticks else None
+
+
 def per_message(frames: list[tuple[int, bytes]]) -> dict[int, list[bytes]]:
     """Each message's payloads in order. Lockstep fixes what every node sends, step by
     step; how two nodes' frames interleave in the recorder's socket is up to the kernel
@@ -134,9 +142,11 @@ def test_realtime_completes_shift(tmp_path, lockstep_runs, scenario):
         if not starved:
             assert s["_returncode"] == 0, s.get("end_reason")
             break
-    else:
-        pytest.skip(f"realtime run starved twice by the machine ({', '.join(starved[:4])}); "
-                    f"plant overruns {(s['loop'].get('plant') or {}).get('overruns', '?')}")
+        if starved_by_machine(s):
+            break  # no 1 ms loop on this machine now: a second try would only cost time
+    if starved:
+        pytest.skip(f"realtime run starved by the machine ({', '.join(starved[:4])}); "
+                    f"{starved_by_machine(s) or 'plant overruns ' + str((s['loop'].get('plant') or {}).get('overruns', '?'))}")
     tmp_path = out
     assert s["mode"] == "realtime" and s["shift_completed"], s.get("end_reason")
     lock = lockstep_runs[0][1]["max_abs_slip_error_rad_s"] if scenario == "nominal" else \

@@ -29,7 +29,9 @@ def test_verdict_rules():
 
 
 def test_sweep_command_writes_report_and_rerunnable_cases(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "hil_scripts.cli", "sweep", "--n", "2", "--seed", "5",
+    # seed 25: two light cases (1277 kg and 1100 kg, downhill) that shift early; any seed
+    # exercises the same code, the launch of a heavy case only costs simulated seconds
+    proc = subprocess.run([sys.executable, "-m", "hil_scripts.cli", "sweep", "--n", "2", "--seed", "25",
                            "--out", str(tmp_path)], capture_output=True, text=True, check=True)
     assert "shifts/s" in proc.stdout
     rep = json.loads((tmp_path / "sweep.json").read_text())

@@ -165,6 +165,18 @@ def _has_subcommand(name: str) -> bool:
 FAST_SCENARIO = {"vehicle.mass_kg": 500.0, "integration.substeps": 2, "driver.launch_delay_s": 0.0}
 
 
+# ... and an upshift line at 15 km/h instead of 40 (at 90 % throttle): the shift starts at
+# 0.33 s and is done at 1.08 s (offline), half the simulated time and of the TCG minutes.
+FAST_UPSHIFT = ("upshift_speed_kmh = [15.0, 18.0, 28.0, 40.0, 42.0]", "upshift_speed_kmh = [8.0, 9.0, 12.0, 15.0, 16.0]")
+
+
+def _fast_calibration(path: Path) -> Path:
+    text = (ROOT / "tcu" / "calibration" / "default.toml").read_text()
+    assert FAST_UPSHIFT[0] in text, "the shipped shift map changed: update FAST_UPSHIFT"
+    path.write_text(text.replace(*FAST_UPSHIFT))
+    return path
+
+
 def _fast_scenario(path: Path) -> Path:
     text = (ROOT / "plant_emulator" / "scenarios" / "nominal.toml").read_text()
     text = re.sub(r'(?m)^name = .*$', 'name = "vcan-vm-fast"', text)
@@ -185,6 +197,7 @@ def test_tcu_hil_run_on_vcan0_in_guest_candump_equals_trace(vm_ready, tmp_path):
         pytest.skip("tcu-hil run is not there yet")
     res = tmp_path / "res"
     scen = _fast_scenario(tmp_path / "fast.toml")
+    cal = _fast_calibration(tmp_path / "fast_cal.toml")
     tcu_hil = PY.parent / "tcu-hil"
     script = tmp_path / "guest.sh"
     script.write_text(
@@ -202,7 +215,7 @@ def test_tcu_hil_run_on_vcan0_in_guest_candump_equals_trace(vm_ready, tmp_path):
             CD=$!
             sleep 0.5
             {tcu_hil} run --interface socketcan --channel vcan0 --mode lockstep --no-plots \\
-                --scenario {scen} --after-shift 0.05 --out "$R/run"
+                --scenario {scen} --calibration {cal} --after-shift 0.05 --out "$R/run"
             rc=$?
             t2=$(up)
             sleep 0.5
