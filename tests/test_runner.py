@@ -94,3 +94,21 @@ def test_plant_outlasts_a_restarted_tcu():
     assert plain == pytest.approx(9.5)
     # restarted at 3.25 s, the new TCU runs 4.5 s from its own start: 7.75 s + its start-up
     assert plant_max_duration_s(4.5, parse_kill("tcu@3.25s", "restart")) >= 3.25 + 4.5 + 30.0
+
+
+def test_tcu_powers_on_only_after_the_go_file(tmp_path):
+    """tcu-hil run starts the nodes together; the TCU's first frame must wait for --go-file."""
+    import json
+
+    def run(go_exists: bool):
+        go, stats = tmp_path / f"go{go_exists}", tmp_path / f"stats{go_exists}.json"
+        if go_exists:
+            go.touch()
+        r = _run(["tcu.runner", "--interface", "virtual", "--channel", "go-test", "--no-rt", "--go-file", str(go),
+                  "--start-timeout", "1", "--stats", str(stats)])
+        sent = json.loads(stats.read_text())["frames"]["messages"].get("TCU_ValveCmd", {}).get("sent", 0)
+        return r, sent
+    r, sent = run(False)
+    assert r.returncode == 2 and "no go file" in r.stderr and sent == 0
+    r, sent = run(True)
+    assert r.returncode == 2 and "no valid PLANT_Speeds" in r.stderr and sent == 1  # powered on, no plant
