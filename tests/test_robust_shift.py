@@ -54,6 +54,16 @@ def test_guard_stops_the_dead_time_limit_cycle():
     assert verdict(off) != [] and off["max_abs_slip_error_rad_s"] > 1.5 * on["max_abs_slip_error_rad_s"], (on, off)
 
 
+def test_guard_floor_leaves_the_pressure_loop_fast_enough():
+    # sweep 1/259 (dead time 5.6 ms): the guard fires; detuned down to 0.4, the pressure
+    # loop cannot take back the overshoot the ring left (17.6 rad/s); the floor 0.55 does (14.5)
+    on = run("sweep_guard_floor_seed1.toml")
+    deep = run("sweep_guard_floor_seed1.toml", slip_controller={"detune_min": 0.4})
+    assert min_gain_scale(load_scenario(DATA / "sweep_guard_floor_seed1.toml")) < 0.6
+    assert verdict(on) == [], on
+    assert verdict(deep) != [] and deep["max_abs_slip_error_rad_s"] > on["max_abs_slip_error_rad_s"] + 2.0, (on, deep)
+
+
 def min_gain_scale(params) -> float:
     """Smallest kappa2 factor the guard applied in the inertia phase of one shift."""
     cal = load_calibration()
