@@ -132,6 +132,9 @@ class SlipControllerCal:
     oscillation_envelope_rad_s: float = 50.0
     detune_rate_per_s: float = 25.0
     detune_min: float = 0.55
+    # sf and ofb (kappa1 100, no integral) keep the deeper floor: with 0.55 they passed
+    # fewer sweep cases (seed 1: sf 41.4 -> 36.5 %, ofb 59.1 -> 52.6 %)
+    detune_min_without_integral: float = 0.4
 
 
 @dataclass(frozen=True)
@@ -286,6 +289,7 @@ BOUNDS = {"valve.current_min_a": (0.0, 10.0), "timing.actuation_delay_samples": 
           "slip_controller.mu_min": (0.001, 1.0),
           # the guard and the flare adder: 0 switches them off
           "slip_controller.oscillation_threshold_a": (0.0, 1.0), "slip_controller.detune_min": (0.05, 1.0),
+          "slip_controller.detune_min_without_integral": (0.05, 1.0),
           "shift.flare_integral_kpa_per_rad": (0.0, 1e4), "shift.flare_proportional_kpa_s_per_rad": (0.0, 1e3)}
 TABLE_BOUNDS = {"mu_slip_rad_s": (0.0, 2000.0), "mu": (0.001, 1.0), "speed_ratio": (0.0, 1.0),
                 "k_factor_rad_s_per_sqrt_nm": (1.0, 1e4), "torque_ratio_sr": (0.0, 2.0),

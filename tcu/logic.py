@@ -327,7 +327,8 @@ class TcuLogic:
         self._osc_lp2 = W(here, self._osc_lp2 + self._osc_a_hp * hp, self._osc_lp2)
         self._osc_env = W(here, self._osc_env + self._osc_a_env * (abs(hp) - self._osc_env), self._osc_env)
         ringing = self.xp.logical_and(self.xp.logical_and(here, armed), self._osc_env > sc.oscillation_threshold_a)
-        self.gain_scale = W(ringing, self.xp.maximum(self.gain_scale - sc.detune_rate_per_s * self.T, sc.detune_min),
+        floor = sc.detune_min if self.kind is ControllerKind.OFB_INT else sc.detune_min_without_integral
+        self.gain_scale = W(ringing, self.xp.maximum(self.gain_scale - sc.detune_rate_per_s * self.T, floor),
                             self.gain_scale)
 
     def _flare_rad_s(self, inp: TcuInputs):

@@ -59,15 +59,18 @@ def test_guard_floor_leaves_the_pressure_loop_fast_enough():
     # loop cannot take back the overshoot the ring left (17.6 rad/s); the floor 0.55 does (14.5)
     on = run("sweep_guard_floor_seed1.toml")
     deep = run("sweep_guard_floor_seed1.toml", slip_controller={"detune_min": 0.4})
-    assert min_gain_scale(load_scenario(DATA / "sweep_guard_floor_seed1.toml")) < 0.6
+    params = load_scenario(DATA / "sweep_guard_floor_seed1.toml")
+    assert min_gain_scale(params) == pytest.approx(0.55)
+    # sf and ofb (no integral) keep the deeper floor, which passes more of their sweep cases
+    assert min_gain_scale(params, "ofb") == pytest.approx(0.4)
     assert verdict(on) == [], on
     assert verdict(deep) != [] and deep["max_abs_slip_error_rad_s"] > on["max_abs_slip_error_rad_s"] + 2.0, (on, deep)
 
 
-def min_gain_scale(params) -> float:
+def min_gain_scale(params, controller="ofb-int") -> float:
     """Smallest kappa2 factor the guard applied in the inertia phase of one shift."""
     cal = load_calibration()
-    plant, tcu = Plant(params), TcuLogic(cal, "ofb-int")
+    plant, tcu = Plant(params), TcuLogic(cal, controller)
     pending, y, lowest, held = ValveCommand(cal.shift.hold_a_current_a, 0.0), plant.outputs(), 1.0, _Held()
     for k in range(9000):
         held.update(k, y)
