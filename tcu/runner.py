@@ -365,14 +365,11 @@ def _main(args) -> int:
             rt = harden(PROG, fifo_priority=None, lock_memory=False, dma_latency=False)
         if args.ready_file:
             args.ready_file.touch()
-        if not tcu.wait_go():
-            tcu.end_reason = f"signal {tcu.flag.signal}"
-        elif args.mode == "lockstep":
+        if tcu.wait_go():
             tcu.power_on()
-            tcu.run_lockstep()
+            tcu.run_lockstep() if args.mode == "lockstep" else tcu.run_realtime()
         else:
-            tcu.power_on()
-            tcu.run_realtime()
+            tcu.end_reason = f"signal {tcu.flag.signal}"
     finally:
         tcu.write(rt)
         bus.shutdown()
