@@ -217,9 +217,9 @@ def simulate_batch(params_list: list[PlantParams], cal: Calibration | list[Calib
             lo, hi = max(k_from, k0), min(k_to, k0 + len(data) - 1)
             if lo > hi:
                 continue
-            hit = np.nonzero(sids == r)[0]
-            if len(hit):
-                out.append(data[lo - k0:hi - k0 + 1, :, hit[0]])
+            col = np.searchsorted(sids, r)  # record ids stay sorted in every segment
+            if col < len(sids) and sids[col] == r:
+                out.append(data[lo - k0:hi - k0 + 1, :, col])
         return out
 
     summaries = []

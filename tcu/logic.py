@@ -378,16 +378,17 @@ class TcuLogic:
 _SHARED = object()  # marks what is not per-variant state (calibration, model, constants)
 
 
-def _stack_rows(vals, rows, ns):
+def _stack_rows(vals, rows, ns, top=True):
     """Per-variant state of several logics (arrays of their n, deques/tuples of them),
-    laid end to end and taken at ``rows``; _SHARED for anything else."""
+    laid end to end and taken at ``rows``. Anything else: _SHARED at the top level (the new
+    logic keeps its own), the first logic's value inside a container."""
     v = vals[0]
     if isinstance(v, np.ndarray) and v.shape == (ns[0],):
         return np.concatenate(vals)[rows]
     if isinstance(v, deque):
-        return deque((_stack_rows(list(xs), rows, ns) for xs in zip(*vals, strict=True)), maxlen=v.maxlen)
+        return deque((_stack_rows(list(xs), rows, ns, False) for xs in zip(*vals, strict=True)), maxlen=v.maxlen)
     if isinstance(v, tuple) and not hasattr(v, "_fields"):
-        return tuple(_stack_rows(list(xs), rows, ns) for xs in zip(*vals, strict=True))
+        return tuple(_stack_rows(list(xs), rows, ns, False) for xs in zip(*vals, strict=True))
     if isinstance(v, SlipControlTerms):
-        return SlipControlTerms(*(_stack_rows([getattr(x, f.name) for x in vals], rows, ns) for f in fields(v)))
-    return _SHARED
+        return SlipControlTerms(*(_stack_rows([getattr(x, f.name) for x in vals], rows, ns, False) for f in fields(v)))
+    return _SHARED if top else v
