@@ -1,18 +1,16 @@
-"""Plant (scalar, for the 1 ms real-time loop) and BatchPlant (numpy, N parameter variants)
--- thin wrappers around plant_emulator.physics, which holds the model (written once)."""
+"""Plant (one vehicle, the 1 ms real-time loop) and BatchPlant (N parameter variants): thin
+wrappers around the compiled model in plant_emulator.core (written once, N = 1 included)."""
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
-from types import SimpleNamespace
 from typing import Sequence
 
 import numpy as np
 
-from . import physics
-from ._ops import ARRAY, SCALAR
+from . import core
 from .params import PlantParams
 
-NOMINAL_DT_S = 1e-3
+NOMINAL_DT_S = core.NOMINAL_DT_S
 
 
 @dataclass(frozen=True)
@@ -69,6 +67,11 @@ class PlantOutputs:
     energy: EnergyLedger
 
 
+_BOOL = frozenset(("brake_a_locked", "clutch_b_locked", "valves_deenergized"))
+assert tuple(f.name for f in fields(PlantOutputs))[:-1] == core.OUTPUT_FIELDS
+assert tuple(f.name for f in fields(EnergyLedger)) == core.ENERGY_FIELDS
+
+
 @dataclass(frozen=True)
 class BatchPlantOutputs:
     """Same field names as PlantOutputs, each an array of shape (N,); energy holds arrays."""
@@ -102,154 +105,89 @@ class BatchPlantOutputs:
         for f in fields(PlantOutputs):
             v = getattr(self, f.name)
             if f.name == "energy":
-                vals[f.name] = EnergyLedger(**{g.name: float(getattr(v, g.name)[i])
-                                               for g in fields(EnergyLedger)})
-            elif f.name in ("brake_a_locked", "clutch_b_locked", "valves_deenergized"):
+                vals[f.name] = EnergyLedger(**{g.name: float(getattr(v, g.name)[i]) for g in fields(EnergyLedger)})
+            elif f.name in _BOOL:
                 vals[f.name] = bool(v[i])
             else:
                 vals[f.name] = float(v[i])
         return PlantOutputs(**vals)
 
 
-def _collect(K, S, as_bool, as_float):
-    ledger = EnergyLedger(
-        engine_work_j=S.E_engine_work, tc_loss_j=S.E_tc_loss, brake_a_loss_j=S.E_a_loss,
-        clutch_b_loss_j=S.E_b_loss, shaft_damping_loss_j=S.E_damp_loss,
-        tire_slip_loss_j=S.E_tire_loss, road_load_work_j=S.E_road_work,
-        potential_energy_j=S.E_pe, kinetic_energy_j=physics.kinetic_energy(K, S))
-    tb = S.TB
-    return dict(
-        t_s=S.t, throttle_pct=S.thr, engine_speed_rad_s=S.we, engine_torque_nm=S.te,
-        turbine_speed_rad_s=S.wt, turbine_torque_nm=S.tt, output_speed_rad_s=S.wc,
-        clutch_b_slip_rad_s=S.slB, ring_speed_rad_s=S.wr,
-        pressure_a_kpa=S.pA * 1e-3, pressure_b_kpa=S.pB * 1e-3,
-        brake_a_torque_nm=S.TA, clutch_b_torque_nm=tb,
-        brake_a_locked=as_bool(S.lockA), clutch_b_locked=as_bool(S.lockB),
-        output_torque_nm=S.tload, shaft_torque_nm=S.ts, wheel_speed_rad_s=S.ww,
-        vehicle_speed_m_s=S.v, vehicle_accel_m_s2=S.av,
-        clutch_b_power_w=as_float(tb * S.slB), valves_deenergized=as_bool(S.lockA * 0.0),
-        energy=ledger)
-
-
-class Plant:
-    """Scalar plant.  Initial state: vehicle at rest, engine at idle, 1st gear with brake A
-    filled, at line pressure and locked (as if valve A were at full current), clutch B
-    empty.  ``step(cmd, dt_s)`` holds cmd for dt_s and integrates with
-    round(dt_s / (1 ms / substeps)) fixed sub-steps (at least one)."""
-
-    def __init__(self, params: PlantParams):
-        self.params = params
-        self._h_nom = NOMINAL_DT_S / params.integration.substeps
-        d = physics.derive(params, self._h_nom)
-        self._K = physics.build_constants(SCALAR, [d])
-        self._S = physics.initial_state(SCALAR, self._K, [d])
-
-    @property
-    def t_s(self) -> float:
-        return self._S.t
-
-    def _nsub(self, dt_s: float) -> tuple[int, float]:
-        n = max(1, int(round(dt_s / self._h_nom)))
-        return n, dt_s / n
-
-    def step(self, cmd: ValveCommand, dt_s: float = NOMINAL_DT_S) -> PlantOutputs:
-        K, S = self._K, self._S
-        n, h = self._nsub(dt_s)
-        if abs(h - self._h_nom) > 1e-12 * self._h_nom:
-            _set_lag(K, self.params, h)
-        pa, pb = physics.valve_commands(SCALAR, K, cmd.valve_a_current_a, cmd.valve_b_current_a)
-        adv = physics.advance
-        o = SCALAR
-        t_end = S.t + dt_s     # one rounding per step: time does not depend on substeps
-        for _ in range(n):
-            adv(o, K, S, pa, pb, h)
-        S.t = t_end
-        if abs(h - self._h_nom) > 1e-12 * self._h_nom:
-            _set_lag(K, self.params, self._h_nom)
-        return self.outputs()
-
-    def outputs(self) -> PlantOutputs:
-        d = _collect(self._K, self._S, bool, float)
-        # fast construction of the frozen dataclass (its generated __init__ costs ~10 us,
-        # a twentieth of the 1 ms step budget); fields are exactly the dataclass fields
-        o = object.__new__(PlantOutputs)
-        o.__dict__.update(d)
-        return o
-
-
-def _set_lag(K, params_or_list, h):
-    """Valve lag coefficients for a non-nominal sub-step (dead time stays in samples of the
-    nominal sub-step)."""
-    import math
-    plist = params_or_list if isinstance(params_or_list, (list, tuple)) else [params_or_list]
-    a = [1.0 - math.exp(-h / p.valve_a.tau_s) for p in plist]
-    b = [1.0 - math.exp(-h / p.valve_b.tau_s) for p in plist]
-    if isinstance(params_or_list, (list, tuple)):
-        K.alphaA, K.alphaB = np.array(a), np.array(b)
-    else:
-        K.alphaA, K.alphaB = a[0], b[0]
-
-
 class BatchPlant:
-    """N plant variants stepped together (numpy arrays of shape (N,)); same physics as
-    Plant.  All variants must share integration.substeps."""
+    """N plant variants (initial state: vehicle at rest, engine at idle, 1st gear with brake A
+    filled, at line pressure and locked, clutch B empty). ``step(ia, ib, dt_s)`` holds the
+    currents for dt_s and integrates each variant with round(dt_s / (1 ms / substeps))
+    fixed sub-steps of its own (at least one)."""
 
-    def __init__(self, params_list: Sequence[PlantParams]):
+    def __init__(self, params_list: Sequence[PlantParams], arrays: core.PlantArrays | None = None):
         self.params_list = list(params_list)
         if not self.params_list:
             raise ValueError("BatchPlant needs at least one PlantParams")
-        subs = {p.integration.substeps for p in self.params_list}
-        if len(subs) != 1:
-            raise ValueError(f"BatchPlant: all variants need the same integration.substeps, got {sorted(subs)}")
-        self._h_nom = NOMINAL_DT_S / subs.pop()
-        ds = [physics.derive(p, self._h_nom) for p in self.params_list]
-        self._K = physics.build_constants(ARRAY, ds)
-        self._S = physics.initial_state(ARRAY, self._K, ds)
-        self.n = len(ds)
+        self.arrays = arrays if arrays is not None else core.build(self.params_list)
+        self.n = len(self.params_list)
+        self._y = np.zeros((self.n, core.N_OUT))
+        self._e = np.zeros((self.n, len(core.ENERGY_FIELDS)))
 
     def select(self, keep) -> "BatchPlant":
-        """The variants at indices ``keep``, in that order, state and all: a batch drops the
-        variants it has finished with and steps on with the rest, bit for bit the same."""
+        """The variants at indices ``keep``, in that order, state and all."""
         keep = np.asarray(keep, dtype=np.int64)
-        new = BatchPlant.__new__(BatchPlant)
-        new.params_list = [self.params_list[i] for i in keep]
-        new._h_nom, new.n = self._h_nom, len(keep)
-        new._K, new._S = SimpleNamespace(), SimpleNamespace()
-        for src, dst in ((self._K, new._K), (self._S, new._S)):
-            for name, v in vars(src).items():
-                if hasattr(v, "select"):  # ArrayTable, ArrayDelay
-                    v = v.select(keep)
-                elif isinstance(v, np.ndarray) and v.shape == (self.n,):
-                    v = v[keep]
-                else:
-                    raise TypeError(f"BatchPlant.select: {name} is {type(v).__name__}{getattr(v, 'shape', '')}, "
-                                    f"expected an array of {self.n} variants")
-                setattr(dst, name, v)
-        return new
+        return BatchPlant([self.params_list[i] for i in keep], self.arrays.take(keep))
 
     def step(self, valve_a_current_a, valve_b_current_a, dt_s: float = NOMINAL_DT_S) -> BatchPlantOutputs:
-        K, S = self._K, self._S
-        n = max(1, int(round(dt_s / self._h_nom)))
-        h = dt_s / n
-        off_nominal = abs(h - self._h_nom) > 1e-12 * self._h_nom
-        if off_nominal:
-            _set_lag(K, self.params_list, h)
-        ia = np.broadcast_to(np.asarray(valve_a_current_a, dtype=float), (self.n,))
-        ib = np.broadcast_to(np.asarray(valve_b_current_a, dtype=float), (self.n,))
-        pa, pb = physics.valve_commands(ARRAY, K, ia, ib)
-        t_end = S.t + dt_s
-        for _ in range(n):
-            physics.advance(ARRAY, K, S, pa, pb, h)
-        S.t = t_end
-        if off_nominal:
-            _set_lag(K, self.params_list, self._h_nom)
+        ia = np.ascontiguousarray(np.broadcast_to(np.asarray(valve_a_current_a, dtype=float), (self.n,)))
+        ib = np.ascontiguousarray(np.broadcast_to(np.asarray(valve_b_current_a, dtype=float), (self.n,)))
+        core.step_all(*self.arrays, ia, ib, float(dt_s))
         return self.outputs()
 
     def outputs(self) -> BatchPlantOutputs:
-        d = _collect(self._K, self._S, lambda x: np.asarray(x) != 0.0,
-                     lambda x: np.asarray(x, dtype=float))
-        d = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in d.items()}
-        e = d["energy"]
-        d["energy"] = EnergyLedger(**{g.name: np.array(getattr(e, g.name), dtype=float)
-                                      for g in fields(EnergyLedger)})
-        return BatchPlantOutputs(**d)
+        a, y, e = self.arrays, self._y, self._e
+        for i in range(self.n):
+            core.outputs(a.k, a.s, i, y[i])
+            core.energy(a.k, a.s, i, e[i])
+        cols = {name: (y[:, j] != 0.0 if name in _BOOL else y[:, j].copy())
+                for j, name in enumerate(core.OUTPUT_FIELDS)}
+        ledger = EnergyLedger(**{name: e[:, j].copy() for j, name in enumerate(core.ENERGY_FIELDS)})
+        return BatchPlantOutputs(**cols, energy=ledger)
+
+
+class Plant:
+    """One vehicle (see BatchPlant). ``step(cmd, dt_s) -> PlantOutputs``; the real-time plant
+    uses ``step_raw`` and reads the output row ``y`` (core.OUTPUT_FIELDS order) instead."""
+
+    def __init__(self, params: PlantParams):
+        self.params = params
+        self.arrays = core.build([params])
+        self.y = np.zeros(core.N_OUT)
+        self._e = np.zeros(len(core.ENERGY_FIELDS))
+        core.outputs(self.arrays.k, self.arrays.s, 0, self.y)
+
+    @property
+    def t_s(self) -> float:
+        return float(self.arrays.s["t"][0])
+
+    def step_raw(self, ia: float, ib: float, dt_s: float = NOMINAL_DT_S) -> np.ndarray:
+        """Advance dt_s with the currents held; return the output row (a view, updated in place)."""
+        a = self.arrays
+        core.step(a.k, a.s, a.tx, a.ty, a.tsl, a.tn, a.dbuf, a.dpos, a.dlen, 0, float(ia), float(ib), float(dt_s))
+        core.outputs(a.k, a.s, 0, self.y)
+        return self.y
+
+    def step(self, cmd: ValveCommand, dt_s: float = NOMINAL_DT_S) -> PlantOutputs:
+        self.step_raw(cmd.valve_a_current_a, cmd.valve_b_current_a, dt_s)
+        return self.outputs()
+
+    @property
+    def state(self):
+        """The state record (plant_emulator.core.STATE_DTYPE); call evaluate() after setting it."""
+        return self.arrays.s[0]
+
+    def evaluate(self) -> None:
+        a = self.arrays
+        core.evaluate_at(a.k, a.s, a.tx, a.ty, a.tsl, a.tn, 0)
+
+    def outputs(self) -> PlantOutputs:
+        a = self.arrays
+        core.outputs(a.k, a.s, 0, self.y)
+        core.energy(a.k, a.s, 0, self._e)
+        vals = {name: (bool(v) if name in _BOOL else float(v)) for name, v in zip(core.OUTPUT_FIELDS, self.y)}
+        return PlantOutputs(**vals, energy=EnergyLedger(*(float(v) for v in self._e)))

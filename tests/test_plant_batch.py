@@ -1,5 +1,5 @@
-"""BatchPlant == N scalar Plants (same physics code path through the ops namespaces), and
-the scalar-step timing benchmark (printed, not asserted)."""
+"""BatchPlant == N scalar Plants (one compiled model, N variants or one), and the step
+timing benchmark (printed, not asserted)."""
 from __future__ import annotations
 
 import dataclasses
@@ -68,11 +68,18 @@ def test_batch_matches_scalar_plants():
     print(f"\nbatch vs scalar worst relative difference: {worst:.2e}")
 
 
-def test_batch_rejects_mixed_substeps():
+def test_batch_variants_keep_their_own_substeps():
     a = load_scenario("nominal")
     b = dataclasses.replace(a, integration=IntegrationParams(substeps=20))
-    with pytest.raises(ValueError):
-        BatchPlant([a, b])
+    batch, pa, pb = BatchPlant([a, b]), Plant(a), Plant(b)
+    cmd = pe.ValveCommand(1.0, 0.0)
+    for _ in range(400):
+        bo = batch.step(1.0, 0.0)
+        oa, ob = pa.step(cmd), pb.step(cmd)
+    assert bo.engine_speed_rad_s[0] == oa.engine_speed_rad_s and bo.engine_speed_rad_s[1] == ob.engine_speed_rad_s
+    assert oa.engine_speed_rad_s != ob.engine_speed_rad_s  # 0.1 ms and 0.05 ms sub-steps differ
+    with pytest.raises(ValueError, match="at least one"):
+        BatchPlant([])
 
 
 def test_benchmark_scalar_step_and_batch(capsys):

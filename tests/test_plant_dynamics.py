@@ -193,14 +193,12 @@ def test_torque_converter_continuity_through_coupling_and_overrun():
     run_open_loop(plant, sc, sc.end_s + 0.2)
     # throttle off: replace the driver by rebuilding is not possible mid-run, so use the
     # TC physics directly through a fresh plant with zero throttle rolling at speed:
-    from plant_emulator import physics
-    from plant_emulator._ops import SCALAR
-    S, K = plant._S, plant._K
+    S = plant.state
     tt = []
     for sr in np.linspace(0.8, 1.3, 501):
-        S.wt = sr * S.we
-        physics.evaluate(SCALAR, K, S)
-        tt.append(S.tt)
+        S["wt"] = sr * S["we"]
+        plant.evaluate()
+        tt.append(float(S["tt"]))
     tt = np.array(tt)
     assert tt[0] > 0 and tt[-1] < 0
     assert np.max(np.abs(np.diff(tt))) < 0.05 * np.max(np.abs(tt))   # no jump
@@ -237,13 +235,12 @@ def test_tie_up_both_locked_holds_gearbox():
     p = _with(load_scenario("nominal"), driver=DriverParams(throttle_pct=0.0))
     plant = Plant(p)
     # push the car: start it rolling by a short throttle-free creep on a 1st gear
-    plant._S.v = 3.0
-    plant._S.ww = 3.0 / p.vehicle.wheel_radius_m
-    plant._S.wc = plant._S.ww * p.driveline.final_drive_ratio
-    plant._S.wt = plant._S.wc * 3.0
-    from plant_emulator import physics
-    from plant_emulator._ops import SCALAR
-    physics.evaluate(SCALAR, plant._K, plant._S)
+    S = plant.state
+    S["v"] = 3.0
+    S["ww"] = 3.0 / p.vehicle.wheel_radius_m
+    S["wc"] = S["ww"] * p.driveline.final_drive_ratio
+    S["wt"] = S["wc"] * 3.0
+    plant.evaluate()
     ke0 = plant.outputs().energy.kinetic_energy_j
     outs = _run(plant, ValveCommand(1.0, 1.0), 1.5)
     both = [o for o in outs if o.brake_a_locked and o.clutch_b_locked]

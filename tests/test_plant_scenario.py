@@ -1,4 +1,4 @@
-"""Scenario loading and parameter tables (plant_emulator.scenario / params / _ops)."""
+"""Scenario loading and parameter tables (plant_emulator.scenario / params / core tables)."""
 from __future__ import annotations
 
 import math
@@ -8,7 +8,7 @@ import pytest
 
 import plant_emulator as pe
 from plant_emulator import ScenarioError, load_scenario
-from plant_emulator._ops import ARRAY, SCALAR
+from plant_emulator import core
 from plant_emulator.params import PlantParams, validate
 
 CONTRACT = {
@@ -139,11 +139,15 @@ TAB = ((0.0, 1.0, 3.0), (10.0, 20.0, 0.0))
 
 @pytest.mark.parametrize("x,y", [(-5.0, 10.0), (0.0, 10.0), (0.5, 15.0), (1.0, 20.0),
                                  (2.0, 10.0), (3.0, 0.0), (99.0, 0.0)])
-def test_table_interp_clamped_scalar_and_array(x, y):
-    assert SCALAR.interp(x, SCALAR.table([TAB])) == pytest.approx(y, abs=1e-12)
-    # array tables with different lengths per row (padding must not change values)
-    t2 = ARRAY.table([TAB, ((0.0, 10.0), (10.0, 10.0))])
-    got = ARRAY.interp(np.array([x, x]), t2)
+def test_table_interp_clamped_in_the_compiled_model(x, y):
+    # two variants whose tables differ in length (the shorter one padded in the arrays)
+    import dataclasses
+    base = PlantParams()
+    a = dataclasses.replace(base, clutch_b=dataclasses.replace(base.clutch_b, mu_slip_rad_s=TAB[0], mu=TAB[1]))
+    b = dataclasses.replace(base, clutch_b=dataclasses.replace(base.clutch_b, mu_slip_rad_s=(0.0, 10.0, 20.0, 30.0),
+                                                               mu=(10.0, 10.0, 10.0, 10.0)))
+    arr = core.build([a, b])
+    got = [core.lookup(arr.tx, arr.ty, arr.tsl, arr.tn, i, core.T_MUB, x) for i in (0, 1)]
     assert got[0] == pytest.approx(y, abs=1e-12) and got[1] == pytest.approx(10.0, abs=1e-12)
     assert np.interp(x, *TAB) == pytest.approx(y, abs=1e-12)
 

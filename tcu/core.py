@@ -1,0 +1,470 @@
+"""The TCU's logic as compiled functions over state arrays (numba), for N variants.
+
+One variant is one row of: its constants ``c`` (calibration and design model, a record; the
+controller kind is one of them), its state ``s`` (a record), its lookup tables and two
+histories (the B commands in flight, the slip for the start rate). ``step(arrays, inp, out,
+i)`` takes variant i through one sample: the real-time TCU is N = 1, a batch loops over i.
+
+The sequencer is what it is, a state machine per variant, one block per phase in phase
+order, so a variant that changes phase runs the next phase's block in the same sample:
+
+  IDLE(1st) --shift map--> FILL --fill_s--> TORQUE --torque_phase_s--> INERTIA
+  --|slip| < lockup_slip (3 samples) or time limit--> LOCKUP --lockup_ramp_s--> IDLE(2nd)
+
+Sensor faults (speeds_valid false) first: outside a shift -> FAULT, in FILL/TORQUE ->
+ABORT_RETURN, in INERTIA/LOCKUP -> ABORT_RAMP (tcu.logic has the story).
+
+The inertia phase is the paper's controller: reduced-order pressure observer (eq. 5,
+integrated exactly over the sample, tcu/observer.py), no-lurch cubic reference, the
+backstepping law with dynamic-surface filter and integral action (eqs. 9, 12, 14, 15, 26,
+tcu/slip_controller.py), the one-sample bus-delay prediction and the limit-cycle guard.
+
+The arithmetic is written operation for operation as the pure-Python logic it replaced
+(commit ddae076), so the two agree bit for bit (tests/test_parity.py).
+"""
+from __future__ import annotations
+
+import math
+from typing import NamedTuple, Sequence
+
+import numpy as np
+from numba import njit
+
+from . import observer, reference, slip_controller
+from .calibration import Calibration
+from .design_model import DesignModel
+from .phases import ControllerKind, ShiftPhase
+
+IDLE, FILL, TORQUE, INERTIA, LOCKUP, ABORT_RAMP, FAULT, ABORT_RETURN = (int(p) for p in ShiftPhase)
+SF, OFB, OFB_INT = (int(k) for k in ControllerKind)
+
+# tables
+T_MU, T_KF, T_TR, T_UP = range(4)
+
+# inputs, one row per variant
+INPUT_FIELDS = ("t_s", "turbine_speed_rad_s", "clutch_b_slip_rad_s", "engine_speed_rad_s", "output_speed_rad_s",
+                "throttle_pct", "engine_torque_nm", "pressure_b_kpa", "speeds_valid")
+I = {n: j for j, n in enumerate(INPUT_FIELDS)}
+# outputs, one row per variant (TcuOutputs' fields, phase and flags as numbers)
+OUTPUT_FIELDS = ("valve_a_current_a", "valve_b_current_a", "current_gear", "target_gear", "shift_phase",
+                 "slip_ref_rad_s", "slip_error_rad_s", "pressure_b_est_kpa", "pressure_b_des_kpa", "integral_state",
+                 "fault_speed", "shift_inhibit", "shift_aborted", "loop_gain_scale")
+O = {n: j for j, n in enumerate(OUTPUT_FIELDS)}
+
+_CONST_FLOATS = (
+    "T", "gamma", "one_plus_gamma", "c11", "c13", "c14", "c21", "c23", "c24", "rna_b", "rn_fs_b", "a22", "b2",
+    "a1", "mu_min", "final_drive", "wheel_radius", "road_const", "road_quad", "pump_exponent",
+    "l1", "l2", "k1", "k2", "h", "tau2", "alpha", "u_min", "u_max", "x2_max", "ref_duration",
+    "hold_a", "fast_fill_current", "fast_fill_s", "fill_s", "fill_hold_margin", "torque_phase_s", "overlap",
+    "a_release_margin", "flare_threshold", "flare_integral", "flare_proportional", "lockup_slip", "lockup_ramp_s",
+    "inertia_overrun_s", "valve_gain", "valve_phi", "kiss_b", "r_b", "n_b", "a_b", "kiss_a", "r_a", "n_a", "a_a",
+    "mu_a_static", "osc_threshold", "osc_blank", "osc_a_hp", "osc_a_env", "detune_rate", "detune_floor",
+)
+_CONST_INTS = ("kind", "integral", "delay", "window", "predict", "without_flare", "handover_engine")
+CONST_DTYPE = np.dtype([(n, np.float64) for n in _CONST_FLOATS] + [(n, np.int64) for n in _CONST_INTS])
+
+_STATE_FLOATS = (
+    "phase_t0", "u_a", "u_b", "ramp_from", "flare_int", "osc_lp", "osc_lp2", "osc_env", "gain_scale",
+    "z_hat", "p_wt", "p_x1", "p_f1", "p_f2", "p_g1", "p_g2",
+    "x0", "v0", "c2", "c3",
+    "chi", "x2d", "e1", "e2", "x2_bar", "x2d_t", "x2d_dot", "chi_t", "u_raw", "u_t",
+)
+_STATE_INTS = ("gear", "target_gear", "phase", "shift_aborted", "lock_count", "engaged", "has_prev",
+               "initialized", "frozen", "saturated", "uh_pos", "sh_start", "sh_count")
+STATE_DTYPE = np.dtype([(n, np.float64) for n in _STATE_FLOATS] + [(n, np.int64) for n in _STATE_INTS])
+
+
+class TcuArrays(NamedTuple):
+    """N TCU variants: constants, state, tables (x, y, length) and the two histories."""
+    c: np.ndarray    # (N,) CONST_DTYPE
+    s: np.ndarray    # (N,) STATE_DTYPE
+    tx: np.ndarray   # (N, 4, L)
+    ty: np.ndarray   # (N, 4, L)
+    tn: np.ndarray   # (N, 4) int64
+    uh: np.ndarray   # (N, delay + 1) valve-B commands, a ring (oldest at s.uh_pos)
+    sh: np.ndarray   # (N, window + 1) slip for the start rate, a ring (s.sh_start, s.sh_count)
+
+    def take(self, rows) -> "TcuArrays":
+        return TcuArrays(*(a[rows] for a in self))
+
+
+def constants(cal: Calibration, kind: ControllerKind) -> dict:
+    """The constants record of one variant, as a dict (Python floats as the logic used them)."""
+    m = DesignModel.from_calibration(cal)
+    sc, sh, v = cal.slip_controller, cal.shift, cal.valve
+    T = cal.timing.sample_s
+    integral = kind is ControllerKind.OFB_INT
+    cb, ca = cal.clutch_b, cal.brake_a
+    return dict(
+        T=T, gamma=cal.design_model.gamma, one_plus_gamma=1.0 + cal.design_model.gamma,
+        c11=m.c11, c13=m.c13, c14=m.c14, c21=m.c21, c23=m.c23, c24=m.c24, rna_b=m.rna_b_m3, rn_fs_b=m.rn_fs_b_nm,
+        a22=m.a22_per_s, b2=m.b2_kpa_per_a_s, a1=m.a1, mu_min=m.mu_min, final_drive=m.final_drive_ratio,
+        wheel_radius=m.wheel_radius_m, road_const=m.road_force_const_n, road_quad=m.road_force_quad_n_per_m2_s2,
+        # (w_e / K)^2 with the exponent read at run time: a literal 2 would let the compiler
+        # turn C pow() into w*w, which differs from it in the last bit now and then
+        pump_exponent=2.0,
+        l1=cal.observer.l1, l2=cal.observer.l2,
+        k1=sc.kappa1_per_s if integral else sc.kappa1_without_integral_per_s, k2=sc.kappa2_per_s,
+        h=sc.h_per_s2 if integral else 0.0, tau2=sc.tau2_s, alpha=1.0 - math.exp(-T / sc.tau2_s),
+        u_min=v.current_min_a, u_max=v.current_max_a, x2_max=min(sc.pressure_des_max_kpa, v.line_pressure_kpa),
+        ref_duration=cal.reference.duration_s,
+        hold_a=sh.hold_a_current_a, fast_fill_current=sh.fast_fill_current_a, fast_fill_s=sh.fast_fill_s,
+        fill_s=sh.fill_s, fill_hold_margin=sh.fill_hold_margin_kpa, torque_phase_s=sh.torque_phase_s,
+        overlap=sh.b_torque_overlap, a_release_margin=sh.a_release_margin, flare_threshold=sh.flare_threshold_rad_s,
+        flare_integral=sh.flare_integral_kpa_per_rad, flare_proportional=sh.flare_proportional_kpa_s_per_rad,
+        lockup_slip=sh.lockup_slip_rad_s, lockup_ramp_s=sh.lockup_ramp_s, inertia_overrun_s=sh.inertia_overrun_s,
+        valve_gain=v.gain_kpa_per_a, valve_phi=math.exp(-T / v.tau_cv_s),
+        kiss_b=cb.kiss_pressure_kpa, r_b=cb.radius_m, n_b=cb.surfaces, a_b=cb.piston_area_m2,
+        kiss_a=ca.kiss_pressure_kpa, r_a=ca.radius_m, n_a=ca.surfaces, a_a=ca.piston_area_m2,
+        mu_a_static=ca.mu_static,
+        osc_threshold=sc.oscillation_threshold_a, osc_blank=sc.oscillation_blank_s,
+        osc_a_hp=1.0 - math.exp(-sc.oscillation_highpass_rad_s * T),
+        osc_a_env=1.0 - math.exp(-sc.oscillation_envelope_rad_s * T),
+        detune_rate=sc.detune_rate_per_s, detune_floor=sc.detune_min if integral else sc.detune_min_without_integral,
+        kind=int(kind), integral=int(integral), delay=cal.timing.actuation_delay_samples,
+        window=max(1, round(cal.reference.start_rate_window_s / T)), predict=int(sc.predict_bus_delay),
+        without_flare=int(cal.reference.start_rate_without_flare), handover_engine=int(sh.handover_uses_engine_torque),
+    )
+
+
+def _tables(cal: Calibration) -> list[tuple[tuple[float, ...], tuple[float, ...]]]:
+    tc = cal.torque_converter
+    return [(cal.clutch_b.mu_slip_rad_s, cal.clutch_b.mu), (tc.speed_ratio, tc.k_factor_rad_s_per_sqrt_nm),
+            (tc.torque_ratio_sr, tc.torque_ratio), (cal.shift.upshift_throttle_pct, cal.shift.upshift_speed_kmh)]
+
+
+def build(cals: Sequence[Calibration], kinds: Sequence[ControllerKind]) -> TcuArrays:
+    """Arrays for the variants (calibration and controller kind each), at power-on."""
+    n = len(cals)
+    if n != len(kinds):
+        raise ValueError(f"tcu: {n} calibrations but {len(kinds)} controller kinds")
+    consts = [constants(c, k) for c, k in zip(cals, kinds)]
+    c = np.zeros(n, CONST_DTYPE)
+    for i, d in enumerate(consts):
+        for name in CONST_DTYPE.names:
+            c[name][i] = d[name]
+    tabs = [_tables(cal) for cal in cals]
+    L = max(len(x) for t in tabs for x, _ in t)
+    tx, ty, tn = np.zeros((n, 4, L)), np.zeros((n, 4, L)), np.zeros((n, 4), np.int64)
+    for i, t in enumerate(tabs):
+        for j, (x, y) in enumerate(t):
+            tx[i, j, :len(x)], ty[i, j, :len(y)], tn[i, j] = x, y, len(x)
+    uh = np.zeros((n, max(d["delay"] for d in consts) + 1))
+    sh = np.zeros((n, max(d["window"] for d in consts) + 1))
+    arrays = TcuArrays(c, np.zeros(n, STATE_DTYPE), tx, ty, tn, uh, sh)
+    for i in range(n):
+        power_on(arrays.c, arrays.s, arrays.uh, arrays.sh, i)
+    return arrays
+
+
+def set_kind(arrays: TcuArrays, rows, cal: Calibration, kind: ControllerKind) -> None:
+    """Make variants ``rows`` controller ``kind`` from here (the kind's own constants). Before
+    the inertia phase no state depends on the kind, so a launch can be handed to any."""
+    d = constants(cal, kind)
+    for name in CONST_DTYPE.names:
+        arrays.c[name][rows] = d[name]
+
+
+# --- compiled logic ----------------------------------------------------------------------
+@njit(cache=True, inline="always")
+def _interp(x, tx, ty, tn, j):
+    """Table j at x, linear between breakpoints and clamped beyond (NaN stays NaN)."""
+    n = tn[j]
+    if x <= tx[j, 0]:
+        return ty[j, 0]
+    if x >= tx[j, n - 1]:
+        return ty[j, n - 1]
+    if x != x:
+        return x
+    lo, hi = 0, n
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if x < tx[j, mid]:
+            hi = mid
+        else:
+            lo = mid + 1
+    x0, x1 = tx[j, lo - 1], tx[j, lo]
+    f0, f1 = ty[j, lo - 1], ty[j, lo]
+    return f0 + (f1 - f0) * (x - x0) / (x1 - x0)
+
+
+@njit(cache=True, inline="always")
+def _max(a, b):
+    return a if a > b else b
+
+
+@njit(cache=True, inline="always")
+def _min(a, b):
+    return a if a < b else b
+
+
+@njit(cache=True, inline="always")
+def _clip(x, lo, hi):
+    return lo if x < lo else hi if x > hi else x
+
+
+@njit(cache=True)
+def power_on(C, S, UH, SH, i):
+    """Variant i at power-on: 1st gear, brake A held, clutch B empty, observer open loop."""
+    c, s = C[i], S[i]
+    s.gear = 1
+    s.target_gear = 1
+    s.phase = IDLE
+    s.phase_t0 = 0.0
+    s.shift_aborted = 0
+    s.u_a = c.hold_a
+    s.u_b = 0.0
+    s.lock_count = 0
+    s.ramp_from = 0.0
+    s.flare_int = 0.0
+    s.osc_lp = 0.0
+    s.osc_lp2 = 0.0
+    s.osc_env = 0.0
+    s.gain_scale = 1.0
+    s.z_hat = 0.0
+    s.engaged = 0
+    s.has_prev = 0
+    s.x0 = 0.0
+    s.v0 = 0.0
+    s.c2 = 0.0
+    s.c3 = 0.0
+    s.chi = 0.0
+    s.x2d = 0.0
+    s.initialized = 0
+    s.frozen = 0
+    UH[i, :] = 0.0
+    s.uh_pos = 0
+    s.sh_start = 0
+    s.sh_count = 0
+
+
+@njit(cache=True, inline="always")
+def _current_for_kpa(c, p):
+    return _clip(p / c.valve_gain, c.u_min, c.u_max)
+
+
+@njit(cache=True, inline="always")
+def _b_pressure_for_torque(c, torque, mu):
+    return c.kiss_b + _max(torque, 0.0) / (mu * c.r_b * c.n_b * c.a_b * 1000.0)
+
+
+@njit(cache=True, inline="always")
+def _a_pressure_for_torque(c, torque):
+    return c.kiss_a + _max(torque, 0.0) / (c.mu_a_static * c.r_a * c.n_a * c.a_a * 1000.0)
+
+
+@njit(cache=True)
+def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
+    """Variant i through one sample: inputs inp[i] (INPUT_FIELDS), outputs into out[i]."""
+    c, s = C[i], S[i]
+    tx, ty, tn = TX[i], TY[i], TN[i]
+    uh, sh = UH[i], SH[i]
+    row = inp[i]
+    t = row[0]
+    wt_in = row[1]
+    x1 = row[2]
+    we_in = row[3]
+    w_out = row[4]
+    throttle = row[5]
+    te_in = row[6]
+    p_true = row[7]
+    valid = row[8] != 0.0
+    T = c.T
+
+    # design-model terms from the lookup tables
+    mu = _max(_interp(abs(x1), tx, ty, tn, T_MU), c.mu_min)
+    we = _max(we_in, 1.0)
+    sr = _clip(wt_in / we, 0.0, 1.0)
+    tt = _interp(sr, tx, ty, tn, T_TR) * (we / _interp(sr, tx, ty, tn, T_KF)) ** c.pump_exponent
+    v = w_out / c.final_drive * c.wheel_radius
+    tl = (c.road_const + c.road_quad * v * v) * c.wheel_radius / c.final_drive
+    # slip history for the start rate (with brake A's backward turning taken out)
+    hist_x = _min(x1, wt_in / c.one_plus_gamma) if c.without_flare else x1
+    w1 = sh.shape[0] if c.window + 1 > sh.shape[0] else c.window + 1
+    if s.sh_count < w1:
+        sh[(s.sh_start + s.sh_count) % w1] = hist_x
+        s.sh_count += 1
+    else:
+        sh[s.sh_start] = hist_x
+        s.sh_start = (s.sh_start + 1) % w1
+
+    # observer first: it advances to this sample with the current that acted over the
+    # last one (our command from delay+1 ticks ago: the oldest in the history)
+    nh = c.delay + 1
+    f1, f2 = observer.f1_f2(c, mu, tt, tl)
+    z_hat = observer.update(c, s, wt_in, x1, mu, f1, f2, uh[s.uh_pos])
+
+    # sensor faults and recovery, before the sequence
+    ph = s.phase
+    if not valid:
+        if ph == FILL or ph == TORQUE:
+            s.shift_aborted = 1
+            s.target_gear = 1
+            s.engaged = 0
+            s.phase, s.phase_t0 = ABORT_RETURN, t
+        elif ph == INERTIA or ph == LOCKUP:
+            s.shift_aborted = 1 if ph == INERTIA else 0   # a fault in lock-up aborts nothing
+            s.ramp_from = s.u_b
+            s.phase, s.phase_t0 = ABORT_RAMP, t
+        elif ph == IDLE:
+            s.phase, s.phase_t0 = FAULT, t
+    elif ph == FAULT or ph == ABORT_RETURN or (ph == ABORT_RAMP and s.gear == 2):
+        s.phase, s.phase_t0 = IDLE, t
+
+    t_in = t - s.phase_t0
+    ref = 0.0
+    x2d = 0.0
+    u_a, u_b = s.u_a, s.u_b
+
+    # IDLE: hold the gear; in 1st, the shift map starts the upshift
+    if s.phase == IDLE:
+        first = s.gear == 1
+        u_a = c.hold_a if first else 0.0
+        u_b = 0.0 if first else c.u_max
+        v_kmh = w_out / c.final_drive * c.wheel_radius * 3.6
+        if first and valid and v_kmh >= _interp(throttle, tx, ty, tn, T_UP):
+            s.target_gear = 2
+            s.shift_aborted = 0
+            s.phase, s.phase_t0 = FILL, t
+            t_in = 0.0
+
+    # hand-over torque: the engine's reported torque x the converter torque ratio
+    if c.handover_engine:
+        tt_ho = _interp(sr, tx, ty, tn, T_TR) * _max(te_in, 0.0)
+    else:
+        tt_ho = tt
+
+    # FILL: fast fill, then hold just above the kiss point; A lowered to a margin
+    if s.phase == FILL:
+        u_a = _current_for_kpa(c, _a_pressure_for_torque(c, c.a_release_margin * tt_ho / c.gamma))
+        hold_b = _current_for_kpa(c, c.kiss_b + c.fill_hold_margin)
+        u_b = c.fast_fill_current if t_in < c.fast_fill_s else hold_b
+        if t_in >= c.fill_s:
+            s.phase, s.phase_t0 = TORQUE, t
+            s.flare_int = 0.0
+            t_in = 0.0
+
+    # TORQUE: B's torque ramps up to overlap x turbine torque, A follows what is left;
+    # a flare (brake A's ring turning backwards) adds to B and stops A's release
+    if s.phase == TORQUE:
+        r = _min(t_in / c.torque_phase_s, 1.0)
+        tb = r * c.overlap * tt_ho
+        ring = wt_in - c.one_plus_gamma * x1
+        flare = _max(-ring - c.flare_threshold, 0.0)
+        s.flare_int = s.flare_int + flare * T
+        p_flare = c.flare_integral * s.flare_int + c.flare_proportional * flare
+        ub_t = _current_for_kpa(c, _max(_b_pressure_for_torque(c, tb, mu), c.kiss_b + c.fill_hold_margin) + p_flare)
+        ta = c.a_release_margin * _max(tt_ho - tb, 0.0) / c.gamma
+        ua_t = _current_for_kpa(c, _a_pressure_for_torque(c, ta)) if r < 1.0 else 0.0
+        u_a = _max(ua_t, s.u_a) if (flare > 0.0 and r < 1.0) else ua_t
+        u_b = ub_t
+        if r >= 1.0:
+            # inertia-phase start: the cubic from the slip and its rate over the window
+            first_x = sh[s.sh_start]
+            last_x = sh[(s.sh_start + s.sh_count - 1) % w1]
+            v0 = (last_x - first_x) / ((s.sh_count - 1) * T) if s.sh_count > 1 else 0.0 * x1
+            reference.start(c, s, x1, v0)
+            slip_controller.reset(s)   # integral reset at the inertia-phase start
+            s.engaged = 1        # the observer runs eq. (5) from here
+            s.osc_lp = s.u_b
+            s.osc_lp2 = 0.0
+            s.osc_env = 0.0
+            s.gain_scale = 1.0
+            s.lock_count = 0
+            s.phase, s.phase_t0 = INERTIA, t
+            t_in = 0.0
+
+    # INERTIA: the paper's controller tracks the no-lurch reference to lock-up
+    if s.phase == INERTIA:
+        ref_i, ref_dot_i, _ = reference.evaluate(c, s, t_in)
+        if c.kind == SF:
+            if p_true != p_true:
+                raise ValueError("controller sf needs the true clutch-B pressure (PLANT_Truth.PressureB), got none")
+            x2 = p_true
+        else:
+            x2 = z_hat
+        x1c, x2c, ref_c, ref_dot_c = x1, x2, ref_i, ref_dot_i
+        if c.predict and c.delay:
+            # slip and pressure when the command computed now starts to act: the commands
+            # already in flight drive the nominal valve model, the slip follows eq. (7a)
+            phi_v = c.valve_phi
+            p, x1p = x2, x1
+            for j in range(1, nh):
+                u = uh[(s.uh_pos + j) % nh]
+                p_next = phi_v * p + (1.0 - phi_v) * c.valve_gain * u
+                x1p = x1p + T * (c.a1 * mu * 0.5 * (p + p_next) + f2)
+                p = p_next
+            x1c, x2c = x1p, p
+            ref_c, ref_dot_c, _ = reference.evaluate(c, s, t_in + c.delay * T)
+        # limit-cycle guard: lower kappa2 while the commanded current rings
+        if c.osc_threshold:
+            hp1 = s.u_b - s.osc_lp   # two first-order high-passes: a ramp passes neither
+            s.osc_lp = s.osc_lp + c.osc_a_hp * hp1
+            hp = hp1 - s.osc_lp2
+            s.osc_lp2 = s.osc_lp2 + c.osc_a_hp * hp
+            s.osc_env = s.osc_env + c.osc_a_env * (abs(hp) - s.osc_env)
+            if t_in >= c.osc_blank and s.osc_env > c.osc_threshold:
+                s.gain_scale = _max(s.gain_scale - c.detune_rate * T, c.detune_floor)
+        u_i = slip_controller.law(c, s, x1c, ref_c, ref_dot_c, mu, f2, x2c, s.gain_scale)
+        x2d = s.x2d_t
+        u_a = 0.0
+        u_b = u_i
+        ref = ref_i
+        s.lock_count = s.lock_count + 1 if x1 <= c.lockup_slip else 0
+        if s.lock_count >= 3 or t_in >= c.ref_duration + c.inertia_overrun_s:
+            s.frozen = 1         # integral stops at lock-up
+            s.engaged = 0        # locked: the slip model no longer holds; valve model from here
+            s.ramp_from = u_b
+            s.gear = 2
+            s.phase, s.phase_t0 = LOCKUP, t
+            t_in = 0.0
+
+    # LOCKUP ramps B to full; ABORT_RAMP does the same, three times slower, open loop
+    ph = s.phase
+    if ph == LOCKUP or ph == ABORT_RAMP:
+        if ph == LOCKUP:
+            r = _min(t_in / c.lockup_ramp_s, 1.0)
+        else:
+            r = _min(t_in / (3 * c.lockup_ramp_s), 1.0)
+        u_a = 0.0
+        u_b = s.ramp_from + r * (c.u_max - s.ramp_from)
+        if r >= 1.0:
+            s.gear = 2
+            if ph == LOCKUP or valid:
+                s.phase, s.phase_t0 = IDLE, t
+            else:
+                s.phase, s.phase_t0 = FAULT, t
+    if s.phase == ABORT_RETURN:
+        u_a, u_b = c.hold_a, 0.0
+    if s.phase == FAULT:
+        first = s.gear == 1
+        u_a = c.hold_a if first else 0.0
+        u_b = 0.0 if first else c.u_max
+    if s.phase == IDLE:
+        s.target_gear = s.gear
+
+    s.u_a, s.u_b = u_a, u_b
+    uh[s.uh_pos] = u_b           # the newest replaces the oldest
+    s.uh_pos = (s.uh_pos + 1) % nh
+    o = out[i]
+    in_inertia = s.phase == INERTIA
+    o[0] = u_a
+    o[1] = u_b
+    o[2] = s.gear
+    o[3] = s.target_gear
+    o[4] = s.phase
+    o[5] = ref if in_inertia else 0.0
+    o[6] = x1 - ref if in_inertia else 0.0
+    o[7] = z_hat
+    o[8] = x2d if in_inertia else 0.0
+    o[9] = s.chi_t if in_inertia else 0.0
+    o[10] = 0.0 if valid else 1.0
+    o[11] = 1.0 if (s.phase == FAULT or s.phase == ABORT_RETURN) else 0.0
+    o[12] = s.shift_aborted
+    o[13] = s.gain_scale
+
+
+@njit(cache=True)
+def step_all(C, S, TX, TY, TN, UH, SH, inp, out):
+    for i in range(C.shape[0]):
+        step(C, S, TX, TY, TN, UH, SH, inp, out, i)
