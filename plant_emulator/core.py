@@ -84,7 +84,8 @@ OUTPUT_FIELDS = ("t_s", "throttle_pct", "engine_speed_rad_s", "engine_torque_nm"
                  "vehicle_accel_m_s2", "clutch_b_power_w", "valves_deenergized")
 ENERGY_FIELDS = ("engine_work_j", "tc_loss_j", "brake_a_loss_j", "clutch_b_loss_j", "shaft_damping_loss_j",
                  "tire_slip_loss_j", "road_load_work_j", "potential_energy_j", "kinetic_energy_j")
-Y = {name: j for j, name in enumerate(OUTPUT_FIELDS)}
+# column index of each output by name, a constant the compiled code can read (Y.t_s == 0)
+Y = NamedTuple("OutputIndex", [(name, int) for name in OUTPUT_FIELDS])(*range(len(OUTPUT_FIELDS)))
 N_OUT = len(OUTPUT_FIELDS)
 
 

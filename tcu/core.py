@@ -44,12 +44,12 @@ T_MU, T_KF, T_TR, T_UP = range(4)
 # inputs, one row per variant
 INPUT_FIELDS = ("t_s", "turbine_speed_rad_s", "clutch_b_slip_rad_s", "engine_speed_rad_s", "output_speed_rad_s",
                 "throttle_pct", "engine_torque_nm", "pressure_b_kpa", "speeds_valid")
-I = {n: j for j, n in enumerate(INPUT_FIELDS)}
+I = NamedTuple("InputIndex", [(n, int) for n in INPUT_FIELDS])(*range(len(INPUT_FIELDS)))
 # outputs, one row per variant (TcuOutputs' fields, phase and flags as numbers)
 OUTPUT_FIELDS = ("valve_a_current_a", "valve_b_current_a", "current_gear", "target_gear", "shift_phase",
                  "slip_ref_rad_s", "slip_error_rad_s", "pressure_b_est_kpa", "pressure_b_des_kpa", "integral_state",
                  "fault_speed", "shift_inhibit", "shift_aborted", "loop_gain_scale")
-O = {n: j for j, n in enumerate(OUTPUT_FIELDS)}
+O = NamedTuple("OutputIndex", [(n, int) for n in OUTPUT_FIELDS])(*range(len(OUTPUT_FIELDS)))
 
 _CONST_FLOATS = (
     "T", "gamma", "one_plus_gamma", "c11", "c13", "c14", "c21", "c23", "c24", "rna_b", "rn_fs_b", "a22", "b2",
