@@ -22,7 +22,7 @@ import ipaddress
 import os
 import random
 from pathlib import Path
-from typing import Any, Mapping, NamedTuple
+from typing import Any, Iterable, Mapping, NamedTuple
 
 import can
 from can.interfaces.udp_multicast import UdpMulticastBus
@@ -83,13 +83,21 @@ def own_ids(node_name: str, db: Database | None = None) -> frozenset[int]:
     return frozenset(m.frame_id for m in db.messages if node_name in m.senders)
 
 
-def receive_filters(node_name: str, db: Database | None = None) -> list[dict[str, Any]]:
-    """python-can ``can_filters`` passing every DBC frame not sent by `node_name`."""
+def receive_filters(node_name: str, db: Database | None = None,
+                    receives: Iterable[str] | None = None) -> list[dict[str, Any]]:
+    """python-can ``can_filters`` passing the DBC frames `node_name` receives: the messages
+    ``receives`` (default: every message it does not send itself). SocketCAN and most
+    hardware filter in the kernel or the controller; python-can filters in software else."""
     db = db or load_database()
     own = own_ids(node_name, db)
+    wanted = None if receives is None else set(receives)
+    if wanted is not None:
+        unknown = sorted(wanted - {m.name for m in db.messages})
+        if unknown:
+            raise ValueError(f"receive filter of {node_name}: {unknown[0]!r} is not a message of the DBC")
     return [{"can_id": m.frame_id, "can_mask": 0x1FFFFFFF if m.is_extended_frame else 0x7FF,
              "extended": m.is_extended_frame}
-            for m in db.messages if m.frame_id not in own]
+            for m in db.messages if m.frame_id not in own and (wanted is None or m.name in wanted)]
 
 
 def _options(args_or_kwargs: argparse.Namespace | Mapping[str, Any] | None) -> dict[str, Any]:
@@ -149,10 +157,12 @@ def _python_can_config() -> dict[str, Any] | None:
 
 def open_bus(args_or_kwargs: argparse.Namespace | Mapping[str, Any] | None = None, *,
              default_group: UdpGroup | tuple[str, int] | None = None,
-             node: str | None = None) -> tuple[can.BusABC, str]:
+             node: str | None = None, receives: Iterable[str] | None = None) -> tuple[can.BusABC, str]:
     """Open the bus (choice in module doc); return it and a one-line description.
 
-    `node`: install receive filters so this node never sees its own frames (see module doc).
+    `node`: install receive filters for the messages this node receives (``receives``,
+    default: all it does not send), so it never sees its own frames where the bus filters
+    in the kernel or the controller (see module doc; dbc.node.io drops the rest).
     """
     opts = _options(args_or_kwargs)
     kwargs: dict[str, Any]
@@ -185,7 +195,7 @@ def open_bus(args_or_kwargs: argparse.Namespace | Mapping[str, Any] | None = Non
         kwargs["hop_limit"] = opts["udp_hop_limit"]
         kwargs["fd"] = False
     if node is not None:
-        kwargs["can_filters"] = receive_filters(node)
+        kwargs["can_filters"] = receive_filters(node, receives=receives)
     where = f"interface={kwargs.get('interface', '(python-can config)')} " \
             f"channel={kwargs.get('channel', '(python-can config)')}"
     try:

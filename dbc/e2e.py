@@ -2,7 +2,9 @@
 
 Layout: byte 0 = CRC-8/AUTOSAR (poly 0x2F) over bytes 1..n-1 followed by the one-byte data ID,
 exactly ``cantools.autosar.compute_profile2_crc(payload, data_id)``; byte 1 low nibble = alive
-counter 0..15. Each message has a single data ID, the DBC message attribute ``E2EDataID``
+counter 0..15. ``profile2_crc`` computes that same CRC from a byte table: cantools' helper runs
+crccheck's bit loop, ~8 us a frame, and the 1 ms loop protects or checks two or three frames a
+tick (tests/test_e2e.py checks the two equal for every data ID). Each message has a single data ID, the DBC message attribute ``E2EDataID``
 (cantools only fills ``Message.autosar.e2e`` from ARXML, so the DBC attribute is read here).
 
 Receiver policy (``E2EMonitor``), decided here and relied on by tcu/ and plant_emulator/:
@@ -30,7 +32,6 @@ import enum
 import math
 from dataclasses import dataclass
 
-from cantools.autosar import compute_profile2_crc
 from cantools.database.can import Message
 
 E2E_ATTRIBUTE = "E2EDataID"
@@ -46,6 +47,7 @@ __all__ = [
     "E2EStatus",
     "data_id_of",
     "is_protected",
+    "profile2_crc",
 ]
 
 
@@ -55,6 +57,29 @@ class E2EStatus(str, enum.Enum):
     OK = "ok"
     CRC_ERROR = "crc_error"
     COUNTER_ERROR = "counter_error"
+
+
+def _crc8_table(poly: int = 0x2F) -> tuple[int, ...]:
+    table = []
+    for i in range(256):
+        c = i
+        for _ in range(8):
+            c = ((c << 1) ^ poly) & 0xFF if c & 0x80 else (c << 1) & 0xFF
+        table.append(c)
+    return tuple(table)
+
+
+_CRC8H2F = _crc8_table()
+
+
+def profile2_crc(payload: bytes, data_id: int) -> int:
+    """CRC-8/AUTOSAR (0x2F, init and xor-out 0xFF) over payload[1:] + data_id: the value of
+    cantools.autosar.compute_profile2_crc(payload, data_id) for payloads of 2+ bytes."""
+    t = _CRC8H2F
+    crc = 0xFF
+    for b in payload[1:]:
+        crc = t[crc ^ b]
+    return t[crc ^ data_id] ^ 0xFF
 
 
 def data_id_of(message: Message) -> int | None:
@@ -104,7 +129,7 @@ class E2EProtector:
                 f"E2E protect {self.name or 'payload'}: expected at least 2 bytes, got {len(payload)}")
         data = bytearray(payload)
         data[1] = (data[1] & 0xF0) | self.counter
-        data[0] = compute_profile2_crc(bytes(data), self.data_id)
+        data[0] = profile2_crc(data, self.data_id)
         self.counter = (self.counter + 1) % COUNTER_MODULO
         return bytes(data)
 
@@ -182,8 +207,7 @@ class E2EMonitor:
         self._update_timeout(now_s)
         c = self._counts
         c.received += 1
-        crc = compute_profile2_crc(bytes(payload), self.data_id)
-        if crc is None or crc != payload[0]:
+        if len(payload) < 2 or profile2_crc(payload, self.data_id) != payload[0]:
             c.crc_errors += 1
             self._crc_since_reference += 1
             self._crc_since_pending += 1

@@ -248,3 +248,12 @@ def simulate(params: PlantParams, cal: Calibration, controller: ControllerKind |
     res = run_cases([params], cal, [controller], options)[0][0]
     res.record.meta["shift_completed"] = res.shift_completed
     return res.record
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) the driver and the cores it calls."""
+    from plant_emulator.params import PlantParams
+    for dtype in (np.float64, np.float32):
+        run_cases([PlantParams()], Calibration(), ["ofb-int"], SimOptions(max_duration_s=0.002), dtype)
+        run_cases([PlantParams()], Calibration(), ["ofb-int"],
+                  SimOptions(max_duration_s=0.002, record_pre_s=0.001, record_cap_s=0.001), dtype)

@@ -34,9 +34,11 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -147,8 +149,24 @@ def _self_argv(args) -> list[str]:
     return argv
 
 
+def compile_cores() -> None:
+    """Compile the plant's and the TCU's cores (or load them from numba's cache) here, once,
+    before any node starts: the nodes then load them from the cache at start-up, and a
+    fresh clone's first run compiles in one process instead of two side by side."""
+    from plant_emulator import core as plant_core
+    from tcu import core as tcu_core
+    t0 = time.monotonic()
+    plant_core.warm_up()
+    tcu_core.warm_up()
+    if time.monotonic() - t0 > 3.0:
+        print(f"tcu-hil run: compiled the plant and TCU cores in {time.monotonic() - t0:.0f} s "
+              "(cached for later runs)", flush=True)
+
+
 def run(args) -> int:
     _validate(args)
+    if not args.inside_netns:
+        compile_cores()
     desc, env, bus_argv, wants_netns = choose_bus(args)
     if wants_netns and not args.inside_netns and not args.no_netns:
         reason = "not root" if os.geteuid() != 0 else netns_unavailable_reason()
@@ -194,10 +212,29 @@ def _run_in_netns(args, env) -> int:
 
 
 # --- the run -----------------------------------------------------------------------------
+# What a run writes into the user's folder; the nodes' own records go to NODES_DIR under it.
+OUTPUTS = ("trace.log", "summary.json", "shift.png")
+NODES_DIR = "nodes"
+# Files an older version left in the output folder (cleared at start, never written now).
+_LEGACY = ("tcu.npz", "plant.npz", "tcu.json", "plant.json", "recorder.json", "injector.json", "tcu.log",
+           "plant.log", "recorder.log", "injector.log", "tcu.restart.log", "plant.restart.log", "tcu.pid",
+           "plant.pid", "recorder.pid", "injector.pid", ".go", "restart-tcu", "restart-plant")
+
+
+def clear_outputs(out: Path) -> None:
+    """Remove what an earlier run left (its outputs, its nodes' records), so nothing stale
+    survives a run that fails or is killed half way."""
+    for name in OUTPUTS + _LEGACY:
+        (out / name).unlink(missing_ok=True)
+    shutil.rmtree(out / NODES_DIR, ignore_errors=True)
+
+
 class HilRun:
     def __init__(self, args, bus_argv: list[str], bus_desc: str) -> None:
         self.args, self.bus_argv, self.bus_desc = args, bus_argv, bus_desc
         self.out = Path(args.out)
+        self.nodes = self.out / NODES_DIR
+        self.work: Path | None = None  # ready/go/pid/restart files: a private temporary folder
         self.procs: dict[str, subprocess.Popen] = {}
         self.logs: dict[str, object] = {}
         self.log_names: dict[str, str] = {}
@@ -208,29 +245,26 @@ class HilRun:
         self.restarted: set[str] = set()
         self.end_at: float | None = None
 
-    def _spawn(self, name: str, module: str, argv: list[str], log_name: str | None = None,
-               wait: bool = True) -> subprocess.Popen:
-        """Start a node; wait (unless `wait` is False: then _wait_ready) until its bus is open."""
-        ready = self.out / f".{name}.ready"
+    def _spawn(self, name: str, module: str, argv: list[str], log_name: str | None = None) -> subprocess.Popen:
+        """Start a node; _wait_ready() then waits until its bus is open."""
+        ready = self.work / f"{name}.ready"
         ready.unlink(missing_ok=True)
         log_name = log_name or name
         old = self.logs.get(name)
         if old is not None:
             old.close()
-        log = open(self.out / f"{log_name}.log", "w")
+        log = open(self.nodes / f"{log_name}.log", "w")
         self.logs[name] = log
         self.log_names[name] = log_name
         self.argvs[name] = (module, argv)
         p = subprocess.Popen([sys.executable, "-m", module, *argv, "--ready-file", str(ready), *self.bus_argv],
                              stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
         self.procs[name] = p
-        (self.out / f"{name}.pid").write_text(f"{p.pid}\n")
-        if wait:
-            self._wait_ready(name)
+        (self.work / f"{name}.pid").write_text(f"{p.pid}\n")
         return p
 
     def _wait_ready(self, name: str) -> None:
-        p, ready = self.procs[name], self.out / f".{name}.ready"
+        p, ready = self.procs[name], self.work / f"{name}.ready"
         ready_s = _ready_timeout_s()
         t_end = time.monotonic() + ready_s
         while not ready.exists():
@@ -243,7 +277,7 @@ class HilRun:
 
     def _tail(self, name: str) -> str:
         try:
-            lines = (self.out / f"{self.log_names.get(name, name)}.log").read_text().strip().splitlines()
+            lines = (self.nodes / f"{self.log_names.get(name, name)}.log").read_text().strip().splitlines()
         except OSError:
             return "(no log)"
         errs = [ln for ln in lines if "error" in ln.lower()]
@@ -281,15 +315,29 @@ class HilRun:
             return  # the normal end of the run
         raise ProcessFailed(f"{name} exited early with code {p.returncode}: {self._tail(name)}")
 
+    def _node(self, name: str, module: str, argv: list[str], fault_argv: list[str]) -> tuple[str, list[str]]:
+        """A node's module and arguments; with wire faults, the launcher's wrapper around it
+        (hil_scripts.with_faults hands the fault-injecting bus into the node)."""
+        if not fault_argv:
+            return module, argv
+        return "hil_scripts.with_faults", [*fault_argv, "--", {"tcu": "tcu", "plant": "plant-emulator"}[name], *argv]
+
     def execute(self) -> int:
-        a, out = self.args, self.out
+        a, out, nodes = self.args, self.out, self.nodes
         out.mkdir(parents=True, exist_ok=True)
-        for f in ("trace.log", "summary.json", "tcu.npz", "plant.npz", "tcu.json", "plant.json", "recorder.json",
-                  "injector.json", "restart-tcu", "restart-plant", ".go"):
-            (out / f).unlink(missing_ok=True)
+        clear_outputs(out)
+        nodes.mkdir()
         # Check the bus once here: one clear error line instead of three failing children.
         bus, _ = open_bus({k: v for k, v in _bus_opts(self.bus_argv).items()})
         bus.shutdown()
+        self.work = Path(tempfile.mkdtemp(prefix="tcu-hil-run-"))
+        try:
+            return self._execute()
+        finally:
+            shutil.rmtree(self.work, ignore_errors=True)
+
+    def _execute(self) -> int:
+        a, out, nodes, work = self.args, self.out, self.nodes, self.work
         lock = a.mode == "lockstep"
         rt = ["--no-rt"] if a.no_rt else []
         specs = getattr(a, "fault_specs", [])
@@ -314,38 +362,37 @@ class HilRun:
             # waits for its first command, the injector for SimTime, and the TCU for the go
             # file, created once every other node listens.
             self._spawn("recorder", "hil_scripts.recorder",
-                        ["--out", str(out / "trace.log"), "--counts", str(out / "recorder.json"),
-                         "--timestamps", "virtual" if lock else "wall", *([] if lock or a.no_rt else ["--rt"])],
-                        wait=False)
+                        ["--out", str(out / "trace.log"), "--counts", str(nodes / "recorder.json"),
+                         "--timestamps", "virtual" if lock else "wall", *([] if lock or a.no_rt else ["--rt"])])
             node_specs = [sp for sp in specs if sp.sender == "INJECTOR"]
             if node_specs or kill_specs:
                 self._spawn("injector", "hil_scripts.injector",
                             [*(x for sp in node_specs for x in ("--fault", sp.text)), "--seed", str(a.fault_seed),
                              *(x for k in kill_specs for x in (f"--{k.action}", k.text)),
-                             "--pid-dir", str(out), "--restart-dir", str(out), "--events", str(out / "injector.json"),
-                             *([] if lock or a.no_rt else ["--rt"])], wait=False)
+                             "--pid-dir", str(work), "--restart-dir", str(work),
+                             "--events", str(nodes / "injector.json"), *([] if lock or a.no_rt else ["--rt"])])
             plant_max_s = plant_max_duration_s(a.max_duration, self.restarts.get("tcu"))
-            self._spawn("plant", "plant_emulator.runner",
-                        ["--scenario", str(a.scenario), "--mode", a.mode, "--log", str(out / "plant.npz"),
-                         "--stats", str(out / "plant.json"), "--max-duration", str(plant_max_s), *rt,
-                         *start_timeout, *fault_argv], wait=False)
+            self._spawn("plant", *self._node("plant", "plant_emulator.runner", [
+                "--scenario", str(a.scenario), "--mode", a.mode, "--log", str(nodes / "plant.npz"),
+                "--stats", str(nodes / "plant.json"), "--max-duration", str(plant_max_s), *rt, *start_timeout],
+                fault_argv))
             cal = ["--calibration", str(a.calibration)] if a.calibration else []
-            go = out / ".go"
-            self._spawn("tcu", "tcu.runner",
-                        ["--controller", a.controller, "--mode", a.mode, "--log", str(out / "tcu.npz"),
-                         "--stats", str(out / "tcu.json"), "--max-duration", str(a.max_duration),
-                         "--after-shift", str(a.after_shift), "--go-file", str(go), *start_timeout, *cal, *rt,
-                         *fault_argv], wait=False)
+            go = work / "go"
+            self._spawn("tcu", *self._node("tcu", "tcu.runner", [
+                "--controller", a.controller, "--mode", a.mode, "--log", str(nodes / "tcu.npz"),
+                "--stats", str(nodes / "tcu.json"), "--max-duration", str(a.max_duration),
+                "--after-shift", str(a.after_shift), "--go-file", str(go), *start_timeout, *cal, *rt], fault_argv))
             for name in list(self.procs):
                 self._wait_ready(name)
             go.touch()
             limit = plant_max_s * (30.0 if lock else 2.0) + 30.0
             while True:
                 for node in list(self.restarts):
-                    if node in self.killed and node not in self.restarted and (out / f"restart-{node}").exists():
+                    if node in self.killed and node not in self.restarted and (work / f"restart-{node}").exists():
                         module, argv = self.argvs[node]
                         self.restarted.add(node)
                         self._spawn(node, module, argv, log_name=f"{node}.restart")
+                        self._wait_ready(node)
                         print(f"tcu-hil run: {node} restarted as planned ({self.restarts[node].text})", flush=True)
                 for name in ("tcu", "plant", "recorder", "injector"):
                     self._watch(name)
@@ -386,8 +433,8 @@ class HilRun:
             first = summary["shifts"][0] if summary["shifts"] else None
             plot_shift(rec, first, out / "shift.png", f"{summary['scenario']} / {a.controller} ({a.mode}, CAN)")
         print_summary(summary, out)
-        if specs or kill_specs:
-            return 0  # the reactions are in summary["faults"]; only a failed process fails a fault run
+        # 0: the shift completed (a fault run too: through the faults, or through the abort
+        # ramp that finishes it); 1: it did not (aborted back to 1st, a node killed, timed out)
         return 0 if summary["shift_completed"] else 1
 
 
@@ -448,7 +495,7 @@ def _read_json(path: Path) -> dict:
 
 def sensor_to_command_us(tcu: dict, plant: dict) -> dict:
     """TCU command send time minus the plant's send time of the speeds sample it used (µs)."""
-    from tcu.rt import percentiles_us
+    from dbc.node.loop import percentiles_us
     idx = tcu["sample_step"].astype(int)
     steps = plant["step"].astype(int)
     pos = np.clip(np.searchsorted(steps, idx), 0, len(steps) - 1)
@@ -463,18 +510,19 @@ def build_summary(out: Path, a, bus_desc: str, wall_s: float, *, killed=(), rest
     (its steps count from 0 again) the per-sample metrics need both logs of one plant run: they
     are left out then (``metrics_unavailable``); `faults` and `frames` come from the trace and
     whatever statistics were written."""
-    tstats, pstats, rcounts = _read_json(out / "tcu.json"), _read_json(out / "plant.json"), _read_json(out / "recorder.json")
+    nodes = out / NODES_DIR
+    tstats, pstats, rcounts = (_read_json(nodes / f"{n}.json") for n in ("tcu", "plant", "recorder"))
     params = load_scenario(a.scenario)
     meta = {"scenario": params.name, "controller": ControllerKind.parse(a.controller).label, "mode": a.mode}
     rec = None
     why = None
     if "plant" in restarted:
         why = "plant restarted (its steps count from 0 again)"
-    elif not (out / "tcu.npz").exists() or not (out / "plant.npz").exists():
-        why = "no per-step log of " + " and ".join(n for n in ("tcu", "plant") if not (out / f"{n}.npz").exists()) + \
+    elif not (nodes / "tcu.npz").exists() or not (nodes / "plant.npz").exists():
+        why = "no per-step log of " + " and ".join(n for n in ("tcu", "plant") if not (nodes / f"{n}.npz").exists()) + \
             " (killed)"
     if why is None:
-        tcu, plant = load_npz(out / "tcu.npz"), load_npz(out / "plant.npz")
+        tcu, plant = load_npz(nodes / "tcu.npz"), load_npz(nodes / "plant.npz")
         rec = build_record(tcu, plant, meta)
         summary = summarize(rec)
     else:
@@ -496,7 +544,7 @@ def build_summary(out: Path, a, bus_desc: str, wall_s: float, *, killed=(), rest
     specs = getattr(a, "fault_specs", None) or []
     kills = getattr(a, "kill_specs", None) or []
     if specs or kills:
-        inj = _read_json(out / "injector.json")
+        inj = _read_json(nodes / "injector.json")
         summary["injected"] = {
             "specs": [sp.as_dict() for sp in specs], "seed": getattr(a, "fault_seed", 0),
             "kills": [vars(k) for k in kills], "killed": list(killed), "restarted": list(restarted),

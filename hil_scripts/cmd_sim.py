@@ -10,7 +10,7 @@ from tcu.calibration import load_calibration
 from tcu.phases import ControllerKind
 
 from .metrics import summarize
-from .offline import SimOptions, simulate
+from .closed_loop import SimOptions, simulate
 from .plots import plot_shift, plot_tracking_comparison
 
 SCENARIOS = ("nominal", "heavy", "light")

@@ -18,7 +18,7 @@ def add_parser(sub):
     p.add_argument("--calibration", help="TCU calibration TOML (default: the shipped one)")
     p.add_argument("--out", type=Path, default=Path("runs/sweep"))
     p.add_argument("--jobs", type=int, default=None,
-                   help="worker processes, each stepping a share of the cases (default: one per CPU)")
+                   help="threads, each stepping a share of the cases (default: one per CPU)")
     p.set_defaults(func=run)
 
 
@@ -30,7 +30,7 @@ def run(args) -> int:
     cal = load_calibration(args.calibration)
     rep = run_sweep(load_scenario(args.scenario), cal, args.n, args.seed, args.out, jobs=args.jobs)
     print(f"sweep of {args.n} cases x {len(rep['controllers'])} controllers in {rep['wall_s']:.1f} s "
-          f"({len(rep['controllers']) * args.n / rep['wall_s']:.1f} shifts/s, {rep['jobs']} worker processes)")
+          f"({len(rep['controllers']) * args.n / rep['wall_s']:.1f} shifts/s, {rep['jobs']} threads)")
     for ctl, c in rep["controllers"].items():
         print(f"  {ctl:8s} pass {100 * c['pass_rate']:5.1f} %  max err p50 {c['max_error_p50_rad_s']:.2f}  "
               f"p95 {c['max_error_p95_rad_s']:.2f}  max {c['max_error_max_rad_s']:.2f} rad/s")

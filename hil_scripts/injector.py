@@ -1,24 +1,11 @@
-"""Fault injection on the wire (hil_scripts.faults has the grammar and the expected reactions).
+"""The injector node (``python -m hil_scripts.injector``): a third process on the bus, in the
+run's network namespace, that sends flood / unknown-id / spoof frames paced on the SimTime
+it hears, and carries out ``--kill NODE@T`` (SIGKILL) and ``--restart NODE@T`` (asks the
+launcher to start the node again by creating ``--restart-dir``/restart-NODE). The wire
+faults a node applies to its own frames are hil_scripts.faultbus.
 
-Two pieces, neither inside the logic under test:
-
-* ``FaultBus``: a wrapping bus around a node's ``can.Bus``. The TCU and the plant processes
-  wrap their bus with it when given ``--fault`` (tcu/runner.py, plant_emulator/runner.py); it
-  applies the wire faults (drop, corrupt-crc, delay, freeze-counter, stop, nan, dlc) to the
-  frames *that node sends*, i.e. to what goes on the wire, so the recorder and every receiver
-  see the faulty frame (or its absence). Time is SimTime: the plant's wrapper reads it from the
-  PLANT_Time frames it sends, the TCU's from the PLANT_Time frames it receives.
-* the injector node (``python -m hil_scripts.injector``): a third process on the bus, in the
-  run's network namespace, that sends flood / unknown-id / spoof frames paced on the SimTime
-  it hears, and carries out ``--kill NODE@T`` (SIGKILL) and ``--restart NODE@T`` (asks the
-  launcher to start the node again by creating ``--restart-dir``/restart-NODE).
-
-Lockstep: the wrapper faults are reproducible bit for bit (seeded, SimTime-driven, inside the
-sender's step). The TCU steps on PLANT_Speeds, or on the next step's PLANT_Time when the
-speeds frame of a step never came; the plant steps on TCU_Debug and does not wait for a TCU
-response to a step whose PLANT_Speeds its wrapper suppressed (see the runners). Third-node
-frames are seeded too, but their interleaving with the two processes' frames depends on
-scheduling, so their traces are not bit-reproducible (the reactions are).
+Third-node frames are seeded, but their interleaving with the two processes' frames
+depends on scheduling, so their traces are not bit-reproducible (the reactions are).
 """
 from __future__ import annotations
 
@@ -29,168 +16,21 @@ import random
 import signal
 import sys
 import time
-from collections import deque
 from pathlib import Path
 
 import can
-from cantools.autosar import compute_profile2_crc
 
 from dbc import load_database
 from dbc.bus import add_bus_arguments, open_bus
-from dbc.e2e import data_id_of
+from dbc.e2e import data_id_of, profile2_crc
+from dbc.node.hardening import harden
+from dbc.node.shell import StopFlag, set_parent_death_signal
 
+from .faultbus import fault_rng
 from .faults import NODE_KINDS, FaultSpec, parse_fault, parse_kill
 
 PROG = "injector"
-__all__ = ["FaultBus", "wrap_bus", "main"]
-
-
-def _rng(seed: int, index: int, spec: FaultSpec) -> random.Random:
-    return random.Random(f"{seed}:{index}:{spec.text}")
-
-
-class _WireFault:
-    def __init__(self, spec: FaultSpec, rng: random.Random) -> None:
-        self.spec, self.rng = spec, rng
-        db = load_database()
-        self.msg = db.get_message_by_name(spec.message)
-        self.data_id = data_id_of(self.msg)
-        self.done = False          # one-shot faults
-        self.frozen: int | None = None
-        self.held: deque = deque()  # delay: (due_s, frame)
-        self.injected = 0
-        self.first_s: float | None = None
-
-    def _mark(self, t: float) -> None:
-        self.injected += 1
-        if self.first_s is None:
-            self.first_s = t
-
-    def _crc(self, data: bytearray) -> None:
-        if self.data_id is not None:
-            data[0] = compute_profile2_crc(bytes(data), self.data_id)
-
-    def apply(self, frame: can.Message, t: float) -> list[can.Message]:
-        """Frames to send in place of `frame` (possibly none, possibly released held ones)."""
-        s = self.spec
-        if s.kind == "delay":
-            out = []
-            if not s.active(t):
-                out = [f for _, f in self.held]  # window over: the queue drains at once, in order
-                self.held.clear()
-                return out + [frame]
-            while self.held and self.held[0][0] <= t + 1e-9:
-                out.append(self.held.popleft()[1])
-            self.held.append((t + s.delay_s, frame))
-            self._mark(t)
-            return out
-        if self.done or not s.active(t):
-            return [frame]
-        data = bytearray(frame.data)
-        if s.kind == "drop":
-            if self.rng.random() < s.probability:
-                self._mark(t)
-                return []
-            return [frame]
-        if s.kind == "stop":
-            self._mark(t)
-            return []
-        if s.kind == "corrupt-crc":
-            if self.rng.random() < s.probability:
-                data[0] ^= 0xFF
-                self._mark(t)
-            else:
-                return [frame]
-        elif s.kind == "freeze-counter":
-            if self.frozen is None:
-                self.frozen = data[1] & 0x0F
-            data[1] = (data[1] & 0xF0) | self.frozen
-            self._crc(data)
-            self._mark(t)
-        elif s.kind == "nan":
-            raw = self.msg.decode(bytes(data), scaling=False, decode_choices=False)
-            sig = self.msg.get_signal_by_name(s.signal)
-            raw[s.signal] = (1 << (sig.length - 1)) - 1 if sig.is_signed else (1 << sig.length) - 1
-            data = bytearray(self.msg.encode(raw, scaling=False, strict=False, padding=False))
-            self._crc(data)  # the counter stays the sender's: a validly protected frame
-            self._mark(t)
-            self.done = s.one_shot
-        elif s.kind == "dlc":
-            data = (data + bytearray(8))[:s.dlc]
-            self._mark(t)
-            self.done = s.one_shot
-        return [can.Message(arbitration_id=frame.arbitration_id, data=bytes(data), dlc=len(data),
-                            is_extended_id=frame.is_extended_id, is_fd=False)]
-
-
-class FaultBus:
-    """Wraps a python-can bus; applies the wire faults of `node` ("PLANT"/"TCU") to sent frames.
-
-    Everything else (recv, fileno, shutdown, attributes) goes to the wrapped bus."""
-
-    def __init__(self, bus: can.BusABC, specs: list[FaultSpec], node: str, seed: int = 0) -> None:
-        self._bus = bus
-        self.node = node
-        db = load_database()
-        self._time_msg = db.get_message_by_name("PLANT_Time")
-        self.sim_s: float | None = None
-        self.faults: dict[int, list[_WireFault]] = {}
-        for i, s in enumerate(specs):
-            if s.sender == node:
-                self.faults.setdefault(s.frame_id, []).append(_WireFault(s, _rng(seed, i, s)))
-        self.wire: dict[int, int] = {}
-
-    def __getattr__(self, name):
-        return getattr(self._bus, name)
-
-    def _clock(self, frame: can.Message) -> None:
-        if frame.arbitration_id == self._time_msg.frame_id and not frame.is_extended_id \
-                and len(frame.data) == self._time_msg.length:
-            try:
-                self.sim_s = float(self._time_msg.decode(bytes(frame.data))["SimTime"])
-            except Exception:
-                pass
-
-    def wire_count(self, arbitration_id: int) -> int:
-        """Frames with this ID actually put on the wire so far."""
-        return self.wire.get(arbitration_id, 0)
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        if self.node == "PLANT":
-            self._clock(msg)
-        out = [msg]
-        for f in self.faults.get(msg.arbitration_id, ()):
-            nxt = []
-            for m in out:
-                nxt += f.apply(m, self.sim_s) if self.sim_s is not None else [m]
-            out = nxt
-        for m in out:
-            self._bus.send(m, timeout)
-            self.wire[m.arbitration_id] = self.wire.get(m.arbitration_id, 0) + 1
-
-    def recv(self, timeout: float | None = None):
-        frame = self._bus.recv(timeout)
-        if frame is not None and self.node == "TCU":
-            self._clock(frame)
-        return frame
-
-    def fileno(self):
-        return self._bus.fileno()
-
-    def shutdown(self) -> None:
-        self._bus.shutdown()
-
-    def report(self) -> list[dict]:
-        return [{"fault": f.spec.text, "injected": f.injected, "first_injected_s": f.first_s}
-                for fs in self.faults.values() for f in fs]
-
-
-def wrap_bus(bus, fault_texts: list[str] | None, node: str, seed: int = 0, mode: str | None = None):
-    """`bus` wrapped in a FaultBus if any of the faults is sent by `node`, else `bus` itself."""
-    specs = [parse_fault(t, mode) for t in (fault_texts or ())]
-    if not any(s.sender == node for s in specs):
-        return bus
-    return FaultBus(bus, specs, node, seed)
+__all__ = ["main"]
 
 
 # --- the injector node -------------------------------------------------------------------
@@ -247,7 +87,7 @@ class _Sender:
         vals[f"{m.name}_CRC"] = 0
         vals[f"{m.name}_Counter"] = self.last_counter
         data = bytearray(m.encode(vals, strict=False, padding=False))
-        crc = compute_profile2_crc(bytes(data), data_id_of(m))
+        crc = profile2_crc(data, data_id_of(m))
         data[0] = crc ^ 0xFF  # always a bad CRC (a valid-CRC spoof can follow the sequence: see docs)
         self.own.add(bytes(data))
         return can.Message(arbitration_id=m.frame_id, data=bytes(data), is_extended_id=False)
@@ -269,7 +109,6 @@ def _pid(node: str, args, pids: dict[str, int]) -> int | None:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from tcu.runner import StopFlag, set_parent_death_signal
     set_parent_death_signal()
     flag = StopFlag()
     try:
@@ -284,9 +123,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
     if args.rt:
-        from tcu.rt import harden
         harden(PROG, fifo_priority=60, lock_memory=False, dma_latency=False)
-    senders = [_Sender(s, _rng(args.seed, i, s)) for i, s in enumerate(specs) if s.kind in NODE_KINDS]
+    senders = [_Sender(s, fault_rng(args.seed, i, s)) for i, s in enumerate(specs) if s.kind in NODE_KINDS]
     time_msg = load_database().get_message_by_name("PLANT_Time")
     events: list[dict] = []
     print(f"{PROG}: bus {desc}; {len(senders)} injecting fault(s), {len(actions)} kill/restart action(s)",

@@ -20,6 +20,8 @@ import can
 
 from dbc import load_database
 from dbc.bus import add_bus_arguments, open_bus
+from dbc.node.hardening import enlarge_receive_buffer, harden
+from dbc.node.shell import StopFlag, set_parent_death_signal
 
 PROG = "recorder"
 
@@ -56,7 +58,6 @@ class VirtualClock:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from tcu.runner import StopFlag, set_parent_death_signal
     set_parent_death_signal()
     flag = StopFlag()
     try:
@@ -66,7 +67,6 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
-    from tcu.rt import enlarge_receive_buffer, harden
     rcvbuf = enlarge_receive_buffer(bus)
     if args.rt:
         harden(PROG, fifo_priority=50, lock_memory=False, dma_latency=False)

@@ -1,17 +1,14 @@
 """Trace replay: the recorded plant frames through the TCU logic, offline, and the commands it
 computes against the recorded TCU frames.
 
-The receive path is the TCU process's own (tcu.can_io.TcuCanIO: E2E checks, timeouts, the
-TcuInputs it builds) and the logic is tcu.logic.TcuLogic; this module only re-does the
-loop of tcu.runner.Tcu around them:
+The TCU here is the process's own node (tcu.node.TcuNode: receive path, E2E checks,
+timeouts, logic, frames); this module only feeds it the trace:
 
 * ``lockstep`` (trace with virtual timestamps = PLANT_Time.SimTime, as `tcu-hil run --mode
-  lockstep` records): exactly tcu.runner's ``run_lockstep``: the power-on command, then every
-  frame the TCU's receive filter passes (DBC frames not sent by the TCU) into
-  ``TcuCanIO.receive`` at now = k ms, and one logic step per PLANT_Speeds frame at
-  t = k ms. This reproduces the process bit for bit: replaying a lockstep trace with the
-  calibration and controller it ran with gives identical TCU_ValveCmd/TCU_Debug/TCU_Status
-  payloads.
+  lockstep` records): the power-on command, then every frame not sent by the TCU into
+  ``TcuNode.lockstep_steps``, and the steps it makes due, exactly as tcu.runner does. This
+  reproduces the process bit for bit: replaying a lockstep trace with the calibration and
+  controller it ran with gives identical TCU_ValveCmd/TCU_Debug/TCU_Status payloads.
 * ``realtime`` (wall-clock timestamps): the process's tick times are not on the bus; each
   recorded TCU_ValveCmd marks a tick, the plant frames recorded before it are the ones
   received at that tick, now = the command's timestamp, k from its time since the first
@@ -28,10 +25,10 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
-from dbc.bus import receive_filters
+from dbc.bus import own_ids
+from dbc.messages import SAMPLE_S, SPEEDS, TIME, VALVE_CMD
 from tcu.calibration import Calibration
-from tcu.can_io import DEBUG, SAMPLE_S, SPEEDS, STATUS, TIME, VALVE_CMD, TcuCanIO
-from tcu.logic import TcuLogic
+from tcu.node import TcuNode
 from tcu.phases import ControllerKind
 
 from .trace import Trace
@@ -39,16 +36,6 @@ from .trace import Trace
 COMMAND_SIGNALS = ("ValveA_Current", "ValveB_Current")
 DEBUG_SIGNALS = ("SlipRef", "SlipError", "PressureB_Est", "PressureB_Des", "IntegralState")
 STATUS_SIGNALS = ("ShiftPhase", "CurrentGear", "TargetGear")
-
-
-def _passes(filters, msg: can.Message) -> bool:
-    """python-can's can_filters semantics (BusABC._matches_filters)."""
-    for f in filters:
-        if "extended" in f and f["extended"] != msg.is_extended_id:
-            continue
-        if (msg.arbitration_id & f["can_mask"]) == (f["can_id"] & f["can_mask"]):
-            return True
-    return False
 
 
 def detect_mode(trace: Trace, db) -> str:
@@ -154,23 +141,23 @@ def replay(trace: Trace, cal: Calibration, controller: ControllerKind, db, *, mo
     if mode == "auto":
         mode = detect_mode(trace, db)
     speeds_id = db.get_message_by_name(SPEEDS).frame_id
-    own = {db.get_message_by_name(n).frame_id for n in (VALVE_CMD, DEBUG, STATUS)}
-    filters = receive_filters("TCU", db)
+    own = own_ids("TCU", db)
     by_id = {m.frame_id: m for m in db.messages}
     frames = trace.frames
     n_speeds = sum(1 for m in frames if m.arbitration_id == speeds_id and not m.is_extended_id)
     time_id = db.get_message_by_name(TIME).frame_id
     n_steps = max(n_speeds, sum(1 for m in frames if m.arbitration_id == time_id and not m.is_extended_id))
-    logic = TcuLogic(cal, controller)
-    io = TcuCanIO(controller, timeout_periods=timeout_periods, start_s=0.0 if mode == "lockstep" else None,
-                  valve_max_a=cal.valve.current_max_a, valve_min_a=cal.valve.current_min_a)
+    # a node that runs as long as the trace: no end of its own before it
+    node = TcuNode(cal, controller, mode=mode, timeout_periods=timeout_periods,
+                   max_duration_s=(max(n_steps, len(frames)) + 10) * SAMPLE_S, after_shift_s=-1.0)
     if mode == "lockstep":
         n = n_steps + 1  # slot 0: power-on command; slot k+1: step k
         rec, rep = Steps.empty(n), Steps.empty(n)
-        rep.put(by_id, 0, io.command_frame(cal.shift.hold_a_current_a, 0.0))  # Tcu.power_on
-        k = 0
+        for f in node.power_on_frames():
+            rep.put(by_id, 0, f)
         on_time = set()  # slots of steps taken on PLANT_Time (their PLANT_Speeds was lost)
         for msg in frames:
+            k = node.k_next
             if not msg.is_extended_id and msg.arbitration_id in own:
                 # k = slot of the last step (0 before the first). The plant does not wait for
                 # the answer to a step taken on PLANT_Time, so that answer may reach the trace
@@ -178,41 +165,27 @@ def replay(trace: Trace, cal: Calibration, controller: ControllerKind, db, *, mo
                 slot = k - 1 if k - 1 in on_time and not rec.has(by_id, k - 1, msg) else k
                 rec.put(by_id, slot, msg)
                 continue
-            if not _passes(filters, msg):
-                continue
-            now = k * SAMPLE_S
-            name = io.receive(msg, now)
-            if name == TIME and io.latest.sim_step > k:
-                # tcu.runner.Tcu.run_lockstep: the speeds frame of step k never came (a fault on
-                # the wire): step k now, on the step boundary, without it
-                while io.latest.sim_step > k:
-                    _lockstep_step(logic, io, k, k * SAMPLE_S, rep, by_id)
-                    k += 1
-                    on_time.add(k)
-                continue
-            if msg.arbitration_id != speeds_id or msg.is_extended_id:
-                continue
-            _lockstep_step(logic, io, k, now, rep, by_id)
-            k += 1
+            steps = node.lockstep_steps(msg)
+            late = msg.arbitration_id != speeds_id  # steps taken on PLANT_Time
+            for j in steps:
+                node.compute(j, j * SAMPLE_S)
+                for f in node.frames(j, j * SAMPLE_S):
+                    rep.put(by_id, j + 1, f)
+                if late:
+                    on_time.add(j + 1)
         t = (np.arange(n) - 1) * SAMPLE_S
-        return ReplayResult(mode, controller.label, cal.source, t, rec, rep, k)
-    return _replay_realtime(frames, io, logic, cal, controller, own, filters, by_id, speeds_id)
+        return ReplayResult(mode, controller.label, cal.source, t, rec, rep, node.k_next)
+    return _replay_realtime(frames, node, own, by_id)
 
 
-def _lockstep_step(logic, io, k: int, now: float, rep, by_id) -> None:
-    """tcu.runner.Tcu.step, lockstep branch: one step at t = k ms, its frames into slot k+1."""
-    out = logic.step(io.inputs(k * SAMPLE_S, now))
-    for f in io.output_frames(out, k, now, loop_overruns=0, loop_time_max_us=0.0):
-        rep.put(by_id, k + 1, f)
-
-
-def _replay_realtime(frames, io, logic, cal, controller, own, filters, by_id, speeds_id) -> ReplayResult:
+def _replay_realtime(frames, node: TcuNode, own, by_id) -> ReplayResult:
     valve_id = next(i for i, m in by_id.items() if m.name == VALVE_CMD)
     t0 = float(frames[0].timestamp or 0.0)
     n = sum(1 for m in frames if m.arbitration_id == valve_id and not m.is_extended_id)
     rec, rep = Steps.empty(max(n, 1)), Steps.empty(max(n, 1))
     times = np.full(max(n, 1), np.nan)
-    rep.put(by_id, 0, io.command_frame(cal.shift.hold_a_current_a, 0.0))  # Tcu.power_on
+    for f in node.power_on_frames():
+        rep.put(by_id, 0, f)
     slot = -1  # slot of the last recorded TCU_ValveCmd; 0 = the power-on command
     started, t_first = False, None
     pending: list[can.Message] = []
@@ -224,23 +197,21 @@ def _replay_realtime(frames, io, logic, cal, controller, own, filters, by_id, sp
             rec.put(by_id, slot, msg)
             if slot == 0 or not started:
                 continue
-            # a tick of tcu.runner.Tcu.run_realtime: drain the queue at `now`, step, send
+            # a tick of tcu.runner.TcuProcess.run_realtime: drain the queue at `now`, step, send
             t_first = ts if t_first is None else t_first
             k = int(round((ts - t_first) / SAMPLE_S))
             for f in pending:
-                io.receive(f, ts)
+                node.receive(f, ts)
             pending.clear()
-            out = logic.step(io.inputs(k * SAMPLE_S, ts))
-            for f in io.output_frames(out, k, ts):
+            node.compute(k, ts)
+            for f in node.frames(k, ts):
                 rep.put(by_id, slot, f)
             continue
         if not msg.is_extended_id and msg.arbitration_id in own:
             rec.put(by_id, slot, msg)  # TCU_Debug/TCU_Status follow their tick's command
             continue
-        if not _passes(filters, msg):
-            continue
-        if not started:  # Tcu.wait_first_speeds
-            started = io.receive(msg, ts) == SPEEDS
+        if not started:  # TcuProcess.wait_first_speeds
+            started = node.receive(msg, ts) == SPEEDS
         else:
             pending.append(msg)
-    return ReplayResult("realtime", controller.label, cal.source, times, rec, rep, max(slot, 0))
+    return ReplayResult("realtime", node.kind.label, node.cal.source, times, rec, rep, max(slot, 0))

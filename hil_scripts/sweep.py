@@ -1,5 +1,5 @@
-"""Monte Carlo robustness sweep over the operating and mismatch envelope, on the batch
-path (plant and TCU logic vectorized; the three controllers share one plant batch).
+"""Monte Carlo robustness sweep over the operating and mismatch envelope, on the closed-loop
+driver (compiled plant and TCU logic; each case launches once and forks per controller).
 
 A case passes when the shift completes, the inertia phase lasts 0.40 +- 0.05 s, the max
 slip tracking error is <= 15 rad/s and the lock-up jerk stays under LOCKUP_JERK_LIMIT.
@@ -15,8 +15,8 @@ import numpy as np
 from plant_emulator import PlantParams
 from tcu.calibration import Calibration
 
-from .batch import default_jobs, simulate_batch_parallel, with_overrides
-from .offline import SimOptions
+from .batch import set_threads, simulate_batch, with_overrides
+from .closed_loop import SimOptions
 
 # Issue 5's envelope: dotted scenario key -> (low, high), uniform.
 ENVELOPE = {
@@ -40,8 +40,13 @@ LOCKUP_JERK_LIMIT_M_S3 = 60.0
 WORST_CASES = 5
 # The slowest launch (2200 kg, +8 deg, engine x0.8) shifts at ~8 s. The verdict reads up to
 # 0.3 s past lock-up (the jerk window, metrics.JERK_WINDOW_S): 0.25 s after the 0.1 s
-# lock-up ramp covers it, and each case leaves the batch then.
-SWEEP_OPTIONS = SimOptions(max_duration_s=9.0, after_shift_s=0.25)
+# lock-up ramp covers it, and each case ends then. The records keep 0.3 s before the shift
+# and at most 3 s after its start (a shift takes at most ~0.8 s: fill and torque phase,
+# the 0.445 s inertia-phase limit, the lock-up ramp), so memory does not grow with the launch.
+SWEEP_OPTIONS = SimOptions(max_duration_s=9.0, after_shift_s=0.25, record_pre_s=0.3, record_cap_s=3.0)
+# The per-step rows are kept in float32 before the figures are computed (as since the first
+# sweep; tests/data/parity_sweep_n1000_seed1.json.gz was recorded that way).
+RECORD_DTYPE = np.float32
 
 
 def draw_cases(n: int, seed: int) -> list[dict[str, float]]:
@@ -73,13 +78,13 @@ def run_sweep(base: PlantParams, cal: Calibration, n: int, seed: int, out: Path,
     cases = draw_cases(n, seed)
     params = [with_overrides(base, c, name=f"sweep-{seed}-{i}") for i, c in enumerate(cases)]
     t0 = time.perf_counter()
-    jobs = default_jobs() if jobs is None else jobs
-    res = simulate_batch_parallel(params, cal, list(controllers), options, dtype=np.float32, jobs=jobs)
+    jobs = set_threads(jobs)
+    res = simulate_batch(params, cal, list(controllers), options, dtype=RECORD_DTYPE, jobs=jobs)
     wall = time.perf_counter() - t0
     report = {"n": n, "seed": seed, "base_scenario": base.name, "calibration": cal.source, "envelope": ENVELOPE,
               "limits": {"inertia_phase_s": INERTIA_WINDOW_S, "max_abs_slip_error_rad_s": MAX_ERROR_LIMIT_RAD_S,
                          "lockup_jerk_max_m_s3": LOCKUP_JERK_LIMIT_M_S3},
-              "wall_s": wall, "jobs": min(jobs, n), "simulated_s": res.simulated_s, "controllers": {}}
+              "wall_s": wall, "jobs": jobs, "simulated_s": res.simulated_s, "controllers": {}}
     errors = {}
     out.mkdir(parents=True, exist_ok=True)
     for j, ctl in enumerate(controllers):
@@ -152,7 +157,7 @@ def sweep_markdown(r: dict) -> str:
     lines += ["", f"Pass: shift completes, inertia phase {lim['inertia_phase_s'][0]}–{lim['inertia_phase_s'][1]} s, "
               f"max slip error ≤ {lim['max_abs_slip_error_rad_s']} rad/s, lock-up jerk ≤ {lim['lockup_jerk_max_m_s3']} m/s³.",
               f"Wall time {r['wall_s']:.1f} s for {len(r['controllers']) * r['n']} shifts "
-              f"({r.get('jobs', 1)} worker processes).", "",
+              f"({r.get('jobs', 1)} threads).", "",
               "| controller | pass rate | p50 max err [rad/s] | p95 | max | worst case (params) |", "|---|---|---|---|---|---|"]
     for ctl, c in r["controllers"].items():
         w = c["worst"][0] if c["worst"] else None

@@ -657,3 +657,15 @@ def evaluate_at(K, S, TX, TY, TSL, TN, i):
 def lookup(TX, TY, TSL, TN, i, j, x):
     """Table j of variant i at x (T_FULL, T_K, T_TR, T_MUA, T_MUB)."""
     return _interp(x, TX[i], TY[i], TSL[i], TN[i], j)
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every compiled function, once, before any loop."""
+    from .params import PlantParams
+    a = build([PlantParams()])
+    step(*a, 0, 1.0, 0.0, NOMINAL_DT_S)
+    step_all(*a, np.ones(1), np.zeros(1), NOMINAL_DT_S)
+    outputs(a.k, a.s, 0, np.zeros(N_OUT))
+    energy(a.k, a.s, 0, np.zeros(len(ENERGY_FIELDS)))
+    evaluate_at(a.k, a.s, a.tx, a.ty, a.tsl, a.tn, 0)
+    lookup(a.tx, a.ty, a.tsl, a.tn, 0, T_MUB, 1.0)

@@ -2,58 +2,54 @@
 PLANT_Powertrain (every 10th step), PLANT_Truth and PLANT_Speeds (last) for every step,
 and applies TCU_ValveCmd.
 
-It starts stepping when the TCU's first valid TCU_ValveCmd (the power-on command) arrives.
+It compiles (or loads from its cache) the model before the bus opens, and starts stepping
+when the TCU's first valid TCU_ValveCmd (the power-on command) arrives.
 
-* ``realtime``: free-running 1 ms loop on absolute deadlines (tcu.rt). Each tick: publish the
-  state, drain the receive queue, step 1 ms with the latest valid command; command timed out
-  (no valid frame for 3 periods) -> valves de-energized (0 A), reported in PLANT_Truth.
+* ``realtime``: free-running 1 ms loop on absolute deadlines (dbc.node.loop). Each tick:
+  publish the state, drain the receive queue, step 1 ms with the latest valid command;
+  command timed out (no valid frame for 3 periods) -> valves de-energized (0 A), reported in
+  PLANT_Truth. Deadlines the loop skipped (the process did not run) are caught up in the
+  physics with the command held, not on the bus.
 * ``lockstep``: after publishing step k it waits for the TCU's step k (its TCU_Debug, the last
   frame of a TCU step), then steps with the latest valid command as of the TCU's step k-1 (the
   one-sample bus delay of `tcu-hil sim`). Timeouts run on virtual time (a frame per step), so
   a missing or invalid command frame still advances the plant (with the held command) and
-  three in a row de-energize. If the wrapping fault bus kept step k's PLANT_Speeds off the
-  wire, the TCU takes step k only on PLANT_Time of step k+1, so the plant waits for step k-1
-  only (hil_scripts.injector).
+  three in a row de-energize. If a wrapping bus kept step k's PLANT_Speeds off the wire, the
+  TCU takes step k only on PLANT_Time of step k+1, so the plant waits for step k-1 only.
 """
 from __future__ import annotations
 
 import argparse
 import sys
 import time
-from dataclasses import fields
-from pathlib import Path
 
-from dbc.bus import add_bus_arguments
-from plant_emulator import Plant, load_scenario
-from plant_emulator.plant import PlantOutputs, ValveCommand
-from tcu.can_io import DEBUG, SAMPLE_S, SPEEDS, VALVE_CMD, PlantCanIO
-from tcu.rt import LoopStats, RtLoop, drain, harden
-from tcu.runner import StallCredit, StopFlag, open_node_bus, run_process, write_node_outputs
+import numpy as np
+
+from dbc.messages import SAMPLE_S, SPEEDS
+from dbc.node.hardening import harden
+from dbc.node.io import drain
+from dbc.node.loop import LoopStats, RtLoop, StallCredit
+from dbc.node.shell import (StopFlag, add_node_arguments, check_node_arguments, frames_on_wire, open_node_bus,
+                            run_node, write_outputs)
+from dbc.node.ticklog import TickLog
+
+from . import core
+from .can_io import PlantCanIO, plant_receives
+from .plant import Plant, ValveCommand
+from .scenario import load_scenario
 
 PROG = "plant-emulator"
-_SKIP = {"energy"}
-Y_FIELDS = tuple(f.name for f in fields(PlantOutputs) if f.name not in _SKIP)
-LOG_COLUMNS = ("step", "wall_s", "cmd_a_a", "cmd_b_a", "deenergized") + Y_FIELDS
+LOG_COLUMNS = ("step", "wall_s", "cmd_a_a", "cmd_b_a", "deenergized") + core.OUTPUT_FIELDS + (
+    "rx_us", "model_us", "tx_us", "log_us")
+_N0 = 5  # the outputs' first column in the log
+_RX, _MODEL, _TX, _LOG = (LOG_COLUMNS.index(c) for c in ("rx_us", "model_us", "tx_us", "log_us"))
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
     p.add_argument("--scenario", default="nominal", help="scenario name (nominal, heavy, light) or TOML file")
-    p.add_argument("--mode", default="realtime", choices=("realtime", "lockstep"))
-    p.add_argument("--max-duration", type=float, default=60.0, help="stop after this many simulated seconds")
-    p.add_argument("--log", type=Path, help="write the per-step log here (.npz)")
-    p.add_argument("--stats", type=Path, help="write loop statistics and frame counters here (.json)")
-    p.add_argument("--ready-file", type=Path, help="create this file once the bus is open")
-    p.add_argument("--start-timeout", type=float, default=30.0, help="give up if no TCU_ValveCmd within this (s)")
-    p.add_argument("--lockstep-timeout", type=float, default=10.0, help="lockstep: give up after this long without a command (s)")
-    p.add_argument("--no-rt", action="store_true", help="do not request SCHED_FIFO/affinity/mlockall")
-    p.add_argument("--cpu", type=int, help="pin the loop to this CPU (default: CPU 0)")
-    p.add_argument("--timeout-periods", type=int, default=3)
-    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
-                   help="wire fault on the frames this node sends (hil_scripts.faults); repeatable")
-    p.add_argument("--fault-seed", type=int, default=0, help="seed of the fault injection")
-    p.add_argument("--debug", action="store_true")
-    add_bus_arguments(p)
+    add_node_arguments(p, max_duration_s=60.0, default_cpu="CPU 0",
+                       start_help="give up if no TCU_ValveCmd within this (s)")
     return p
 
 
@@ -62,28 +58,29 @@ class PlantProcess:
         self.args, self.bus = args, bus
         self.plant = Plant(params)
         self.io = PlantCanIO(timeout_periods=args.timeout_periods)
-        self.stats = LoopStats()
-        self.rows = {c: [] for c in LOG_COLUMNS}
-        self.flag = StopFlag()
-        self.cmd_id = self.io.side.codec.frame_id(VALVE_CMD)
-        self.debug_id = self.io.side.codec.frame_id(DEBUG)
-        self.speeds_id = self.io.side.codec.frame_id(SPEEDS)
         self.n_max = int(round(args.max_duration / SAMPLE_S))
+        self.stats = LoopStats(self.n_max + 1000)
+        self.log = TickLog(LOG_COLUMNS, self.n_max + 2)
+        self.flag = StopFlag()
+        self.debug_id = self.io.debug_id
+        self.speeds_id = self.io.io.codec.frame_id(SPEEDS)
         self.end_reason = "running"
+        self._row = None
 
-    def publish(self, y: PlantOutputs, step: int, applied: ValveCommand, deen: bool, between=None) -> None:
-        r = self.rows
-        r["wall_s"].append(time.time())  # sample time of this step's sensor frames
+    def publish(self, step: int, applied: ValveCommand, deen: bool, between=None) -> None:
+        """Send this step's frames and log it; ``between``: run after PLANT_Time (lockstep)."""
+        y = self.plant.y
+        r = self._row = self.log.next_row()
+        r[1] = time.time()  # sample time of this step's sensor frames
         for i, f in enumerate(self.io.frames(y, step, deen)):
             self.bus.send(f)
             if i == 0 and between is not None:
                 between()  # lockstep: after PLANT_Time, the TCU's late step (see run_lockstep)
-        r["step"].append(step)
-        r["cmd_a_a"].append(applied.valve_a_current_a)
-        r["cmd_b_a"].append(applied.valve_b_current_a)
-        r["deenergized"].append(deen)
-        for name in Y_FIELDS:
-            r[name].append(getattr(y, name))
+        r[0] = step
+        r[2] = applied.valve_a_current_a
+        r[3] = applied.valve_b_current_a
+        r[4] = 1.0 if deen else 0.0
+        r[_N0:_N0 + core.N_OUT] = y
 
     def wait_power_on(self, now_fn) -> ValveCommand | None:
         t_end = time.monotonic() + self.args.start_timeout
@@ -98,8 +95,8 @@ class PlantProcess:
         return None
 
     def _speeds_on_wire(self) -> int:
-        wire = getattr(self.bus, "wire_count", None)  # hil_scripts.injector.FaultBus
-        return wire(self.speeds_id) if wire else self.io.counters.sent[SPEEDS]
+        n = frames_on_wire(self.bus, self.speeds_id)  # a wrapping bus may keep some off the wire
+        return self.io.counters.sent[SPEEDS] if n is None else n
 
     def run_lockstep(self) -> None:
         latest = self.wait_power_on(lambda: 0.0)
@@ -108,7 +105,7 @@ class PlantProcess:
             return
         k = 0
         n0 = self._speeds_on_wire()
-        self.publish(self.plant.outputs(), 0, latest, False)
+        self.publish(0, latest, False)
         speeds_sent = self._speeds_on_wire() > n0
         after = {-1: latest}  # TCU step -> latest valid command as of its TCU_Debug
         st = {"n_debug": 0, "latest": latest}  # TCU steps seen (TCU_Debug frames)
@@ -143,13 +140,13 @@ class PlantProcess:
             self.stats.ticks += 1
             deen = self.io.timed_out(now)
             applied = ValveCommand(0.0, 0.0) if deen else after.pop(k - 1, st["latest"])
-            y = self.plant.step(applied, SAMPLE_S)
+            self.plant.step_raw(applied.valve_a_current_a, applied.valve_b_current_a, SAMPLE_S)
             k += 1
             n0 = self._speeds_on_wire()
             late = None if speeds_sent else (lambda n=k, t=now: wait_tcu(n, t))
-            self.publish(y, k, applied, deen, between=late)
+            self.publish(k, applied, deen, between=late)
             speeds_sent = self._speeds_on_wire() > n0
-            self.stats.compute_ns.append(time.perf_counter_ns() - t0)
+            self.stats.compute.add(time.perf_counter_ns() - t0)
         self.end_reason = f"signal {self.flag.signal}" if self.flag.stop else "max duration"
 
     def run_realtime(self) -> None:
@@ -158,41 +155,67 @@ class PlantProcess:
             return
         loop = RtLoop(SAMPLE_S, stats=self.stats)
         loop.start()
-        io, plant = self.io, self.plant
-        y, step = plant.outputs(), 0
+        io, plant, bus, pc = self.io, self.plant, self.bus, time.perf_counter_ns
+        step = 0
         applied, deen = io.command(time.monotonic())
         stall = StallCredit(loop)
         while not self.flag.stop and step < self.n_max:
             k = loop.wait()
+            t0 = pc()
             if k > step:  # ticks were skipped: catch the physics up (not the bus)
-                y = plant.step(applied, (k - step) * SAMPLE_S)
+                plant.step_raw(applied.valve_a_current_a, applied.valve_b_current_a, (k - step) * SAMPLE_S)
                 step = k
-            self.publish(y, step, applied, deen)
+            t1 = pc()
+            self.publish(step, applied, deen)
+            t2 = pc()
             now = time.monotonic()
-            drain(self.bus, lambda f: io.receive(f, now))
+            drain(bus, lambda f: io.receive(f, now))
+            t3 = pc()
             applied, deen = io.command(now - stall.update(io.last_rx_ts))
-            y = plant.step(applied, SAMPLE_S)
+            plant.step_raw(applied.valve_a_current_a, applied.valve_b_current_a, SAMPLE_S)
             step += 1
+            t4 = pc()
+            r = self._row
+            r[_RX] = (t3 - t2) / 1e3
+            r[_MODEL] = ((t1 - t0) + (t4 - t3)) / 1e3
+            r[_TX] = (t2 - t1) / 1e3
+            r[_LOG] = (pc() - t4) / 1e3
             loop.done()
         self.end_reason = f"signal {self.flag.signal}" if self.flag.stop else "max duration"
 
-    def write(self, rt: dict) -> None:
+    def report(self, rt: dict) -> dict:
         loop = self.stats.summary(SAMPLE_S if self.args.mode == "realtime" else None)
         loop["mode"] = self.args.mode
         loop["rt"] = {k: v for k, v in rt.items() if not k.startswith("_")}
-        rep = {"loop": loop, "frames": self.io.report(), "end_reason": self.end_reason}
-        if hasattr(self.bus, "report"):
-            rep["injected"] = self.bus.report()  # hil_scripts.injector.FaultBus
-        write_node_outputs(PROG, self.args, self.rows, rep)
+        loop["breakdown_us"] = breakdown(self.log)
+        rep = {"loop": loop, "frames": self.io.report(), "end_reason": self.end_reason,
+               "log_rows_lost": self.log.lost}
+        inj = getattr(self.bus, "injection_report", None)
+        if callable(inj):
+            rep["injected"] = inj()
+        return rep
 
 
-def main(argv: list[str] | None = None) -> int:
-    return run_process(PROG, build_parser().parse_args(argv), _main)
+def breakdown(log: TickLog) -> dict:
+    out = {}
+    for part in ("rx_us", "model_us", "tx_us", "log_us"):
+        v = log.column(part)
+        v = v[np.isfinite(v)]
+        if len(v):
+            out[part[:-3]] = {"p50": round(float(np.percentile(v, 50)), 1),
+                              "p99": round(float(np.percentile(v, 99)), 1), "max": round(float(v.max()), 1)}
+    return out
 
 
-def _main(args) -> int:
+def main(argv: list[str] | None = None, wrap_bus=None) -> int:
+    return run_node(PROG, build_parser(), _main, argv, wrap_bus)
+
+
+def _main(args, wrap_bus) -> int:
+    check_node_arguments(args)
     params = load_scenario(args.scenario)
-    bus, desc = open_node_bus(args, "PLANT")
+    core.warm_up()  # compiled (or loaded from the cache) before the bus opens: never in a tick
+    bus, desc = open_node_bus(args, "PLANT", plant_receives(args.mode), wrap_bus)
     print(f"{PROG}: bus {desc}; scenario {params.name}; mode {args.mode}", file=sys.stderr, flush=True)
     proc = PlantProcess(args, bus, params)
     rt = {}
@@ -208,7 +231,7 @@ def _main(args) -> int:
         else:
             proc.run_realtime()
     finally:
-        proc.write(rt)
+        write_outputs(PROG, args, proc.log, proc.report(rt))
         bus.shutdown()
     print(f"{PROG}: end: {proc.end_reason}", file=sys.stderr, flush=True)
     return 0

@@ -468,3 +468,23 @@ def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
 def step_all(C, S, TX, TY, TN, UH, SH, inp, out):
     for i in range(C.shape[0]):
         step(C, S, TX, TY, TN, UH, SH, inp, out, i)
+
+
+@njit(cache=True)
+def lookup(TX, TY, TN, i, j, x):
+    """Table j of variant i at x (T_MU, T_KF, T_TR, T_UP), as the logic reads it."""
+    return _interp(x, TX[i], TY[i], TN[i], j)
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every compiled function, once, before any loop."""
+    a = build([Calibration()], [ControllerKind.OFB_INT])
+    x, y = np.zeros((1, len(INPUT_FIELDS))), np.zeros((1, len(OUTPUT_FIELDS)))
+    step(*a, x, y, 0)
+    step_all(*a, x, y)
+    lookup(a.tx, a.ty, a.tn, 0, T_MU, 1.0)
+    observer.update_at(a.c, a.s, 0, 1.0, 1.0, 0.1, 1.0, 1.0, 0.0)
+    reference.start_at(a.c, a.s, 0, 1.0, 0.0)
+    reference.evaluate_at(a.c, a.s, 0, 0.0)
+    slip_controller.law_at(a.c, a.s, 0, 1.0, 1.0, 0.0, 0.1, 0.0, 0.0, 1.0)
+    power_on(a.c, a.s, a.uh, a.sh, 0)

@@ -11,6 +11,9 @@ M^-1 that multiply T_t (C_11, C_21), the clutch torque T_B (C_13, C_23) and the 
 and the clutch-B slip x = w_t - w_out follows with (C1j - C2j).
 
 Pressure is in kPa throughout (the paper's x_2 = p/1000), so a_1 and G carry the *1000.
+
+The constants feed the compiled logic (tcu.core); the methods here evaluate the model in
+numpy, for the gain checks (tcu.gain_conditions) and the tests' design-model plant.
 """
 from __future__ import annotations
 
@@ -19,7 +22,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from .calibration import Calibration
-from .ops import ops_for
 from .tables import Table1D
 
 
@@ -75,14 +77,12 @@ class DesignModel:
 
     # --- lookup-table terms -------------------------------------------------------------
     def mu_of_slip(self, slip_rad_s):
-        xp = ops_for(slip_rad_s)
-        return xp.maximum(self.mu(xp.abs(slip_rad_s)), self.mu_min)
+        return np.maximum(self.mu(np.abs(slip_rad_s)), self.mu_min)
 
     def turbine_torque_nm(self, engine_speed_rad_s, turbine_speed_rad_s):
         """T_t from the converter's K-factor and torque-ratio tables (pump torque (w_e/K)^2)."""
-        xp = ops_for(engine_speed_rad_s)
-        we = xp.maximum(engine_speed_rad_s, 1.0)
-        sr = xp.clip(turbine_speed_rad_s / we, 0.0, 1.0)
+        we = np.maximum(engine_speed_rad_s, 1.0)
+        sr = np.clip(turbine_speed_rad_s / we, 0.0, 1.0)
         k = self.k_factor(sr)
         return self.torque_ratio(sr) * (we / k) ** 2
 

@@ -9,7 +9,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .ops import ScalarOps
 
 
 @dataclass(frozen=True)
@@ -27,6 +26,5 @@ class Table1D:
             raise ValueError(f"table {self.name}: breakpoints must be strictly increasing, got {list(self.x)}")
 
     def __call__(self, u):
-        if isinstance(u, np.ndarray):
-            return np.interp(u, self.x, self.y)
-        return ScalarOps.interp(u, self.x, self.y)
+        """np.interp of the table (the compiled logic has its own, tcu.core._interp)."""
+        return np.interp(u, self.x, self.y)

@@ -15,7 +15,7 @@ import pytest
 
 from hil_scripts.batch import simulate_batch, with_overrides
 from hil_scripts.metrics import summarize
-from hil_scripts.offline import SimOptions, simulate
+from hil_scripts.closed_loop import SimOptions, simulate
 from plant_emulator import load_scenario
 from tcu.calibration import load_calibration
 
@@ -90,17 +90,16 @@ def test_clutch_energy_and_jerk_are_physical(comparison):
 
 
 def test_batch_path_matches_scalar_runs():
-    """Same plant and controller code over N variants at once == N scalar runs. A light,
-    strong car (1100 kg, engine x1.2) locks up at ~2.87 s; 0.25 s later it is done and leaves
-    the batch (BatchPlant/TcuLogic.select) while light is in its torque phase, where the
-    held engine torque sets the hand-over: any per-variant state left unselected would hand
-    light the other car's signals. With two controllers each car launches once and is handed
-    over to both at its shift (TcuLogic.gather). Each record ends after_shift_s after its
-    own shift, as the scalar run's does."""
+    """N cases in one call of the driver == N single runs. A light, strong car (1100 kg,
+    engine x1.2) and light shift at different times; with two controllers each car launches
+    once and is forked to both at its shift: any state the fork did not copy, or copied from
+    the other car, would show. The batch keeps its records from 0.3 s before the shift, as
+    the sweep does; each record ends after_shift_s after its own shift, as the single run's."""
+    import dataclasses
     cal, opts = load_calibration(), SimOptions(after_shift_s=0.25)
     params = [with_overrides(load_scenario("nominal"), {"vehicle.mass_kg": 1100.0, "engine.torque_scale": 1.2}),
               load_scenario("light")]
-    batch = simulate_batch(params, cal, ["sf", "ofb-int"], opts)  # one shared launch, then one row each
+    batch = simulate_batch(params, cal, ["sf", "ofb-int"], dataclasses.replace(opts, record_pre_s=0.3))
     for (p, ctl), bs in zip([(p, c) for c in ("sf", "ofb-int") for p in params], batch.summaries):
         s = summarize(simulate(p, cal, ctl, opts))
         assert bs["controller"] == s["controller"]
@@ -151,7 +150,7 @@ def test_sf_without_truth_is_a_clear_error():
     from tcu.phases import ShiftPhase
     logic = TcuLogic(Calibration(), "sf")
     logic.phase = ShiftPhase.INERTIA
-    logic.reference.start(100.0, 0.0)
+    logic.state["x0"] = 100.0  # the reference's start slip
     with pytest.raises(ValueError, match="PressureB"):
         logic.step(TcuInputs(0.0, 300.0, 100.0, 320.0, 200.0, 90.0, 150.0, None))
-    assert np.isfinite(logic.observer.z_hat_kpa)
+    assert np.isfinite(logic.state["z_hat"])

@@ -3,7 +3,8 @@ import pytest
 from cantools.autosar import check_profile2_crc, compute_profile2_crc
 
 from dbc import load_database
-from dbc.e2e import E2EMonitor, E2EProtector, E2EStatus, data_id_of
+from dbc.e2e import E2EMonitor, E2EProtector, E2EStatus, data_id_of, profile2_crc
+from hypothesis import given, settings, strategies as st
 
 DATA_ID = 0x1A
 T = 0.001  # 1 ms cycle
@@ -20,6 +21,19 @@ def test_protector_matches_cantools_and_wraps():
     for f in out:
         assert f[0] == compute_profile2_crc(f, DATA_ID)
         assert check_profile2_crc(f, DATA_ID)
+
+
+@settings(max_examples=300)
+@given(st.binary(min_size=2, max_size=64), st.integers(0, 255))
+def test_table_crc_is_cantools_crc(payload, data_id):
+    assert profile2_crc(payload, data_id) == compute_profile2_crc(payload, data_id)
+
+
+def test_table_crc_every_data_id_and_byte():
+    for data_id in range(256):
+        for b in (0x00, 0x2F, 0x80, 0xFF, data_id):
+            p = bytes([0, b, 0x55, b ^ 0xAA])
+            assert profile2_crc(p, data_id) == compute_profile2_crc(p, data_id), (data_id, b)
 
 
 def test_protector_keeps_high_nibble_and_rejects_short():

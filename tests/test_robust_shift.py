@@ -18,11 +18,10 @@ from pathlib import Path
 import pytest
 
 from hil_scripts.metrics import summarize
-from hil_scripts.offline import _Held, simulate, tcu_inputs
+from hil_scripts.closed_loop import simulate
 from hil_scripts.sweep import verdict
-from plant_emulator import Plant, ValveCommand, load_scenario
+from plant_emulator import load_scenario
 from tcu.calibration import load_calibration
-from tcu.logic import TcuLogic
 from tcu.phases import ShiftPhase
 
 DATA = Path(__file__).parent / "data"
@@ -69,19 +68,9 @@ def test_guard_floor_leaves_the_pressure_loop_fast_enough():
 
 def min_gain_scale(params, controller="ofb-int") -> float:
     """Smallest kappa2 factor the guard applied in the inertia phase of one shift."""
-    cal = load_calibration()
-    plant, tcu = Plant(params), TcuLogic(cal, controller)
-    pending, y, lowest, held = ValveCommand(cal.shift.hold_a_current_a, 0.0), plant.outputs(), 1.0, _Held()
-    for k in range(9000):
-        held.update(k, y)
-        out = tcu.step(tcu_inputs(k * cal.timing.sample_s, y, held))
-        if out.shift_phase is ShiftPhase.INERTIA:
-            lowest = min(lowest, out.loop_gain_scale)
-        if out.current_gear == 2 and out.shift_phase is ShiftPhase.IDLE:
-            break
-        # the command acts one sample late, as over the bus (hil_scripts.offline)
-        y, pending = plant.step(pending, cal.timing.sample_s), ValveCommand(out.valve_a_current_a, out.valve_b_current_a)
-    return lowest
+    rec = simulate(params, load_calibration(), controller)
+    inertia = rec["phase"] == ShiftPhase.INERTIA
+    return float(rec["loop_gain_scale"][inertia].min()) if inertia.any() else 1.0
 
 
 @pytest.mark.parametrize("scenario, fires", [("nominal", False), ("heavy", False), ("light", False),

@@ -47,17 +47,24 @@ def test_sweep_command_writes_report_and_rerunnable_cases(tmp_path):
     assert (tmp_path / "sweep_hist.png").stat().st_size > 5000 and (tmp_path / "sweep_params.png").exists()
 
 
-def test_parallel_batch_gives_the_serial_results_in_the_same_order():
-    """--jobs splits the cases over worker processes; the variants are independent, so the
-    summaries must match one batch exactly (1.2 s simulated keeps it short: fill and torque phase)."""
-    from hil_scripts.batch import simulate_batch, simulate_batch_parallel, with_overrides
-    from hil_scripts.offline import SimOptions
+def test_results_do_not_depend_on_threads_or_chunks():
+    """Cases run in parallel threads, in chunks of the driver; each case is independent, so
+    the summaries are the same with one thread, two, and one case per call, in draw order
+    (1.2 s simulated keeps it short: fill and torque phase)."""
+    from hil_scripts import batch
+    from hil_scripts.closed_loop import SimOptions
     from tcu.calibration import load_calibration
 
     base = load_scenario("nominal")
-    params = [with_overrides(base, c, name=f"c{i}") for i, c in enumerate(draw_cases(3, 7))]
+    params = [batch.with_overrides(base, c, name=f"c{i}") for i, c in enumerate(draw_cases(3, 7))]
     cal, opts = load_calibration(), SimOptions(max_duration_s=1.2)
-    serial = simulate_batch(params, cal, ["ofb", "ofb-int"], opts)
-    split = simulate_batch_parallel(params, cal, ["ofb", "ofb-int"], opts, jobs=2)
-    assert [s["scenario"] for s in split.summaries] == [s["scenario"] for s in serial.summaries]
-    assert json.dumps(split.summaries, sort_keys=True) == json.dumps(serial.summaries, sort_keys=True)
+    one = batch.simulate_batch(params, cal, ["ofb", "ofb-int"], opts, jobs=1)
+    two = batch.simulate_batch(params, cal, ["ofb", "ofb-int"], opts, jobs=2)
+    chunk, batch.CHUNK_CASES = batch.CHUNK_CASES, 1
+    try:
+        single = batch.simulate_batch(params, cal, ["ofb", "ofb-int"], opts, jobs=2)
+    finally:
+        batch.CHUNK_CASES = chunk
+    assert [s["scenario"] for s in two.summaries] == [f"c{i}" for i in (0, 1, 2)] * 2
+    for other in (two, single):
+        assert json.dumps(other.summaries, sort_keys=True) == json.dumps(one.summaries, sort_keys=True)

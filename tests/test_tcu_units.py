@@ -1,4 +1,6 @@
-"""Unit tests of the TCU's pure pieces: tables, reference, observer, control law, calibration."""
+"""Unit tests of the TCU's pure pieces: tables, reference, observer, control law, calibration.
+The observer, reference and law are the compiled functions the logic runs (tcu.core),
+called one at a time on a one-row set of the logic's arrays."""
 from __future__ import annotations
 
 import dataclasses
@@ -10,17 +12,24 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from tcu import core, observer, reference, slip_controller
 from tcu.calibration import Calibration, CalibrationError, load_calibration
 from tcu.design_model import DesignModel
 from tcu.gain_conditions import check_gain_conditions
-from tcu.observer import PressureObserver
-from tcu.reference import SlipReference
-from tcu.slip_controller import SlipController
+from tcu.phases import ControllerKind
 from tcu.tables import Table1D
 from tests.design_plant import DesignPlant, DesignState
 
 CAL = Calibration()
 MODEL = DesignModel.from_calibration(CAL)
+
+
+def arrays(**constants):
+    """The logic's arrays for one ofb-int TCU, some constants replaced."""
+    a = core.build([CAL], [ControllerKind.OFB_INT])
+    for k, v in constants.items():
+        a.c[k][0] = v
+    return a
 
 
 # --- lookup tables -----------------------------------------------------------------------
@@ -34,9 +43,11 @@ def test_table_at_and_beyond_breakpoints():
 
 
 @given(st.floats(-1e4, 1e4, allow_nan=False))
-def test_table_scalar_matches_numpy(x):
+def test_compiled_table_matches_numpy(x):
+    a = arrays()
     t = MODEL.k_factor
-    assert t(x) == pytest.approx(float(np.interp(x, t.x, t.y)), rel=1e-12, abs=1e-12)
+    got = core.lookup(a.tx, a.ty, a.tn, 0, core.T_KF, x)
+    assert got == pytest.approx(float(np.interp(x, t.x, t.y)), rel=1e-12, abs=1e-12)
 
 
 def test_table_rejects_bad_breakpoints():
@@ -50,22 +61,29 @@ def test_table_rejects_bad_breakpoints():
 @settings(max_examples=60)
 @given(st.floats(20.0, 500.0), st.floats(-300.0, 300.0), st.floats(0.2, 0.8))
 def test_reference_boundary_conditions(x0, v0, T):
-    r = SlipReference(T)
-    r.start(x0, v0)
-    x, dx, _ = r.evaluate(0.0)
+    a = arrays(ref_duration=T)
+    reference.start_at(a.c, a.s, 0, x0, v0)
+
+    def r(t):
+        return reference.evaluate_at(a.c, a.s, 0, t)
+    x, dx, _ = r(0.0)
     assert x == pytest.approx(x0) and dx == pytest.approx(v0)
-    x, dx, _ = r.evaluate(T)
+    # just before the end (at T itself the reference is over: zero by definition)
+    x, dx, _ = r(T * (1 - 1e-12))
     assert x == pytest.approx(0.0, abs=1e-9 * x0) and dx == pytest.approx(0.0, abs=1e-9 * (abs(v0) + x0 / T))
-    assert r.evaluate(T + 0.1)[:2] == (0.0, 0.0)  # holds at zero after the end
+    assert r(T)[:2] == (0.0, 0.0) and r(T + 0.1)[:2] == (0.0, 0.0)  # holds at zero after the end
 
 
 def test_reference_derivative_is_consistent():
-    r = SlipReference(0.4)
-    r.start(300.0, 50.0)
+    a = arrays(ref_duration=0.4)
+    reference.start_at(a.c, a.s, 0, 300.0, 50.0)
     h = 1e-6
     for s in (0.05, 0.2, 0.35):
-        num = (r.evaluate(s + h)[0] - r.evaluate(s - h)[0]) / (2 * h)
-        assert r.evaluate(s)[1] == pytest.approx(num, rel=1e-6)
+        ev = lambda t: reference.evaluate_at(a.c, a.s, 0, t)  # noqa: E731
+        num = (ev(s + h)[0] - ev(s - h)[0]) / (2 * h)
+        assert ev(s)[1] == pytest.approx(num, rel=1e-6)
+        num2 = (ev(s + h)[1] - ev(s - h)[1]) / (2 * h)
+        assert ev(s)[2] == pytest.approx(num2, rel=1e-5)
 
 
 # --- observer on the design model -------------------------------------------------------
@@ -84,15 +102,15 @@ def test_observer_converges_on_design_model():
     """From a 150 kPa initial error the exact-discretized observer is within 2 kPa of the
     true pressure after 3 samples and stays there while the pressure ramps ~3000 kPa/s."""
     plant = _design_plant()
-    obs = PressureObserver(MODEL, CAL.observer.l1, CAL.observer.l2, 0.001)
-    obs.reset(plant.s.pressure_kpa - 150.0)
-    obs.engage()
+    a = arrays()
+    a.s["z_hat"][0] = plant.s.pressure_kpa - 150.0
+    a.s["engaged"][0] = 1
     u_prev = 0.0
     errs = []
     for k in range(200):
         s = plant.s
         mu, tt, tl = _measure(s)
-        z = obs.update(s.turbine_speed_rad_s, s.slip, mu, tt, tl, u_prev)
+        z = observer.update_at(a.c, a.s, 0, s.turbine_speed_rad_s, s.slip, mu, tt, tl, u_prev)
         errs.append(abs(z - s.pressure_kpa))
         u = 0.15 + 0.2 * k / 200  # open-loop ramp of the valve current
         plant.step(u, 0.001)
@@ -124,31 +142,30 @@ def _lyapunov_run(law, steps=3000, T=1e-4):
     plant = _design_plant(slip=140.0)
     # The paper's gains; the argument holds for any positive ones, but the DSC filter's
     # approximation of x2d' must stay small against kappa2 for V to fall monotonically.
-    ctl = SlipController(a1=MODEL.a1, a2_per_s=MODEL.a22_per_s, b22=MODEL.b2_kpa_per_a_s, kappa1_per_s=82.0,
-                         kappa2_per_s=15.0, h_per_s2=1000.0, tau2_s=2e-4, sample_s=T,
-                         u_min_a=-10.0, u_max_a=10.0, x2_max_kpa=5000.0, integral=True)
+    a = arrays(k1=82.0, k2=15.0, h=1000.0, tau2=2e-4, T=T, alpha=1.0 - math.exp(-T / 2e-4),
+               u_min=-10.0, u_max=10.0, x2_max=5000.0)
     x1d = 120.0
     vs = []
     for _ in range(steps):
         s = plant.s
         mu, tt, tl = _measure(s)
         _, f2 = MODEL.f1_f2(s.slip, mu, tt, tl)
-        u = law(ctl, s.slip, x1d, mu, f2, s.pressure_kpa)
-        tm = ctl.terms
-        vs.append(0.5 * ctl.h * tm.chi ** 2 + 0.5 * tm.e1 ** 2 + 0.5 * tm.e2 ** 2)
+        u = law(a, s.slip, x1d, mu, f2, s.pressure_kpa)
+        st_ = a.s[0]
+        vs.append(0.5 * a.c["h"][0] * st_["chi_t"] ** 2 + 0.5 * st_["e1"] ** 2 + 0.5 * st_["e2"] ** 2)
         plant.step(u, T, substeps=2)
     return np.array(vs)
 
 
-def _derived(ctl, x1, x1d, mu, f2, x2):
-    return ctl.step(x1, x1d, 0.0, mu, f2, x2)
+def _derived(a, x1, x1d, mu, f2, x2):
+    return slip_controller.law_at(a.c, a.s, 0, x1, x1d, 0.0, mu, f2, x2, 1.0)
 
 
-def _printed_eq27(ctl, x1, x1d, mu, f2, x2):
-    ctl.step(x1, x1d, 0.0, mu, f2, x2)  # for the terms (e1, e2, x2d, chi)
-    tm = ctl.terms
-    a1mu = ctl.a1 * mu
-    return (-ctl.k2 * (x2 - tm.x2d_kpa) - (a1mu * tm.e1 - ctl.a2 * x2 + tm.x2d_dot_kpa_s)) / ctl.b22
+def _printed_eq27(a, x1, x1d, mu, f2, x2):
+    slip_controller.law_at(a.c, a.s, 0, x1, x1d, 0.0, mu, f2, x2, 1.0)  # for the terms (e1, e2, x2d, chi)
+    c, tm = a.c[0], a.s[0]
+    a1mu = c["a1"] * mu
+    return (-c["k2"] * (x2 - tm["x2d_t"]) - (a1mu * tm["e1"] - c["a22"] * x2 + tm["x2d_dot"])) / c["b2"]
 
 
 def test_lyapunov_decreases_with_derived_law():

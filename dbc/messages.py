@@ -1,0 +1,27 @@
+"""Names of the contract's messages and the timing the DBC gives them.
+
+The names are the contract (traces and outside tools rely on them); periods come from the
+DBC's GenMsgCycleTime, so a node derives its send and timeout schedule from the message set,
+as opendbc's parser derives counters and timeouts from message periods.
+"""
+from __future__ import annotations
+
+from . import load_database
+
+SPEEDS, POWERTRAIN, TRUTH, TIME = "PLANT_Speeds", "PLANT_Powertrain", "PLANT_Truth", "PLANT_Time"
+VALVE_CMD, STATUS, DEBUG = "TCU_ValveCmd", "TCU_Status", "TCU_Debug"
+# The loop period of both nodes: the period of their 1 ms control frames.
+SAMPLE_S = 0.001
+
+
+def period_s(name: str, db=None) -> float:
+    """A message's period from the DBC (GenMsgCycleTime), in seconds."""
+    m = (db or load_database()).get_message_by_name(name)
+    if not m.cycle_time:
+        raise ValueError(f"message {name}: expected a GenMsgCycleTime in the DBC, got none")
+    return m.cycle_time / 1000.0
+
+
+def period_ticks(name: str, db=None) -> int:
+    """A message's period in 1 ms loop ticks (it is sent on ticks k % period_ticks == 0)."""
+    return max(1, round(period_s(name, db) / SAMPLE_S))

@@ -1,0 +1,96 @@
+"""Real-time settings for a node process, each applied where the platform permits and
+warned about once otherwise: ``gc.freeze()`` (and a generous gen-0 threshold), SCHED_FIFO,
+CPU affinity, ``mlockall`` and ``/dev/cpu_dma_latency`` = 0; and a larger socket receive
+buffer, so that a reader stalled for tens of ms (VM pauses) loses no frames."""
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import gc
+import os
+import socket
+import struct
+import sys
+
+__all__ = ["harden", "enlarge_receive_buffer", "cpus"]
+
+_MCL_CURRENT, _MCL_FUTURE = 1, 2
+
+
+def _warn(prog: str, text: str) -> None:
+    print(f"{prog}: warning: {text}; continuing without it", file=sys.stderr, flush=True)
+
+
+def cpus() -> list[int]:
+    """The CPUs this process may run on."""
+    try:
+        return sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return []
+
+
+def harden(prog: str, *, fifo_priority: int | None = 80, cpu: int | None = None,
+           lock_memory: bool = True, dma_latency: bool = True) -> dict:
+    """Apply real-time settings where permitted; return what was applied (for the summary).
+
+    The returned dict holds the open /dev/cpu_dma_latency file under "_dma_fd" (keep it
+    referenced: closing it drops the latency request)."""
+    applied: dict = {}
+    gc.collect()
+    gc.freeze()  # objects created so far are never scanned again
+    gc.set_threshold(100_000, 50, 50)
+    applied["gc_freeze"] = True
+    if fifo_priority is not None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo_priority))
+            applied["sched_fifo"] = fifo_priority
+        except (OSError, AttributeError) as exc:
+            _warn(prog, f"SCHED_FIFO priority {fifo_priority} not permitted ({exc})")
+            applied["sched_fifo"] = None
+    if cpu is not None:
+        try:
+            os.sched_setaffinity(0, {cpu})
+            applied["cpu_affinity"] = cpu
+        except (OSError, AttributeError, ValueError) as exc:
+            _warn(prog, f"CPU affinity to CPU {cpu} not permitted ({exc})")
+            applied["cpu_affinity"] = None
+    if lock_memory:
+        try:
+            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+            if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) != 0:
+                raise OSError(ctypes.get_errno(), os.strerror(ctypes.get_errno()))
+            applied["mlockall"] = True
+        except (OSError, AttributeError) as exc:
+            _warn(prog, f"mlockall not permitted ({exc})")
+            applied["mlockall"] = False
+    if dma_latency:
+        try:
+            fd = open("/dev/cpu_dma_latency", "wb", buffering=0)
+            fd.write(struct.pack("i", 0))
+            applied["_dma_fd"] = fd
+            applied["cpu_dma_latency_us"] = 0
+        except OSError as exc:
+            _warn(prog, f"/dev/cpu_dma_latency not available ({exc.strerror or exc})")
+            applied["cpu_dma_latency_us"] = None
+    return applied
+
+
+def enlarge_receive_buffer(bus, nbytes: int = 4 << 20) -> int | None:
+    """Ask for a larger socket receive buffer (SO_RCVBUFFORCE as root, else SO_RCVBUF up to
+    rmem_max). Returns the size granted, or None if the bus has no socket we know."""
+    inner = getattr(bus, "wrapped", bus)  # a wrapping bus (dbc.node.shell) hands its own bus
+    sock = getattr(getattr(inner, "_multicast", None), "_socket", None) or getattr(inner, "socket", None)
+    if not isinstance(sock, socket.socket):
+        return None
+    for opt in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
+        if opt is None:
+            continue
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, opt, nbytes)
+            break
+        except OSError:
+            continue
+    try:
+        return sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+    except OSError:
+        return None

@@ -1,0 +1,165 @@
+"""Fixed-period loop on absolute deadlines, and its statistics.
+
+``RtLoop.wait()`` sleeps until ~``spin_s`` before the next deadline, then spins on the
+monotonic clock up to it, so the wake-up is accurate to a few µs when the OS lets us run.
+Deadlines are absolute (``t0 + k * period``): lateness never accumulates. A tick whose work
+ends after the next deadline is an overrun; missed deadlines are skipped (counted), never
+caught up in a burst. Nothing here reads the clock for the logic: the loop hands out tick
+numbers, time in the logic is ``tick * period``.
+
+Per-tick samples go into arrays allocated before the loop starts (``LoopStats(capacity)``):
+no allocation in a tick.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+__all__ = ["RtLoop", "LoopStats", "StallCredit", "percentiles_us", "format_stats"]
+
+
+def percentiles_us(samples_ns, qs=(50, 99, 99.9)) -> dict:
+    """p50/p99/p99.9/max in µs of nanosecond samples (None if empty)."""
+    a = np.asarray(samples_ns, dtype=float)
+    keys = [f"p{q:g}".replace(".", "_") for q in qs]
+    if a.size == 0:
+        return {**{k: None for k in keys}, "max": None}
+    vals = np.percentile(a, qs) / 1000.0
+    out = {k: round(float(v), 1) for k, v in zip(keys, vals)}
+    out["max"] = round(float(a.max()) / 1000.0, 1)
+    return out
+
+
+class _Samples:
+    """A preallocated int64 series; samples past the capacity are counted, not stored."""
+    __slots__ = ("a", "n", "lost")
+
+    def __init__(self, capacity: int) -> None:
+        self.a = np.zeros(max(int(capacity), 1), dtype=np.int64)
+        self.n = 0
+        self.lost = 0
+
+    def add(self, v: int) -> None:
+        if self.n < self.a.shape[0]:
+            self.a[self.n] = v
+            self.n += 1
+        else:
+            self.lost += 1
+
+    def values(self) -> np.ndarray:
+        return self.a[:self.n]
+
+
+class LoopStats:
+    """Tick counts and per-tick samples (ns), summarized at exit."""
+
+    def __init__(self, capacity: int = 100_000) -> None:
+        self.ticks = 0
+        self.overruns = 0  # ticks whose work ended after the next deadline
+        self.skipped = 0  # deadlines skipped after an overrun (not caught up)
+        self.lateness = _Samples(capacity)
+        self.compute = _Samples(capacity)
+        self.sensor_age = _Samples(capacity)
+
+    def summary(self, period_s: float | None) -> dict:
+        return {
+            "period_us": None if period_s is None else round(period_s * 1e6, 1),
+            "ticks": self.ticks,
+            "overruns": self.overruns,
+            "skipped_deadlines": self.skipped,
+            "wake_lateness_us": percentiles_us(self.lateness.values()),
+            "compute_us": percentiles_us(self.compute.values(), (50, 99)),
+            "sensor_age_us": percentiles_us(self.sensor_age.values(), (50, 99)),
+        }
+
+
+def format_stats(prog: str, s: dict) -> str:
+    def f(d, keys):
+        d = d or {}
+        return " ".join(f"{k}={'-' if d.get(k) is None else d[k]}" for k in keys)
+    lines = [f"{prog}: loop statistics: ticks={s['ticks']} overruns={s['overruns']} "
+             f"skipped={s.get('skipped_deadlines')} period_us={s['period_us']}",
+             f"{prog}:   wake lateness us   {f(s['wake_lateness_us'], ('p50', 'p99', 'p99_9', 'max'))}",
+             f"{prog}:   compute per tick us {f(s['compute_us'], ('p50', 'p99', 'max'))}",
+             f"{prog}:   sensor age at use us {f(s['sensor_age_us'], ('p50', 'p99', 'max'))}"]
+    for part, d in (s.get("breakdown_us") or {}).items():
+        lines.append(f"{prog}:   {part + ' us':<20} {f(d, ('p50', 'p99', 'max'))}")
+    return "\n".join(lines)
+
+
+class RtLoop:
+    """Absolute-deadline periodic loop: ``start()``, then ``wait()`` before each tick's work
+    and ``done()`` after it."""
+
+    def __init__(self, period_s: float = 0.001, spin_s: float = 150e-6,
+                 stats: LoopStats | None = None) -> None:
+        if not period_s > 0:
+            raise ValueError(f"loop period: expected > 0 s, got {period_s!r}")
+        self.period_ns = int(round(period_s * 1e9))
+        self.spin_ns = int(round(spin_s * 1e9))
+        self.stats = stats or LoopStats()
+        self.t0_ns = 0
+        self.k = 0  # index of the deadline being waited for / worked on
+        self.tick_start_ns = 0
+
+    def start(self, t0_ns: int | None = None) -> None:
+        self.t0_ns = time.monotonic_ns() if t0_ns is None else t0_ns
+        self.k = -1
+
+    def deadline_ns(self, k: int) -> int:
+        return self.t0_ns + k * self.period_ns
+
+    def wait(self) -> int:
+        """Block until the next deadline; return the tick index (skips missed deadlines)."""
+        mono = time.monotonic_ns
+        k = self.k + 1
+        now = mono()
+        late_k = (now - self.t0_ns) // self.period_ns  # last deadline already passed
+        if late_k > k:  # the previous tick ran past one or more deadlines: skip them
+            self.stats.skipped += int(late_k - k)
+            k = int(late_k)
+        deadline = self.t0_ns + k * self.period_ns
+        remaining = deadline - now - self.spin_ns
+        if remaining > 0:
+            time.sleep(remaining / 1e9)
+        while (now := mono()) < deadline:
+            pass
+        self.k = k
+        self.stats.ticks += 1
+        self.stats.lateness.add(now - deadline)
+        self.tick_start_ns = now
+        return k
+
+    def done(self) -> int:
+        """End of the tick's work: record compute time (ns); count an overrun if past the next deadline."""
+        end = time.monotonic_ns()
+        self.stats.compute.add(end - self.tick_start_ns)
+        if end > self.t0_ns + (self.k + 1) * self.period_ns:
+            self.stats.overruns += 1
+        return end - self.tick_start_ns
+
+
+class StallCredit:
+    """Time this process itself did not run (deadlines its loop skipped), credited to the
+    frame timeouts until the peer's next frame arrives. When the whole machine pauses (a VM
+    host pause of 1-26 ms), the peer stopped too: frames it could not send are not a peer
+    fault. A peer that really stops is still detected after the timeout of our own running
+    time. The stall itself stays visible in the loop statistics (skipped deadlines)."""
+
+    def __init__(self, loop) -> None:
+        self.loop = loop
+        self._skipped = loop.stats.skipped
+        self._seen = None
+        self.credit_s = 0.0
+
+    def update(self, peer_marker) -> float:
+        """Call once per tick after draining; peer_marker changes when a new frame came."""
+        skipped = self.loop.stats.skipped
+        if skipped > self._skipped:
+            self.credit_s += (skipped - self._skipped) * self.loop.period_ns / 1e9
+            self._skipped = skipped
+        if peer_marker != self._seen:
+            self._seen = peer_marker
+            self.credit_s = 0.0
+        return self.credit_s

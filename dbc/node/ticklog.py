@@ -1,0 +1,39 @@
+"""Per-tick records of a node in arrays allocated before its loop starts: a tick writes one
+row (no allocation, no list growth); the log is saved as .npz, one array per column."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["TickLog"]
+
+
+class TickLog:
+    """``capacity`` rows of float64 columns (NaN until written). ``next_row()`` hands out the
+    next row to fill (a view); rows past the capacity are counted in ``lost``, not stored."""
+
+    def __init__(self, columns: tuple[str, ...], capacity: int) -> None:
+        self.columns = tuple(columns)
+        self.index = {c: j for j, c in enumerate(self.columns)}
+        self.data = np.full((max(int(capacity), 1), len(self.columns)), np.nan)
+        self._spare = np.full(len(self.columns), np.nan)
+        self.n = 0
+        self.lost = 0
+
+    def next_row(self) -> np.ndarray:
+        if self.n < self.data.shape[0]:
+            r = self.data[self.n]
+            self.n += 1
+            return r
+        self.lost += 1
+        return self._spare
+
+    def last_row(self) -> np.ndarray | None:
+        return self.data[self.n - 1] if self.n else None
+
+    def column(self, name: str) -> np.ndarray:
+        return self.data[:self.n, self.index[name]]
+
+    def save(self, path: Path) -> None:
+        np.savez(path, **{c: self.data[:self.n, j] for j, c in enumerate(self.columns)})

@@ -1,0 +1,147 @@
+"""The TCU as a node on the bus, without the bus and without the clock: frames in, a step at
+a given tick and receive time, frames out, one log row per step. The 1 ms process
+(tcu.runner) and trace replay (hil_scripts.replay) both run this, so a lockstep trace
+replays to the very commands the process sent.
+
+Lockstep (virtual time): one step per received PLANT_Speeds frame (valid or not), at
+t = k ms with k counted here, E2E timeouts on that virtual clock. A step whose PLANT_Speeds
+never came (a fault on the wire) is taken when the next step's PLANT_Time arrives, on the
+step boundary and without it (``lockstep_steps``). In each step TCU_Debug goes last: it
+releases the plant's next step, so every frame of a step is on the bus before the next.
+
+End of the run: ``after_shift_s`` after the shift completed (2nd gear, IDLE), or at
+``max_duration_s``; that step sends nothing.
+"""
+from __future__ import annotations
+
+import can
+import numpy as np
+
+from dbc.messages import SAMPLE_S, SPEEDS, TIME
+from dbc.node.ticklog import TickLog
+
+from . import core
+from .calibration import Calibration
+from .can_io import TcuCanIO
+from .logic import TcuLogic
+from .phases import ControllerKind, ShiftPhase
+
+_O = core.O
+# per step: sample time, the plant step of the speeds used, the command's send time (wall
+# clock, for the sensor-to-command latency), outputs, the inputs that matter for review,
+# and where the tick's time went (receive + decode, logic, encode + send, logging)
+LOG_COLUMNS = ("t_s", "sample_step", "cmd_wall_s", "valve_a_current_a", "valve_b_current_a", "phase", "gear",
+               "target_gear", "slip_ref_rad_s", "slip_error_rad_s", "pressure_b_est_kpa", "pressure_b_des_kpa",
+               "integral_state", "speeds_valid", "in_slip_rad_s", "in_turbine_speed_rad_s",
+               "rx_us", "logic_us", "tx_us", "log_us")
+_OUT_TO_LOG = [(LOG_COLUMNS.index(c), getattr(_O, f)) for c, f in (
+    ("valve_a_current_a", "valve_a_current_a"), ("valve_b_current_a", "valve_b_current_a"),
+    ("phase", "shift_phase"), ("gear", "current_gear"), ("target_gear", "target_gear"),
+    ("slip_ref_rad_s", "slip_ref_rad_s"), ("slip_error_rad_s", "slip_error_rad_s"),
+    ("pressure_b_est_kpa", "pressure_b_est_kpa"), ("pressure_b_des_kpa", "pressure_b_des_kpa"),
+    ("integral_state", "integral_state"))]
+COL = {c: j for j, c in enumerate(LOG_COLUMNS)}
+
+
+class TcuNode:
+    def __init__(self, cal: Calibration, controller: ControllerKind | str, *, mode: str = "realtime",
+                 timeout_periods: int = 3, max_duration_s: float = 12.0, after_shift_s: float = 0.6) -> None:
+        self.cal = cal
+        self.kind = ControllerKind.parse(controller) if isinstance(controller, str) else controller
+        self.mode = mode
+        self.logic = TcuLogic(cal, self.kind)
+        start = 0.0 if mode == "lockstep" else None  # realtime: the clock starts at the first frame
+        self.io = TcuCanIO(self.kind, timeout_periods=timeout_periods, start_s=start,
+                           valve_max_a=cal.valve.current_max_a, valve_min_a=cal.valve.current_min_a)
+        self.n_max = int(round(max_duration_s / SAMPLE_S))
+        self.n_after = None if after_shift_s < 0 else int(round(after_shift_s / SAMPLE_S))
+        self.log = TickLog(LOG_COLUMNS, self.n_max + 2)
+        self.done_at: int | None = None
+        self.shift_completed = False
+        self.end_reason = "running"
+        self.k_next = 0  # lockstep: the next step
+        self._speeds_id = self.io.ids[SPEEDS]
+        self._row = None
+
+    def power_on_frames(self) -> list[can.Message]:
+        """The power-on command (brake A held, clutch B empty: the logic's initial state)."""
+        return [self.io.command_frame(self.cal.shift.hold_a_current_a, 0.0)]
+
+    def receive(self, frame: can.Message, now_s: float) -> str | None:
+        return self.io.receive(frame, now_s)
+
+    def lockstep_steps(self, frame: can.Message) -> range:
+        """Lockstep: take one received frame; the steps it makes due (k, at now = k ms)."""
+        k = self.k_next
+        name = self.io.receive(frame, k * SAMPLE_S)
+        if name == TIME and self.io.latest.sim_step > k:
+            return range(k, self.io.latest.sim_step)  # the speeds of these steps never came
+        if frame.arbitration_id == self._speeds_id and not frame.is_extended_id:
+            return range(k, k + 1)
+        return range(0)
+
+    def compute(self, k: int, now_s: float) -> bool:
+        """The logic's step at t = k ms, timeouts judged at receive time now_s; logs the row.
+        False when the run is over (the caller then sends nothing)."""
+        lg = self.logic
+        t = k * SAMPLE_S
+        valid = self.io.fill_inputs(lg.inp[0], t, now_s)
+        o = lg.step_raw()[0]
+        r = self._row = self.log.next_row()
+        r[0] = t
+        r[1] = k if self.mode == "lockstep" else self.io.latest.speeds_step
+        for j, q in _OUT_TO_LOG:
+            r[j] = o[q]
+        r[13] = 1.0 if valid else 0.0
+        r[14] = lg.inp[0, 2]
+        r[15] = lg.inp[0, 1]
+        self.k_next = k + 1
+        if self.done_at is None and o[_O.current_gear] == 2 and o[_O.shift_phase] == ShiftPhase.IDLE:
+            self.done_at = k
+            self.shift_completed = True
+        if self.n_after is not None and self.done_at is not None and k - self.done_at >= self.n_after:
+            self.end_reason = "shift completed"
+            return False
+        if k >= self.n_max:
+            self.end_reason = "max duration"
+            return False
+        return True
+
+    def frames(self, k: int, now_s: float, *, loop_overruns: int = 0, loop_time_max_us: float = 0.0) -> list[can.Message]:
+        """This step's frames (compute() first), in the order to send them."""
+        frames = self.io.output_frames(self.logic.out[0], k, now_s, loop_overruns=loop_overruns,
+                                       loop_time_max_us=loop_time_max_us)
+        if self.mode == "lockstep":
+            # TCU_Debug last: it releases the plant's next step. Not the command: a fault on
+            # TCU_ValveCmd must not stall the handshake.
+            frames = [frames[0], *frames[2:], frames[1]]
+        return frames
+
+    def note(self, column: str, value: float) -> None:
+        """Put a figure of this step into its log row (timings, the command's send time)."""
+        if self._row is not None:
+            self._row[COL[column]] = value
+
+    def step(self, k: int, now_s: float, **kw) -> list[can.Message] | None:
+        """compute() and frames() together; None when the run is over."""
+        if not self.compute(k, now_s):
+            return None
+        return self.frames(k, now_s, **kw)
+
+    def report(self) -> dict:
+        return {"frames": self.io.report(), "shift_completed": self.shift_completed,
+                "end_reason": self.end_reason, "controller": self.kind.label,
+                "calibration": self.cal.source, "log_rows_lost": self.log.lost}
+
+
+def breakdown_us(log: TickLog) -> dict:
+    """Where the ticks' time went, from the log: p50/p99/max per part (µs)."""
+    out = {}
+    for part in ("rx_us", "logic_us", "tx_us", "log_us"):
+        v = log.column(part)
+        v = v[np.isfinite(v)]
+        if len(v):
+            out[part[:-3]] = {"p50": round(float(np.percentile(v, 50)), 1),
+                              "p99": round(float(np.percentile(v, 99)), 1), "max": round(float(v.max()), 1)}
+    return out
+
