@@ -61,6 +61,9 @@ class _Spec:
     limits: dict[str, tuple[float | None, float | None]]  # user signals -> (min, max)
     e2e_signals: tuple[str, ...] = field(default=())
     choices: dict[str, frozenset[str]] = field(default_factory=dict)  # signal -> value names
+    # the hot path's view of the same: (signal, min, max, value names or None) in DBC order
+    fields: tuple = field(default=())
+    user_keys: frozenset = field(default=frozenset())
 
 
 class Codec:
@@ -88,7 +91,8 @@ class Codec:
             limits = {s.name: (s.minimum, s.maximum) for s in message.signals if s.name not in e2e}
             choices = {s.name: frozenset(map(str, s.choices.values()))
                        for s in message.signals if s.choices}
-            spec = _Spec(message, data_id, limits, e2e, choices)
+            fields_ = tuple((n, lo, hi, choices.get(n)) for n, (lo, hi) in limits.items())
+            spec = _Spec(message, data_id, limits, e2e, choices, fields_, frozenset(limits))
             self._specs[message.name] = spec
             if not message.is_extended_frame:
                 self._by_id[message.frame_id] = spec
@@ -109,25 +113,36 @@ class Codec:
     # --- encode -------------------------------------------------------------------------
     def encode(self, name: str, signals: Mapping[str, Any]) -> bytes:
         """Payload for message `name` from physical values; E2E counter and CRC filled in."""
-        self.message(name)  # clear error for an unknown name
-        spec = self._specs[name]
-        unknown = [k for k in signals if k not in spec.limits and k not in spec.e2e_signals]
-        if unknown:
-            raise ValueError(f"message {name}: unknown signal {unknown[0]!r} "
-                             f"(expected {', '.join(spec.limits)})")
+        spec = self._specs.get(name)
+        if spec is None:
+            self.message(name)  # the error naming the known messages
+        if signals.keys() != spec.user_keys:
+            self._check_keys(name, spec, signals)
         data: dict[str, Any] = {}
-        for sig, (lo, hi) in spec.limits.items():
-            try:
-                value = signals[sig]
-            except KeyError:
-                raise ValueError(f"message {name}: signal {sig} missing") from None
-            if isinstance(value, str) or hasattr(value, "name") and not isinstance(value, (int, float)):
-                if str(value) not in spec.choices.get(sig, ()):
+        for sig, lo, hi, choices in spec.fields:
+            value = signals[sig]
+            if isinstance(value, str) or hasattr(type(value), "name") and not isinstance(value, (int, float)):
+                if str(value) not in (choices or ()):
                     raise ValueError(f"message {name}: signal {sig}: expected one of "
-                                     f"{sorted(spec.choices.get(sig, ()))}, got {str(value)!r}")
+                                     f"{sorted(choices or ())}, got {str(value)!r}")
                 data[sig] = value  # a value name; cantools maps it to the number
                 continue
-            data[sig] = self._clip(name, sig, value, lo, hi)
+            try:
+                number = float(value)
+            except (TypeError, ValueError):
+                raise ValueError(f"message {name}: signal {sig}: expected a number, got {value!r}") from None
+            if number - number != 0.0:  # nan or +-inf
+                raise ValueError(f"message {name}: signal {sig}: expected a finite number, got {value!r}")
+            if lo is not None and number < lo:
+                number = lo
+            elif hi is not None and number > hi:
+                number = hi
+            else:
+                data[sig] = number
+                continue
+            self.clipped_values += 1
+            self.clipped_by_signal[sig] += 1
+            data[sig] = number
         protector = self.protectors.get(name)
         if protector is not None:
             data[spec.e2e_signals[0]] = 0
@@ -139,27 +154,20 @@ class Codec:
             raise ValueError(f"message {name}: cannot encode: {exc}") from exc
         return protector.protect(payload) if protector is not None else bytes(payload)
 
+    @staticmethod
+    def _check_keys(name: str, spec: _Spec, signals: Mapping[str, Any]) -> None:
+        unknown = [k for k in signals if k not in spec.limits and k not in spec.e2e_signals]
+        if unknown:
+            raise ValueError(f"message {name}: unknown signal {unknown[0]!r} "
+                             f"(expected {', '.join(spec.limits)})")
+        missing = [k for k in spec.limits if k not in signals]
+        if missing:
+            raise ValueError(f"message {name}: signal {missing[0]} missing")
+
     def frame(self, name: str, signals: Mapping[str, Any]) -> can.Message:
         """A classic 11-bit python-can frame for `name` (timestamp left to the bus)."""
         return can.Message(arbitration_id=self.frame_id(name), data=self.encode(name, signals),
                            is_extended_id=False, is_fd=False)
-
-    def _clip(self, name: str, sig: str, value: Any, lo: float | None, hi: float | None) -> Any:
-        try:
-            number = float(value)
-        except (TypeError, ValueError):
-            raise ValueError(f"message {name}: signal {sig}: expected a number, got {value!r}") from None
-        if not math.isfinite(number):
-            raise ValueError(f"message {name}: signal {sig}: expected a finite number, got {value!r}")
-        if lo is not None and number < lo:
-            value = lo
-        elif hi is not None and number > hi:
-            value = hi
-        else:
-            return value
-        self.clipped_values += 1
-        self.clipped_by_signal[sig] += 1
-        return value
 
     # --- decode -------------------------------------------------------------------------
     def decode(self, arbitration_id: int, data: bytes, now_s: float) -> Decoded | None:
@@ -180,7 +188,7 @@ class Codec:
             return None
         monitor = self.monitors.get(message.name)
         verdict = monitor.check(data, now_s) if monitor is not None else None
-        return Decoded(message.name, dict(values), verdict)
+        return Decoded(message.name, values, verdict)
 
     def decode_frame(self, frame: can.Message, now_s: float) -> Decoded | None:
         """Like decode() for a python-can frame; extended, remote, error and FD frames are not ours."""

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from collections import Counter
 from pathlib import Path
 
@@ -21,6 +22,7 @@ import can
 from dbc import load_database
 from dbc.bus import add_bus_arguments, open_bus
 from dbc.node.hardening import enlarge_receive_buffer, harden
+from dbc.node.io import drain
 from dbc.node.shell import StopFlag, set_parent_death_signal
 
 PROG = "recorder"
@@ -34,6 +36,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--label", default="vcan0", help="interface name written in the log (default vcan0)")
     p.add_argument("--ready-file", type=Path, help="create this file once the bus is open")
     p.add_argument("--rt", action="store_true", help="request SCHED_FIFO 50 (below the TCU and plant)")
+    p.add_argument("--batch-s", type=float, default=0.0,
+                   help="read the queue every this many seconds instead of on each frame (0: on each frame)")
     p.add_argument("--debug", action="store_true")
     add_bus_arguments(p)
     return p
@@ -79,17 +83,24 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.ready_file:
             args.ready_file.touch()
-        while True:
-            frame = bus.recv(0.0 if flag.stop else 0.2)
-            if frame is None:
-                if flag.stop:
-                    break  # queue drained after the stop request
-                continue
+        def record(frame: can.Message) -> None:
             counts[names.get(frame.arbitration_id, f"0x{frame.arbitration_id:X}")] += 1
             frame.channel = None  # the log names the bus by --label
             if clock is not None:
                 frame.timestamp = clock.stamp(frame)
             writer.on_message_received(frame)
+
+        while not flag.stop:
+            if args.batch_s > 0:
+                # Realtime: read what has queued every batch_s instead of waking on each frame,
+                # so the nodes' sends do not wake this process ~7 times a millisecond.
+                time.sleep(args.batch_s)
+                drain(bus, record)
+            else:
+                frame = bus.recv(0.2)
+                if frame is not None:
+                    record(frame)
+        drain(bus, record)  # what is queued after the stop request
     finally:
         writer.stop()
         bus.shutdown()

@@ -1,5 +1,6 @@
-"""Receive/send paths of the TCU and plant processes (tcu.can_io), frames fed by hand, time
-passed in: E2E check/apply, counters, timeouts, fault reactions. No bus, no sleeps."""
+"""Receive/send paths of the TCU and plant processes (tcu.can_io, plant_emulator.can_io on
+dbc.node.io), frames fed by hand, time passed in: E2E check/apply, counters, timeouts,
+fault reactions, what each node decodes. No bus, no sleeps."""
 from __future__ import annotations
 
 import can
@@ -9,7 +10,8 @@ from dbc.codec import Codec
 from plant_emulator import Plant, load_scenario
 from plant_emulator.plant import ValveCommand
 from tcu.calibration import load_calibration
-from tcu.can_io import PlantCanIO, TcuCanIO, phase_choice
+from plant_emulator.can_io import PlantCanIO
+from tcu.can_io import TcuCanIO, phase_choice
 from tcu.logic import TcuLogic, TcuOutputs
 from tcu.phases import ShiftPhase
 
@@ -30,16 +32,33 @@ def feed(rx, frames, now):
 
 
 def test_tcu_receives_plant_step(y0):
-    tx, rx = PlantCanIO(), TcuCanIO("ofb-int")
-    names = feed(rx, plant_frames(tx, y0, 0), 0.0)
-    assert names == ["PLANT_Time", "PLANT_Powertrain", "PLANT_Truth", "PLANT_Speeds"]
+    tx, rx, sf = PlantCanIO(), TcuCanIO("ofb-int"), TcuCanIO("sf")
+    frames = plant_frames(tx, y0, 0)
+    # ofb-int never decodes the truth frame (only sf, which is allowed the truth, does)
+    assert feed(rx, frames, 0.0) == ["PLANT_Time", "PLANT_Powertrain", None, "PLANT_Speeds"]
+    assert "PLANT_Truth" not in rx.counters.received and rx.report()["ignored_frames"] == 1
     inp = rx.inputs(0.0, 0.0)
-    assert inp.speeds_valid
+    assert inp.speeds_valid and inp.pressure_b_kpa is None
     assert inp.turbine_speed_rad_s == pytest.approx(y0.turbine_speed_rad_s, abs=0.011)
     assert inp.engine_speed_rad_s == pytest.approx(y0.engine_speed_rad_s, abs=0.011)
-    assert inp.pressure_b_kpa == pytest.approx(y0.pressure_b_kpa, abs=0.26)
+    assert feed(sf, frames, 0.0) == ["PLANT_Time", "PLANT_Powertrain", "PLANT_Truth", "PLANT_Speeds"]
+    assert sf.inputs(0.0, 0.0).pressure_b_kpa == pytest.approx(y0.pressure_b_kpa, abs=0.26)
     assert rx.latest.speeds_step == 0
     assert rx.counters.received["PLANT_Speeds"] == 1 and tx.counters.sent["PLANT_Speeds"] == 1
+
+
+def test_own_echoes_dropped_before_decoding(y0):
+    """udp_multicast hands a sender its own frames back: dropped at once, never decoded."""
+    tcu, plant = TcuCanIO("ofb-int"), PlantCanIO()
+    from tcu.logic import TcuOutputs
+    out = TcuOutputs(1.0, 0.0, 1, 1, ShiftPhase.IDLE, 0, 0, 0, 0, 0, False, False, False)
+    mine = tcu.output_frames(out, 0, 0.0)
+    decoded_before = tcu.io.codec.malformed_frames, dict(tcu.counters.received)
+    assert feed(tcu, mine, 0.0) == [None] * len(mine)
+    assert tcu.report()["own_echoes"] == len(mine) and dict(tcu.counters.received) == decoded_before[1]
+    theirs = plant_frames(plant, y0, 0)
+    assert all(plant.receive(f, 0.0) is None for f in theirs)
+    assert plant.report()["own_echoes"] == len(theirs) and not plant.counters.received
 
 
 def test_bad_crc_dropped_and_counted(y0):

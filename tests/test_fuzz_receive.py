@@ -28,7 +28,8 @@ from dbc.codec import Codec
 from plant_emulator import Plant, load_scenario
 from plant_emulator.plant import ValveCommand
 from tcu.calibration import load_calibration
-from tcu.can_io import PlantCanIO, TcuCanIO
+from plant_emulator.can_io import PlantCanIO
+from tcu.can_io import TcuCanIO
 from tcu.logic import TcuInputs, TcuLogic
 from tcu.phases import ShiftPhase
 

@@ -1,4 +1,4 @@
-"""tcu.rt loop statistics and the runners' bad-input handling (no timing asserted)."""
+"""dbc.node loop statistics and the node shell, and the runners' bad-input handling (no timing asserted)."""
 from __future__ import annotations
 
 import subprocess
@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from tcu.rt import LoopStats, RtLoop, format_stats, percentiles_us
+from dbc.node.loop import LoopStats, RtLoop, format_stats, percentiles_us
 
 
 def test_percentiles_and_empty():
@@ -26,10 +26,15 @@ def test_loop_counts_ticks_and_never_catches_up():
     assert "ticks=1" in format_stats("tcu", s)
 
 
-def test_loop_stats_summary_keys():
-    s = LoopStats(ticks=3, overruns=1, lateness_ns=[1, 2, 3], compute_ns=[10, 20, 30], sensor_age_ns=[5]).summary(0.001)
+def test_loop_stats_summary_keys_and_capacity():
+    st = LoopStats(capacity=3)
+    for v in (1000, 2000, 3000, 4000):  # ns; the fourth is past the preallocated capacity
+        st.lateness.add(v)
+    st.compute.add(10)
+    s = st.summary(0.001)
     assert set(s["wake_lateness_us"]) == {"p50", "p99", "p99_9", "max"}
     assert set(s["compute_us"]) == {"p50", "p99", "max"}
+    assert st.lateness.n == 3 and st.lateness.lost == 1 and s["wake_lateness_us"]["max"] == 3.0
 
 
 def _run(args):
@@ -54,7 +59,7 @@ def test_stall_credit_covers_own_stall_until_the_peer_speaks():
     missing over that time; the credit ends with the peer's next frame."""
     from types import SimpleNamespace
 
-    from tcu.runner import StallCredit
+    from dbc.node.loop import StallCredit
     loop = SimpleNamespace(stats=SimpleNamespace(skipped=0), period_ns=1_000_000)
     c = StallCredit(loop)
     assert c.update(peer_marker=1) == 0.0
@@ -69,16 +74,17 @@ def test_stall_credit_covers_own_stall_until_the_peer_speaks():
 def test_node_ignores_stop_signals_once_outputs_are_written():
     """Python's shutdown resets SIGTERM to its default action: the launcher's stop arriving
     then would turn a clean exit (outputs written) into exit code -15."""
+    import argparse
     import signal
-    from tcu.runner import run_process
+    from dbc.node.shell import run_node
     saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         seen = {}
 
-        def body(_args):
+        def body(_args, _wrap):
             seen["during"] = signal.getsignal(signal.SIGTERM)
             return 0
-        assert run_process("x", object(), body) == 0
+        assert run_node("x", argparse.ArgumentParser(), body, []) == 0
         assert seen["during"] is not signal.SIG_IGN
         assert signal.getsignal(signal.SIGTERM) is signal.SIG_IGN
         assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN

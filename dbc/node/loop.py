@@ -2,6 +2,9 @@
 
 ``RtLoop.wait()`` sleeps until ~``spin_s`` before the next deadline, then spins on the
 monotonic clock up to it, so the wake-up is accurate to a few µs when the OS lets us run.
+It sleeps in slices of at most ``idle_slice_s``: in a virtual machine a vCPU that idles
+longer than the host's halt-polling window (KVM: 200 µs by default) gives its physical CPU
+away, and the next tick then runs on cold caches, at about half speed (docs/timing.md).
 Deadlines are absolute (``t0 + k * period``): lateness never accumulates. A tick whose work
 ends after the next deadline is an overrun; missed deadlines are skipped (counted), never
 caught up in a burst. Nothing here reads the clock for the logic: the loop hands out tick
@@ -93,11 +96,12 @@ class RtLoop:
     and ``done()`` after it."""
 
     def __init__(self, period_s: float = 0.001, spin_s: float = 150e-6,
-                 stats: LoopStats | None = None) -> None:
+                 stats: LoopStats | None = None, idle_slice_s: float = 100e-6) -> None:
         if not period_s > 0:
             raise ValueError(f"loop period: expected > 0 s, got {period_s!r}")
         self.period_ns = int(round(period_s * 1e9))
         self.spin_ns = int(round(spin_s * 1e9))
+        self.slice_ns = max(int(round(idle_slice_s * 1e9)), 1)
         self.stats = stats or LoopStats()
         self.t0_ns = 0
         self.k = 0  # index of the deadline being waited for / worked on
@@ -121,8 +125,9 @@ class RtLoop:
             k = int(late_k)
         deadline = self.t0_ns + k * self.period_ns
         remaining = deadline - now - self.spin_ns
-        if remaining > 0:
-            time.sleep(remaining / 1e9)
+        while remaining > 0:
+            time.sleep(min(remaining, self.slice_ns) / 1e9)
+            remaining = deadline - mono() - self.spin_ns
         while (now := mono()) < deadline:
             pass
         self.k = k
