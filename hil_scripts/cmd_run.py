@@ -541,6 +541,14 @@ def build_summary(out: Path, a, bus_desc: str, wall_s: float, *, killed=(), rest
     loop["plant"] = pstats.get("loop")
     summary["loop"] = loop
     summary["frames"] = frames_table(tstats.get("frames", {}), pstats.get("frames", {}), rcounts)
+    if rec is not None:
+        # The plant outlives the TCU until the launcher stops it: the command timeout that
+        # follows the TCU's normal end is the end of the run, not a fault.
+        after = _deenergized_after(tcu, plant)
+        row = summary["frames"].get("TCU_ValveCmd")
+        if row is not None and after:
+            row["timeouts"] = max(row["timeouts"] - after, 0)
+            row["timeouts_after_tcu_end"] = after
     summary["end_reason"] = tstats.get("end_reason") or ("tcu killed" if "tcu" in killed else None)
     specs = getattr(a, "fault_specs", None) or []
     kills = getattr(a, "kill_specs", None) or []
@@ -560,6 +568,16 @@ def build_summary(out: Path, a, bus_desc: str, wall_s: float, *, killed=(), rest
         summary["faults"] = [{"kind": "trace-unreadable", "message": str(exc), "first_detected_s": None,
                               "flag": None, "recovered_s": None}]
     return summary, rec
+
+
+def _deenergized_after(tcu: dict, plant: dict) -> int:
+    """Plant de-energize onsets after the TCU's last step (the run's end, not a fault)."""
+    steps, deen = plant["step"], plant["deenergized"]
+    used = tcu["sample_step"][np.isfinite(tcu["sample_step"])]
+    if not len(used) or len(deen) < 2:
+        return 0
+    onsets = steps[1:][(deen[1:] > 0) & (deen[:-1] == 0)]
+    return int(np.sum(onsets > used.max() + 1))
 
 
 def frames_table(tframes: dict, pframes: dict, rcounts: dict) -> dict:

@@ -147,9 +147,11 @@ class FaultBus(WrappingBus):
             self._clock(frame)
         return frame, True
 
-    def injection_report(self) -> list[dict]:
-        return [{"fault": f.spec.text, "injected": f.injected, "first_injected_s": f.first_s}
-                for fs in self.faults.values() for f in fs]
+    def injection_report(self) -> dict:
+        names = {m.frame_id: m.name for m in load_database().messages}
+        return {"faults": [{"fault": f.spec.text, "injected": f.injected, "first_injected_s": f.first_s}
+                           for fs in self.faults.values() for f in fs],
+                "on_wire": {names.get(i, f"0x{i:03X}"): n for i, n in sorted(self.wire.items())}}
 
 
 def fault_wrapper(fault_texts: list[str], seed: int = 0):

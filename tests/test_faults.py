@@ -3,7 +3,9 @@ the fault matrix end to end (`tcu-hil run --fault ...` in a private network name
 fault checked from the trace against its written reaction (hil_scripts.faults.REACTIONS,
 docs/faults.md): detection time, flag, safe state, recovery. Lockstep runs, short
 (--after-shift 0.1); the kills are realtime (lockstep has no clock without the peer).
-Timing is simulated time from the trace, never wall-clock time.
+Timing is simulated time from the trace, never wall-clock time. The fault times are placed
+in the shift's phases as the offline run of the shipped calibration has them (lockstep
+reproduces it), not written in by hand.
 """
 from __future__ import annotations
 
@@ -19,18 +21,26 @@ import pytest
 from dbc import load_database
 from dbc.codec import Codec
 from dbc.netns import netns_command, netns_unavailable_reason
+from hil_scripts.closed_loop import simulate
+from hil_scripts.faultbus import FaultBus
 from hil_scripts.faults import REACTIONS, faults_seen, parse_fault, parse_kill, check_kills
-from hil_scripts.injector import FaultBus
-from tests.test_hil_run import per_message, starved_by_machine
+from hil_scripts.metrics import summarize
+from plant_emulator import load_scenario
+from tcu.calibration import load_calibration
+from tests.test_hil_run import node_record, per_message
 
 ROOT = Path(__file__).resolve().parents[1]
 needs_netns = pytest.mark.skipif(netns_unavailable_reason() is not None,
                                  reason=f"needs a private network namespace: {netns_unavailable_reason()}")
 DB = load_database()
 ID = {m.name: m.frame_id for m in DB.messages}
-# nominal / ofb-int lockstep: fill starts 2.62 s, inertia 2.891..3.272 s, shift done 3.372 s
-INERTIA = 2.95
-FILL = 2.70
+# Where the nominal / ofb-int shift is (lockstep reproduces the offline run): fault times
+# inside its fill phase (0.15 s long) and inertia phase (~0.4 s), in ms steps.
+_SHIFT = summarize(simulate(load_scenario("nominal"), load_calibration(), "ofb-int"))["shifts"][0]
+FILL = round(_SHIFT["shift_start_s"] + 0.08, 3)
+INERTIA = round(_SHIFT["inertia_start_s"] + 0.06, 3)
+LOCKUP = _SHIFT["lockup_s"]
+assert _SHIFT["shift_start_s"] < FILL < _SHIFT["inertia_start_s"] < INERTIA < LOCKUP - 0.25
 
 
 # --- parser -------------------------------------------------------------------------------
@@ -145,7 +155,11 @@ def _judge(frames):
 
 def test_faultbus_stop_window_and_wire_count():
     sp, bus = _drive(["stop:PLANT_Speeds@0.010s+5ms"])
-    assert len(sp) == 35 and bus.wire_count(ID["PLANT_Speeds"]) == 35
+    assert len(sp) == 35 and bus.frames_on_wire(ID["PLANT_Speeds"]) == 35
+    assert isinstance(bus, can.BusABC)  # a python-can bus wrapping the node's own
+    rep = bus.injection_report()
+    assert rep["faults"] == [{"fault": "stop:PLANT_Speeds@0.010s+5ms", "injected": 5, "first_injected_s": 0.01}]
+    assert rep["on_wire"]["PLANT_Speeds"] == 35 and rep["on_wire"]["PLANT_Time"] == 40
 
 
 def test_faultbus_drop_is_seeded():
@@ -220,11 +234,13 @@ def test_faults_seen_from_frames():
 
 
 # --- end to end: the fault matrix ----------------------------------------------------------
-def hil_run(out: Path, *extra, mode="lockstep", timeout=150) -> dict:
+def hil_run(out: Path, *extra, mode="lockstep", timeout=150, expect_rc=(0,)) -> dict:
+    """One `tcu-hil run`; its exit code must be one of expect_rc (0: shift completed,
+    1: not completed; 2, a failed node or bad input, is never expected)."""
     argv = [sys.executable, "-m", "hil_scripts.cli", "run", "--mode", mode, "--out", str(out), "--no-netns",
             "--no-plots", "--after-shift", "0.1", *extra]
     done = subprocess.run(netns_command(argv), cwd=ROOT, capture_output=True, text=True, timeout=timeout)
-    assert done.returncode == 0, f"run failed ({done.returncode}):\n{done.stdout}\n{done.stderr}"
+    assert done.returncode in expect_rc, f"run exit {done.returncode}, expected {expect_rc}:\n{done.stdout}\n{done.stderr}"
     s = json.loads((out / "summary.json").read_text())
     s["_stdout"] = done.stdout
     return s
@@ -254,11 +270,22 @@ def decoded(frames, name):
 
 
 def no_trace_loss(s):
-    """Every frame a node put on the wire is in the trace (the wrapper's wire count = sent - suppressed)."""
+    """Every frame that went on the wire is in the trace, no more and no less: for each message,
+    what its sender put on the wire (its fault bus's count where it has one: sent less what
+    the fault kept off the wire) plus what the injector sent with that ID."""
+    inj = s.get("injected") or {}
+    wire = {}
+    for side in ("by_tcu", "by_plant"):
+        wire.update((inj.get(side) or {}).get("on_wire", {}))
+    extra = {}
+    for f in inj.get("by_injector") or []:
+        spec = parse_fault(f["fault"])
+        if spec.message:
+            extra[spec.message] = extra.get(spec.message, 0) + f["frames"]
     for name, row in s["frames"].items():
         if name.startswith("_"):
             continue
-        assert row["in_trace"] <= row["sent"] + 1, (name, row)
+        assert row["in_trace"] == wire.get(name, row["sent"]) + extra.get(name, 0), (name, row, wire.get(name))
     assert s["frames"]["PLANT_Speeds"]["in_trace"] > 1000
 
 
@@ -283,7 +310,7 @@ def test_stop_speeds_in_inertia_aborts_by_ramp_and_recovers(matrix):
     assert ramp["recovered_s"] is not None
     assert not seen(s, "tcu-phase", "abort_return")
     assert s["shift_completed"]  # the ramp finished the engagement, 2nd gear
-    assert s["injected"]["by_plant"][0]["injected"] == 50
+    assert s["injected"]["by_plant"]["faults"][0]["injected"] == 50
     no_trace_loss(s)
 
 
@@ -294,6 +321,7 @@ def test_stop_speeds_in_fill_returns_to_first_then_shifts_again(matrix):
     assert 0 < ret["first_detected_s"] - FILL <= 0.015
     assert ret["recovered_s"] is not None
     assert s["shift_completed"]  # re-requested by the shift map once speeds are back
+    no_trace_loss(s)
 
 
 @needs_netns
@@ -305,7 +333,7 @@ def test_freeze_valve_counter_deenergizes_valves(matrix):
     assert de["recovered_s"] is not None and de["recovered_s"] - (INERTIA + 0.040) <= 0.003
     assert first(s, "counter", "TCU_ValveCmd")["count"] >= 39
     # safe state: the plant applied 0 A while de-energized
-    p = np.load(out / "plant.npz")
+    p = node_record(out, "plant")
     deen = p["deenergized"].astype(bool)
     assert deen.any() and np.all(p["cmd_a_a"][deen] == 0) and np.all(p["cmd_b_a"][deen] == 0)
     assert s["frames"]["TCU_ValveCmd"]["e2e_rejected"] >= 39
@@ -321,38 +349,42 @@ def test_random_drop_and_corrupt_reproducible(matrix):
     pb = [(m.arbitration_id, bytes(m.data)) for m in trace(matrix / "drop2")]
     assert per_message(pa) == per_message(pb)  # seeded, lockstep: bit for bit, message by message
     crc = first(a, "corrupt-crc", "PLANT_Speeds")
-    inj = {d["fault"]: d["injected"] for d in a["injected"]["by_plant"]}
+    inj = {d["fault"]: d["injected"] for d in a["injected"]["by_plant"]["faults"]}
     assert crc["count"] == inj["corrupt-crc:PLANT_Speeds:0.01"] > 5
     # each lost frame makes the next one a counter jump, seen by the TCU and in the trace
     assert first(a, "counter", "PLANT_Speeds")["count"] >= inj["drop:PLANT_Speeds:0.02"] // 2
     assert first(a, "tcu-flag", "Fault_SpeedE2E")
     rej = a["frames"]["PLANT_Speeds"]["e2e_rejected"]
     assert rej == first(a, "corrupt-crc", "PLANT_Speeds")["count"] + first(a, "counter", "PLANT_Speeds")["count"]
+    no_trace_loss(a)
 
 
 @needs_netns
 def test_nan_dlc_delay_held_without_timeout(matrix):
     out = matrix / "nan"
-    s = hil_run(out, "--fault", f"nan:PLANT_Speeds.TurbineSpeed@{INERTIA}s", "--fault", "dlc:PLANT_Speeds:4@3.0s",
-                "--fault", "delay:TCU_ValveCmd:2ms@3.1s+50ms")
+    t_dlc, t_delay = round(INERTIA + 0.05, 3), round(INERTIA + 0.15, 3)
+    s = hil_run(out, "--fault", f"nan:PLANT_Speeds.TurbineSpeed@{INERTIA}s", "--fault", f"dlc:PLANT_Speeds:4@{t_dlc}s",
+                "--fault", f"delay:TCU_ValveCmd:2ms@{t_delay}s+50ms")
     oor = first(s, "out-of-range", "PLANT_Speeds.TurbineSpeed")
     assert oor["first_detected_s"] == pytest.approx(INERTIA, abs=0.0011) and oor["count"] == 1
     assert s["frames"]["PLANT_Speeds"]["out_of_range"] == 1  # the TCU dropped it
-    assert first(s, "dlc", "PLANT_Speeds")["first_detected_s"] == pytest.approx(3.0, abs=0.0011)
+    assert first(s, "dlc", "PLANT_Speeds")["first_detected_s"] == pytest.approx(t_dlc, abs=0.0011)
     assert s["frames"]["_tcu"]["malformed_frames"] == 1
     assert not seen(s, "timeout") and not seen(s, "tcu-flag", "Fault_SpeedTimeout")
     assert not seen(s, "plant-deenergized")  # 2 ms delay: inside the 3 ms timeout
     assert not seen(s, "tcu-phase")
     assert s["shift_completed"] and s["max_abs_slip_error_rad_s"] < 15
-    tcu = np.load(out / "tcu.npz")
+    tcu = node_record(out, "tcu")
     assert np.all(tcu["in_turbine_speed_rad_s"] < 1000)  # the implausible value was never used
+    no_trace_loss(s)
 
 
 @needs_netns
 def test_spoof_flood_unknown_never_move_a_valve(matrix):
     out = matrix / "spoof"
-    s = hil_run(out, "--fault", "spoof:TCU_ValveCmd@2.7s+0.5s", "--fault", "flood:0x000:1000/s@2.6s+0.8s",
-                "--fault", "unknown-id:0x7FF:100/s")
+    start, span = round(FILL - 0.05, 3), round(LOCKUP - FILL + 0.2, 3)
+    s = hil_run(out, "--fault", f"spoof:TCU_ValveCmd@{start}s+{span}s", "--fault",
+                f"flood:0x000:1000/s@{round(start - 0.1, 3)}s+{span}s", "--fault", "unknown-id:0x7FF:100/s")
     frames = trace(out)
     ids = [m.arbitration_id for m in frames]
     assert ids.count(0x000) > 500 and ids.count(0x7FF) > 100
@@ -360,51 +392,49 @@ def test_spoof_flood_unknown_never_move_a_valve(matrix):
     n_spoof = s["injected"]["by_injector"][0]["frames"]
     assert n_spoof > 50
     assert s["frames"]["TCU_ValveCmd"]["e2e_rejected"] >= n_spoof - 2  # every spoofed frame rejected by the plant
-    p = np.load(out / "plant.npz")
+    p = node_record(out, "plant")
     assert p["cmd_a_a"].max() <= 1.0 + 1e-9 and p["cmd_b_a"].max() <= 1.0 + 1e-9  # spoof carries 1.2 A
     # every applied command is one the TCU sent
-    tcu = np.load(out / "tcu.npz")
+    tcu = node_record(out, "tcu")
     sent = set(np.round(tcu["valve_b_current_a"], 4)) | {0.0}
     assert set(np.round(p["cmd_b_a"], 4)) <= sent
     assert not seen(s, "plant-deenergized") and not seen(s, "tcu-flag", "Fault_SpeedTimeout")
     assert s["shift_completed"]
 
 
-def realtime_kill_run(out: Path, check, *extra) -> None:
-    """Run and judge with check(summary, out). A run that fails its check after the machine
-    starved it is retried once, then skipped with the figures (a slow machine, not a bug);
-    a run that was not starved and fails, fails. A crashed process fails either way (hil_run)."""
-    why = None
-    for attempt in (1, 2):
+def realtime_kill_run(out: Path, check, *extra, expect_rc) -> None:
+    """Run and judge with check(summary, out). A realtime run shares the machine with
+    everything else on it: a run whose check fails is tried again, up to three times in all,
+    and the last failure fails the test (never a skip)."""
+    for attempt in (1, 2, 3):
         o = out / f"try{attempt}"
-        s = hil_run(o, *extra, mode="realtime")
+        s = hil_run(o, *extra, mode="realtime", expect_rc=expect_rc)
         try:
             check(s, o)
             return
         except AssertionError:
-            why = starved_by_machine(s)
-            if why is None:
+            if attempt == 3:
                 raise
-    pytest.skip(f"realtime kill run starved twice by the machine ({why})")
 
 
 @needs_netns
 def test_kill_tcu_deenergizes_then_restart(matrix):
+    t_kill, t_restart = INERTIA, round(INERTIA + 0.3, 3)
+
     def check(s, out):
         assert s["injected"]["killed"] == ["tcu"] and s["injected"]["restarted"] == ["tcu"]
         kill_t = s["injected"]["events"][0]["at_s"]
+        # the fault injected: the TCU's frames stop at the kill ...
+        silent = first(s, "node-silent", "TCU")
+        assert kill_t <= silent["first_detected_s"] <= kill_t + 0.060
+        # ... the plant de-energizes both valves within the timeout (the kill lands up to
+        # ~40 ms after its scheduled SimTime on a loaded VM; the exact 4 ms is checked in
+        # lockstep by the freeze-counter case) and, with no other fault, not before it
         de = first(s, "plant-deenergized")
-        if de["first_detected_s"] >= kill_t:
-            # written: 4 ms after the last command; the kill itself lands up to ~40 ms after its
-            # scheduled SimTime on a loaded VM (the exact 4 ms is checked in lockstep by the
-            # freeze-counter case)
-            assert de["first_detected_s"] - kill_t <= 0.060
-        else:
-            # A loaded machine starved the TCU before the kill (a real timeout, reported as such);
-            # the kill must still de-energize the valves afterwards.
-            assert de["last_s"] >= kill_t, de
+        assert kill_t <= de["first_detected_s"] <= kill_t + 0.060, de
         assert de["recovered_s"] is not None and de["recovered_s"] > kill_t + 0.2
-        assert first(s, "node-silent", "TCU")
+        # nothing else went wrong: no PLANT_Speeds timeout at the TCU, no frame rejected
+        assert not seen(s, "timeout", "PLANT_Speeds") and not seen(s, "corrupt-crc")
         # the recorder kept everything (every PLANT_Time the plant sent) and the plant kept
         # publishing through the kill and the restart; the trace reviews
         assert s["frames"]["PLANT_Time"]["in_trace"] == s["frames"]["PLANT_Time"]["sent"]
@@ -414,24 +444,27 @@ def test_kill_tcu_deenergizes_then_restart(matrix):
         from hil_scripts.cmd_review import review
         rs, _ = review(out / "trace.log", out / "review")
         assert rs["duration_s"] > 3.0
-    realtime_kill_run(matrix / "kill_tcu", check, "--kill", "tcu@2.95s", "--restart", "tcu@3.25s",
-                      "--max-duration", "4.5")
+    # the killed TCU's shift is lost; the new one starts in 1st and may shift again (0) or not (1)
+    realtime_kill_run(matrix / "kill_tcu", check, "--kill", f"tcu@{t_kill}s", "--restart", f"tcu@{t_restart}s",
+                      "--max-duration", "4.5", expect_rc=(0, 1))
 
 
 @needs_netns
 def test_kill_plant_tcu_aborts_and_survives(matrix):
+    t_kill, t_restart = INERTIA, round(INERTIA + 0.25, 3)
+
     def check(s, out):
         kill_t = s["injected"]["events"][0]["at_s"]
+        silent = first(s, "node-silent", "PLANT")
+        assert kill_t <= silent["first_detected_s"] <= kill_t + 0.060
         fl = first(s, "tcu-flag", "Fault_SpeedTimeout")
-        if fl["first_detected_s"] >= kill_t:
-            assert fl["first_detected_s"] - kill_t <= 0.060  # kill delivery jitter, as above
-        else:  # a loaded machine starved the run before the kill (a real timeout); the kill must flag too
-            assert fl["last_s"] >= kill_t, fl
+        assert kill_t <= fl["first_detected_s"] <= kill_t + 0.060, fl  # not before the kill
         assert first(s, "tcu-phase")["message"] in ("abort_ramp", "abort_return", "fault")
-        assert first(s, "node-silent", "PLANT")
         assert first(s, "plant-restart")
         assert fl["recovered_s"] is not None  # speeds back from the new plant
+        assert not seen(s, "plant-deenergized")  # the TCU never stopped commanding
         assert s["end_reason"] in ("shift completed", "max duration") and "metrics_unavailable" in s
-    # 6 s: the new plant's start-up (imports, DBC) must fit before the TCU's end on a slow machine
-    realtime_kill_run(matrix / "kill_plant", check, "--kill", "plant@2.95s", "--restart", "plant@3.2s",
-                      "--max-duration", "6")
+    # 6 s: the new plant's start-up (imports, the cores from the cache) must fit before the
+    # TCU's end on a slow machine; exit 1: the metrics need one plant run, the shift is not scored
+    realtime_kill_run(matrix / "kill_plant", check, "--kill", f"plant@{t_kill}s", "--restart", f"plant@{t_restart}s",
+                      "--max-duration", "6", expect_rc=(1,))

@@ -2,7 +2,10 @@
 modes, inside a private network namespace (`tcu-hil run` creates one as root; forced here
 with --no-netns under netns_command so the test does not depend on that choice).
 
-Timing is never asserted: these VMs pause now and then; realtime bounds are generous.
+Realtime runs are held to what a bench needs: the shift completes with no timeout at all and
+tracks within 0.5 rad/s of lockstep. The machine is shared (the VM host pauses it now and
+then), so a realtime run that misses is tried again, three times in all; the last miss fails.
+Loop timing itself is a benchmark (`tcu-hil bench loop`), not asserted here.
 """
 from __future__ import annotations
 
@@ -48,12 +51,10 @@ def payloads(trace: Path) -> list[tuple[int, bytes]]:
     return [(m.arbitration_id, bytes(m.data)) for m in can.LogReader(str(trace))]
 
 
-def starved_by_machine(s) -> str | None:
-    """Why this machine could not run the realtime loop at 1 ms, or None: the plant (the
-    heavier node) overran more than a quarter of its ticks."""
-    lp = (s.get("loop") or {}).get("plant") or {}
-    ticks, over = lp.get("ticks") or 0, lp.get("overruns") or 0
-    return f"plant overran {over} of {ticks} ticks" if ticks and over > 0.25 * ticks else None
+def node_record(out: Path, node: str) -> dict:
+    """A node's own per-step log of a run (nodes/tcu.npz, nodes/plant.npz)."""
+    with np.load(out / "nodes" / f"{node}.npz") as z:
+        return {k: z[k] for k in z.files}
 
 
 def per_message(frames: list[tuple[int, bytes]]) -> dict[int, list[bytes]]:
@@ -90,9 +91,27 @@ def test_lockstep_reproduces_offline(lockstep_runs):
     out, s = lockstep_runs[0]
     assert s["mode"] == "lockstep" and s["shift_completed"]
     ref = offline_error("nominal", "ofb-int")
-    assert abs(s["max_abs_slip_error_rad_s"] - ref) <= 0.5, (s["max_abs_slip_error_rad_s"], ref)
+    # the same run up to the DBC's quantization of the signals the TCU receives
+    assert abs(s["max_abs_slip_error_rad_s"] - ref) <= 0.05, (s["max_abs_slip_error_rad_s"], ref)
     _check_frames(s, out)
     assert s["loop"]["ticks"] > 1000 and "compute_us" in s["loop"]
+    assert s["loop"]["realtime_factor"] > 0  # simulated s per wall s of stepping (BENCHMARKS.md)
+
+
+def test_run_folder_holds_outputs_only(lockstep_runs, tmp_path):
+    """The user's folder gets the trace, the summary (and the plots) and the nodes' own
+    records under nodes/; the launcher's internals (go, ready, pid files) are elsewhere and
+    gone, and what an earlier run left is cleared first."""
+    out, _ = lockstep_runs[0]
+    assert {p.name for p in out.iterdir()} == {"trace.log", "summary.json", "nodes"}
+    assert {p.name for p in (out / "nodes").iterdir()} == {
+        "tcu.npz", "tcu.json", "tcu.log", "plant.npz", "plant.json", "plant.log", "recorder.json", "recorder.log"}
+    stale = tmp_path / "stale"
+    stale.mkdir()
+    for name in ("shift.png", ".go", "tcu.pid", "plant.log", "summary.json"):
+        (stale / name).write_text("from an earlier run\n")
+    hil_run(stale, mode="lockstep", extra=("--after-shift", "0.05", "--max-duration", "4"))
+    assert {p.name for p in stale.iterdir()} == {"trace.log", "summary.json", "nodes"}
 
 
 def test_two_lockstep_runs_identical_payloads(lockstep_runs):
@@ -128,31 +147,44 @@ def test_trace_readable_by_tools(lockstep_runs):
     assert sum(1 for ln in asc.stdout.splitlines() if " Rx " in ln) == len(msgs)
 
 
+def realtime_misses(s: dict, ref: float) -> list[str]:
+    """What keeps a realtime run from the bench's bar (empty: it meets it)."""
+    why = []
+    if s["_returncode"] != 0 or not s["shift_completed"]:
+        why.append(f"shift not completed (exit {s['_returncode']}, {s.get('end_reason')})")
+    timeouts = {n: r["timeouts"] for n, r in s["frames"].items() if not n.startswith("_") and r.get("timeouts")}
+    if timeouts:
+        why.append(f"timeouts {timeouts}")
+    seen = [f"{f['kind']} {f['message']}" for f in s.get("faults", [])]
+    if seen:
+        why.append(f"faults in the trace: {seen[:5]}")
+    err = s.get("max_abs_slip_error_rad_s")
+    if err is None or err > ref + 0.5:
+        why.append(f"max slip error {err} rad/s > lockstep {ref:.2f} + 0.5")
+    return why
+
+
 @pytest.mark.parametrize("scenario", ["nominal", "heavy", "light"])
-def test_realtime_completes_shift(tmp_path, lockstep_runs, scenario):
-    # A realtime run on a loaded 2-core VM can be starved (frames missing for > 3 periods:
-    # the TCU then aborts the shift, correctly). That is the machine, not the code: retry
-    # once, then skip with what was seen rather than fail on a slow run.
-    for attempt in (1, 2):
+def test_realtime_completes_shift(tmp_path, scenario):
+    # lockstep reproduces the offline run to the DBC's quantization (test above): its figure
+    ref = offline_error(scenario, "ofb-int")
+    misses = []
+    for attempt in (1, 2, 3):
         out = tmp_path / f"try{attempt}"
-        # not checked here: a starved run may end with the shift aborted (exit 1)
         s = hil_run(out, mode="realtime", scenario=scenario, check=False)
-        starved = [f"{f['kind']} {f['message']} x{f.get('count', 1)}" for f in s.get("faults", [])
-                   if f["kind"] in ("timeout", "node-silent")]
-        if not starved:
-            assert s["_returncode"] == 0, s.get("end_reason")
+        why = realtime_misses(s, ref)
+        if not why:
             break
-        if starved_by_machine(s):
-            break  # no 1 ms loop on this machine now: a second try would only cost time
-    if starved:
-        pytest.skip(f"realtime run starved by the machine ({', '.join(starved[:4])}); "
-                    f"{starved_by_machine(s) or 'plant overruns ' + str((s['loop'].get('plant') or {}).get('overruns', '?'))}")
-    tmp_path = out
-    assert s["mode"] == "realtime" and s["shift_completed"], s.get("end_reason")
-    lock = lockstep_runs[0][1]["max_abs_slip_error_rad_s"] if scenario == "nominal" else \
-        offline_error(scenario, "ofb-int")
-    # Issue bound 1.5x lockstep; VM pauses (1-26 ms) can add a few rad/s in one run: +2 rad/s slack.
-    assert s["max_abs_slip_error_rad_s"] <= 1.5 * lock + 2.0, (s["max_abs_slip_error_rad_s"], lock)
-    _check_frames(s, tmp_path)
+        lp = s.get("loop") or {}
+        misses.append(f"try {attempt}: {'; '.join(why)} (TCU overruns {lp.get('overruns')}, "
+                      f"plant overruns {(lp.get('plant') or {}).get('overruns')})")
+    else:
+        pytest.fail("realtime run missed three times:\n" + "\n".join(misses))
+    print(f"\nrealtime {scenario}: attempt {attempt}, max error {s['max_abs_slip_error_rad_s']:.2f} "
+          f"(lockstep {ref:.2f}) rad/s" + "".join(f"\n  missed {m}" for m in misses))
+    assert s["mode"] == "realtime"
+    _check_frames(s, out)
     lp = s["loop"]
     assert lp["ticks"] > 1000 and lp["wake_lateness_us"]["p50"] is not None
+    assert set(lp["breakdown_us"]) == {"rx", "logic", "tx", "log"}
+    assert set(lp["plant"]["breakdown_us"]) == {"rx", "model", "tx", "log"}

@@ -152,14 +152,6 @@ def test_vcan_vm_socketcan_round_trip_candump_and_exit_code(vm_ready, tmp_path):
 
 
 
-def _has_subcommand(name: str) -> bool:
-    tcu_hil = PY.parent / "tcu-hil"
-    if not tcu_hil.exists():
-        return False
-    r = subprocess.run([str(tcu_hil), name, "--help"], capture_output=True, text=True)
-    return r.returncode == 0
-
-
 # A short drive-away so that the run fits in a few minutes of TCG: the nominal scenario with
 # a light vehicle (the 1->2 shift comes at ~1.2 s instead of ~2.6 s) and 2 plant sub-steps.
 FAST_SCENARIO = {"vehicle.mass_kg": 500.0, "integration.substeps": 2, "driver.launch_delay_s": 0.0}
@@ -193,8 +185,6 @@ def test_tcu_hil_run_on_vcan0_in_guest_candump_equals_trace(vm_ready, tmp_path):
     project's recorder; candump's frames == trace.log's frames, and (with `tcu-hil review`)
     both traces review to the same figures."""
     _need_candump()
-    if not _has_subcommand("run"):
-        pytest.skip("tcu-hil run is not there yet")
     res = tmp_path / "res"
     scen = _fast_scenario(tmp_path / "fast.toml")
     cal = _fast_calibration(tmp_path / "fast_cal.toml")
@@ -208,8 +198,9 @@ def test_tcu_hil_run_on_vcan0_in_guest_candump_equals_trace(vm_ready, tmp_path):
             export TCU_HIL_READY_TIMEOUT=600
             up() {{ cut -d' ' -f1 /proc/uptime; }}
             t0=$(up)
-            # warm the page cache and the imports (cold 9p reads under TCG are slow)
-            {PY} -c "import hil_scripts.recorder, plant_emulator.runner, tcu.runner"
+            # warm the page cache and the imports (cold 9p reads under TCG are slow); the
+            # compiled cores load from the cache vcan-vm filled on the host (NUMBA_CPU_NAME)
+            {PY} -m hil_scripts.warm
             t1=$(up)
             candump -L vcan0 > "$R/candump.log" &
             CD=$!
@@ -228,12 +219,6 @@ def test_tcu_hil_run_on_vcan0_in_guest_candump_equals_trace(vm_ready, tmp_path):
     proc, times = _run_vm(["--results", str(res), "--", "bash", str(script)], cwd=ROOT, timeout=900)
     guest_times = json.loads((res / "times.json").read_text()) if (res / "times.json").exists() else {}
     print(f"\nvcan-vm tcu-hil run: {times} in guest {guest_times}")
-    if proc.returncode != 0 and "not ready within 30 s" in proc.stderr:
-        pytest.xfail(
-            "in the TCG guest a node's Python start-up exceeds tcu-hil run's fixed 30 s readiness "
-            "wait (hil_scripts/cmd_run.py); vcan-vm itself works (see the round-trip test). "
-            + proc.stderr.strip().splitlines()[-1]
-        )
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
     summary = json.loads((res / "run" / "summary.json").read_text())
     assert summary["mode"] == "lockstep"
@@ -244,8 +229,6 @@ def test_tcu_hil_run_on_vcan0_in_guest_candump_equals_trace(vm_ready, tmp_path):
     assert len(ours) > 1000
     assert theirs == ours
 
-    if not _has_subcommand("review"):
-        return
     figures = {}
     for name, trace in (("trace", res / "run" / "trace.log"), ("candump", res / "candump.log")):
         out = tmp_path / f"review-{name}"
