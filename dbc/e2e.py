@@ -19,8 +19,12 @@ Receiver policy (``E2EMonitor``), decided here and relied on by tcu/ and plant_e
   its reference and also remembers the dropped frame's counter: the next frame in sequence
   after either is accepted. A lost frame costs one more frame (resynchronization, as the
   sender's sequence moved on); a stale or replayed frame from another node costs none.
-* Timeout: no accepted frame for more than ``timeout_periods`` cycle times (strictly greater,
-  so a frame exactly N periods late is still in time; 1 ns tolerance for float time). Time is always passed in. Before the
+* Timeout: no accepted frame for more than ``timeout_periods`` cycle times, with half a cycle
+  time of tolerance (``SAMPLING_TOLERANCE_PERIODS``): a receiver that looks once a period
+  sees a frame's arrival only at its next look, so "3 periods" reads as 3.0 or 3.0002 by its
+  own jitter. With 1 ms frames and N = 3 the timeout is then always detected at the 4th
+  period, and a sender late by up to 2.5 periods (a VM stall) is not yet timed out; three
+  frames lost in a row still are. Time is always passed in. Before the
   first accepted frame the deadline runs from ``start_s``; if that is None too, the monitor
   reports timed out (no data yet) without counting a timeout. ``timeouts`` counts transitions
   into the timed-out state; a timeout does not reset the counter reference, so the first
@@ -36,11 +40,12 @@ from cantools.database.can import Message
 
 E2E_ATTRIBUTE = "E2EDataID"
 COUNTER_MODULO = 16
-# Times are floats summed from 1 ms steps; 1 ns keeps "exactly N periods late" in time.
-_TIME_EPS_S = 1e-9
+# Timeout tolerance, in cycle times (see the module doc).
+SAMPLING_TOLERANCE_PERIODS = 0.5
 
 __all__ = [
     "COUNTER_MODULO",
+    "SAMPLING_TOLERANCE_PERIODS",
     "E2E_ATTRIBUTE",
     "E2EMonitor",
     "E2EProtector",
@@ -165,7 +170,9 @@ class E2EMonitor:
         self.cycle_time_s = float(cycle_time_s)
         self.timeout_periods = timeout_periods
         self.timeout_s = timeout_periods * self.cycle_time_s
+        self.tolerance_s = SAMPLING_TOLERANCE_PERIODS * self.cycle_time_s
         self._counts = _Counts()
+        self.timeouts_at_s: list[float] = []
         self.reset(start_s)
 
     @classmethod
@@ -237,6 +244,8 @@ class E2EMonitor:
         base = self._deadline_base()
         if base is None or self._timed_out:
             return
-        if now_s - base > self.timeout_s + _TIME_EPS_S:
+        if now_s - base > self.timeout_s + self.tolerance_s:
             self._timed_out = True
             self._counts.timeouts += 1
+            if len(self.timeouts_at_s) < 20:  # when (the deadline that passed), for the report
+                self.timeouts_at_s.append(round(base + self.timeout_s, 6))

@@ -26,9 +26,9 @@ import time
 import numpy as np
 
 from dbc.messages import SAMPLE_S, SPEEDS
-from dbc.node.hardening import harden
+from dbc.node.hardening import GcWatch, harden
 from dbc.node.io import drain
-from dbc.node.loop import LoopStats, RtLoop, StallCredit
+from dbc.node.loop import LoopStats, RtLoop, RunningClock
 from dbc.node.shell import (StopFlag, add_node_arguments, check_node_arguments, frames_on_wire, open_node_bus,
                             run_node, write_outputs)
 from dbc.node.ticklog import TickLog
@@ -66,6 +66,7 @@ class PlantProcess:
         self.speeds_id = self.io.io.codec.frame_id(SPEEDS)
         self.end_reason = "running"
         self._row = None
+        self.gc = GcWatch()
 
     def publish(self, step: int, applied: ValveCommand, deen: bool, between=None) -> None:
         """Send this step's frames and log it; ``between``: run after PLANT_Time (lockstep)."""
@@ -157,8 +158,8 @@ class PlantProcess:
         loop.start()
         io, plant, bus, pc = self.io, self.plant, self.bus, time.perf_counter_ns
         step = 0
-        applied, deen = io.command(time.monotonic())
-        stall = StallCredit(loop)
+        clock = RunningClock(loop)
+        applied, deen = io.command(clock.now(time.monotonic()))
         while not self.flag.stop and step < self.n_max:
             k = loop.wait()
             t0 = pc()
@@ -168,10 +169,10 @@ class PlantProcess:
             t1 = pc()
             self.publish(step, applied, deen)
             t2 = pc()
-            now = time.monotonic()
+            now = clock.now(time.monotonic())  # the command judged on our running time
             drain(bus, lambda f: io.receive(f, now))
             t3 = pc()
-            applied, deen = io.command(now - stall.update(io.last_rx_ts))
+            applied, deen = io.command(now)
             plant.step_raw(applied.valve_a_current_a, applied.valve_b_current_a, SAMPLE_S)
             step += 1
             t4 = pc()
@@ -188,6 +189,7 @@ class PlantProcess:
         loop["mode"] = self.args.mode
         loop["rt"] = {k: v for k, v in rt.items() if not k.startswith("_")}
         loop["breakdown_us"] = breakdown(self.log)
+        loop["gc"] = self.gc.report()
         rep = {"loop": loop, "frames": self.io.report(), "end_reason": self.end_reason,
                "log_rows_lost": self.log.lost}
         inj = getattr(self.bus, "injection_report", None)

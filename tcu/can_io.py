@@ -18,6 +18,7 @@ import can
 import numpy as np
 
 from dbc.codec import Codec
+from dbc.e2e import SAMPLING_TOLERANCE_PERIODS
 from dbc.messages import DEBUG, POWERTRAIN, SAMPLE_S, SPEEDS, STATUS, TIME, TRUTH, VALVE_CMD, period_ticks
 from dbc.node.io import FrameCounters, NodeIO
 
@@ -112,7 +113,7 @@ class TcuCanIO:
 
     def _truth_missing(self, now_s: float) -> bool:
         base = self.latest.truth_s if self.latest.truth_s is not None else self.start_s
-        missing = base is None or now_s - base > self.truth_timeout_s + 1e-9
+        missing = base is None or now_s - base > self.truth_timeout_s + SAMPLING_TOLERANCE_PERIODS * SAMPLE_S
         if missing and not self._truth_timed_out and base is not None:
             self.truth_timeouts += 1
             self.io.counters.timeouts[TRUTH] = self.truth_timeouts

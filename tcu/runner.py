@@ -21,9 +21,9 @@ import time
 from pathlib import Path
 
 from dbc.messages import SAMPLE_S
-from dbc.node.hardening import cpus, harden
+from dbc.node.hardening import GcWatch, cpus, harden
 from dbc.node.io import drain
-from dbc.node.loop import LoopStats, RtLoop, StallCredit
+from dbc.node.loop import LoopStats, RtLoop, RunningClock
 from dbc.node.shell import (StopFlag, add_node_arguments, check_node_arguments, open_node_bus, run_node,
                             wait_for_file, write_outputs)
 
@@ -59,6 +59,7 @@ class TcuProcess:
                             max_duration_s=args.max_duration, after_shift_s=args.after_shift)
         self.stats = LoopStats(self.node.n_max + 1000)
         self.flag = StopFlag()
+        self.gc = None  # GcWatch, from the power-on
         self._tmax_ns = 0
 
     def send(self, frames) -> None:
@@ -121,17 +122,16 @@ class TcuProcess:
         loop.start(time.monotonic_ns() - max(age_ns, 0) + int(self.args.phase_us * 1000))
         target_ns = int(self.args.phase_us * 1000)
         last_step = None
-        stall = StallCredit(loop)
+        clock = RunningClock(loop)
         pc = time.perf_counter_ns
         self.stepping_t0 = time.perf_counter()
         while not self.flag.stop:
             k = loop.wait()
-            now = time.monotonic()
+            now = clock.now(time.monotonic())  # frames and timeouts judged on our running time
             woke_wall = time.time()
             t0 = pc()
             drain(bus, lambda f: node.receive(f, now))
             t1 = pc()
-            judge = now - stall.update(io.latest.speeds_step)
             # Keep the phase: the plant's publish time moves with its load (a late tick
             # publishes late), and a TCU tick that drifts onto the plant's edge sees samples
             # twice or not at all and doubles the loop delay. Nudge our deadlines (at most
@@ -143,10 +143,10 @@ class TcuProcess:
                 last_step = st
             if ts:  # sensor age at use: PLANT_Speeds' kernel receive time -> the logic step
                 self.stats.sensor_age.add(int((time.time() - ts) * 1e9))
-            going = node.compute(k, judge)
+            going = node.compute(k, now)
             t2 = pc()
             if going:
-                frames = node.frames(k, judge, loop_overruns=loop.stats.overruns,
+                frames = node.frames(k, now, loop_overruns=loop.stats.overruns,
                                      loop_time_max_us=self._tmax_ns / 1000.0)
                 if len(frames) > 2:
                     self._tmax_ns = 0  # LoopTimeMax: the longest tick since the last TCU_Status
@@ -167,6 +167,7 @@ class TcuProcess:
         loop["mode"] = self.args.mode
         loop["rt"] = {k: v for k, v in rt_applied.items() if not k.startswith("_")}
         loop["breakdown_us"] = breakdown_us(self.node.log)
+        loop["gc"] = self.gc.report() if self.gc else None
         stepping = getattr(self, "stepping_s", None)
         if stepping:  # lockstep: simulated seconds per wall second of stepping
             loop["realtime_factor"] = round(self.stats.ticks * SAMPLE_S / stepping, 3)
@@ -198,6 +199,7 @@ def _main(args, wrap_bus) -> int:
         if args.ready_file:
             args.ready_file.touch()
         if wait_for_file(args.go_file, args.start_timeout, tcu.flag, "go file"):
+            tcu.gc = GcWatch()
             tcu.send(tcu.node.power_on_frames())
             tcu.run_lockstep() if args.mode == "lockstep" else tcu.run_realtime()
         else:

@@ -144,8 +144,8 @@ def test_encode_errors_name_the_item():
 
 def test_timeout_through_codec():
     codec = Codec(start_s=0.0)
-    assert not codec.is_timed_out("PLANT_Speeds", 0.003)
-    assert codec.is_timed_out("PLANT_Speeds", 0.0031)
+    assert not codec.is_timed_out("PLANT_Speeds", 0.0035)
+    assert codec.is_timed_out("PLANT_Speeds", 0.004)
     assert codec.counts()["e2e"]["PLANT_Speeds"]["timeouts"] == 1
     with pytest.raises(ValueError, match="TCU_Status: not E2E protected"):
         codec.is_timed_out("TCU_Status", 0.0)

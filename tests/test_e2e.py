@@ -90,7 +90,8 @@ def test_timeout_after_n_periods_counted_once():
     fs = frames(3)
     assert m.check(fs[0], 0.010) is E2EStatus.OK
     assert not m.is_timed_out(0.013)          # exactly 3 periods: still in time
-    assert m.is_timed_out(0.0131)             # more than 3 periods
+    assert not m.is_timed_out(0.0135)         # ... and within the receiver's half-period tolerance
+    assert m.is_timed_out(0.01351)            # more than 3.5 periods: timed out (a 4th look sees it)
     assert m.is_timed_out(0.020) and m.timeouts == 1
     assert m.check(fs[1], 0.021) is E2EStatus.OK
     assert not m.is_timed_out(0.021) and m.timeouts == 1

@@ -54,21 +54,25 @@ def test_bad_scenario_is_one_line():
     assert r.returncode == 2 and "Traceback" not in r.stderr
 
 
-def test_stall_credit_covers_own_stall_until_the_peer_speaks():
+def test_running_clock_leaves_out_the_time_the_node_did_not_run():
     """A node that skipped deadlines (it did not run) does not blame its peer for the frames
-    missing over that time; the credit ends with the peer's next frame."""
-    from types import SimpleNamespace
-
-    from dbc.node.loop import StallCredit
-    loop = SimpleNamespace(stats=SimpleNamespace(skipped=0), period_ns=1_000_000)
-    c = StallCredit(loop)
-    assert c.update(peer_marker=1) == 0.0
-    loop.stats.skipped = 20  # a 20 ms pause of the whole machine
-    assert c.update(peer_marker=1) == pytest.approx(0.020)
-    assert c.update(peer_marker=1) == pytest.approx(0.020)  # still no new frame: credit kept
-    assert c.update(peer_marker=2) == 0.0  # the peer is back: judged on the clock again
-    loop.stats.skipped = 21
-    assert c.update(peer_marker=2) == pytest.approx(0.001)
+    missing over that time: its running clock stands still for them."""
+    from dbc.node.loop import RunningClock
+    loop = RtLoop(0.001)
+    clock = RunningClock(loop)
+    assert clock.now(5.0) == 5.0
+    loop.stats.skipped = 20  # a 20 ms pause of this process or of the whole machine
+    assert clock.now(5.030) == pytest.approx(5.010)
+    # E2E judged on it: the peer's frames 22 ms apart, 20 of them our pause: 2 ms, in time;
+    # 24 ms apart: 4 ms on our running time, a timeout (more than 3 periods)
+    from dbc.e2e import E2EMonitor, E2EProtector
+    p, m = E2EProtector(26), E2EMonitor(26, 0.001)
+    loop.stats.skipped = 0
+    m.check(p.protect(bytes(8)), clock.now(5.000))
+    loop.stats.skipped = 20
+    assert m.check(p.protect(bytes(8)), clock.now(5.022)).value == "ok" and m.timeouts == 0
+    loop.stats.skipped = 40
+    assert m.check(p.protect(bytes(8)), clock.now(5.046)).value == "ok" and m.timeouts == 1
 
 
 def test_node_ignores_stop_signals_once_outputs_are_written():

@@ -12,7 +12,7 @@ import socket
 import struct
 import sys
 
-__all__ = ["harden", "enlarge_receive_buffer", "cpus"]
+__all__ = ["harden", "enlarge_receive_buffer", "cpus", "GcWatch"]
 
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
 
@@ -94,3 +94,26 @@ def enlarge_receive_buffer(bus, nbytes: int = 4 << 20) -> int | None:
         return sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
     except OSError:
         return None
+
+
+class GcWatch:
+    """Counts the garbage collector's passes and their longest pause from now on (a pass in
+    a tick is a pause of the loop): for the node's statistics."""
+
+    def __init__(self) -> None:
+        import time
+        self._clock = time.perf_counter_ns
+        self.passes = [0, 0, 0]
+        self.longest_us = 0.0
+        self._t0 = 0
+        gc.callbacks.append(self._callback)
+
+    def _callback(self, phase: str, info: dict) -> None:
+        if phase == "start":
+            self._t0 = self._clock()
+        else:
+            self.passes[info["generation"]] += 1
+            self.longest_us = max(self.longest_us, (self._clock() - self._t0) / 1e3)
+
+    def report(self) -> dict:
+        return {"passes_by_generation": list(self.passes), "longest_pause_us": round(self.longest_us, 1)}

@@ -122,7 +122,7 @@ class NodeIO:
         mon = self.codec.monitors[name]
         last_ok = self._last_ok_s.get(name)
         implausible = (not out and last_ok is not None and mon.last_valid_s is not None
-                       and mon.last_valid_s > last_ok and now_s - last_ok > mon.timeout_s + 1e-9)
+                       and mon.last_valid_s > last_ok and now_s - last_ok > mon.timeout_s + mon.tolerance_s)
         if implausible and not self._implausible_out.get(name):
             self._extra_timeouts[name] += 1
         self._implausible_out[name] = implausible
@@ -143,6 +143,7 @@ class NodeIO:
     def report(self) -> dict:
         self.sync_timeouts()
         return {"messages": self.counters.as_dict(), "unknown_frames": self.codec.unknown_frames,
+                "timeouts_at_s": {n: m.timeouts_at_s for n, m in self.codec.monitors.items() if m.timeouts_at_s},
                 "malformed_frames": self.codec.malformed_frames, "clipped_values": self.codec.clipped_values,
                 "own_echoes": self.own_echoes, "ignored_frames": self.ignored}
 

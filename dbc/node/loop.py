@@ -19,7 +19,7 @@ import time
 
 import numpy as np
 
-__all__ = ["RtLoop", "LoopStats", "StallCredit", "percentiles_us", "format_stats"]
+__all__ = ["RtLoop", "LoopStats", "RunningClock", "percentiles_us", "format_stats"]
 
 
 def percentiles_us(samples_ns, qs=(50, 99, 99.9)) -> dict:
@@ -145,26 +145,17 @@ class RtLoop:
         return end - self.tick_start_ns
 
 
-class StallCredit:
-    """Time this process itself did not run (deadlines its loop skipped), credited to the
-    frame timeouts until the peer's next frame arrives. When the whole machine pauses (a VM
-    host pause of 1-26 ms), the peer stopped too: frames it could not send are not a peer
-    fault. A peer that really stops is still detected after the timeout of our own running
-    time. The stall itself stays visible in the loop statistics (skipped deadlines)."""
+class RunningClock:
+    """The node's own running time, on which it judges its peer's frames: the monotonic clock
+    less the deadlines its loop skipped (the time this process did not run). When the whole
+    machine pauses (a VM host pause of 1-26 ms) the peer stopped too, and the frames it could
+    not send are not its fault; when only this process stalled, the peer's frames waited in
+    the queue. Either way the gap is not the peer's. A peer that really stops is still
+    detected after the timeout of our own running time; the stall itself stays visible in
+    the loop statistics (skipped deadlines)."""
 
-    def __init__(self, loop) -> None:
+    def __init__(self, loop: RtLoop) -> None:
         self.loop = loop
-        self._skipped = loop.stats.skipped
-        self._seen = None
-        self.credit_s = 0.0
 
-    def update(self, peer_marker) -> float:
-        """Call once per tick after draining; peer_marker changes when a new frame came."""
-        skipped = self.loop.stats.skipped
-        if skipped > self._skipped:
-            self.credit_s += (skipped - self._skipped) * self.loop.period_ns / 1e9
-            self._skipped = skipped
-        if peer_marker != self._seen:
-            self._seen = peer_marker
-            self.credit_s = 0.0
-        return self.credit_s
+    def now(self, monotonic_s: float) -> float:
+        return monotonic_s - self.loop.stats.skipped * self.loop.period_ns / 1e9
