@@ -1,10 +1,11 @@
-"""`tcu-hil bench loop`: benchmark (not a test) of the TCU's 1 ms loop.
+"""`tcu-hil bench loop`: benchmark (not a test) of the 1 ms loops.
 
 Runs the plant and the TCU in realtime mode for --duration seconds (the TCU keeps running after
 the shift) and, in the same run, `cyclictest` (Debian rt-tests) at 1000 µs where installed;
-prints both wake-lateness distributions and their ratio, the TCU's compute time per tick and
-the sensor-to-command latency over the bus (plant sends PLANT_Speeds -> TCU sends the
-TCU_ValveCmd computed from it). Same bus choice as `tcu-hil run`.
+prints both wake-lateness distributions and their ratio, each node's compute time per tick
+and where it went (receive + decode, logic or model, encode + send, logging), overruns and
+timeouts, and the sensor-to-command latency over the bus (plant sends PLANT_Speeds -> TCU
+sends the TCU_ValveCmd computed from it). Same bus choice as `tcu-hil run`.
 """
 from __future__ import annotations
 
@@ -64,9 +65,12 @@ def run(args) -> int:
         cyc_stats = _finish_cyclictest(cyc)
     summary = json.loads((args.out / "summary.json").read_text())
     result = report(summary["loop"], cyc_stats)
+    timeouts = {n: r["timeouts"] for n, r in summary["frames"].items() if not n.startswith("_") and r.get("timeouts")}
+    print(f"  timeouts                 {timeouts or 'none'}")
+    result["timeouts"] = timeouts
     (args.out / "bench.json").write_text(json.dumps(result, indent=2) + "\n")
     print(f"  written to {args.out}/bench.json")
-    return 0
+    return 0 if not timeouts else 1
 
 
 def _start_cyclictest(args):
@@ -123,8 +127,18 @@ def report(loop: dict, cyc: dict | None) -> dict:
         print(f"  {'ratio TCU / cyclictest':24s} " + " ".join(f"{_f(ratio[k]):>8s}" for k in keys))
     elif cyc:
         print(f"  cyclictest: {cyc['error']}")
-    cp, sc = loop.get("compute_us", {}), loop.get("sensor_to_command_us", {})
-    print(f"  compute per tick [us]    p50 {_f(cp.get('p50'))} p99 {_f(cp.get('p99'))} max {_f(cp.get('max'))}")
+    plant = loop.get("plant") or {}
+    for name, lp, parts in (("TCU", loop, ("rx", "logic", "tx", "log")), ("plant", plant, ("rx", "model", "tx", "log"))):
+        cp, bd = lp.get("compute_us") or {}, lp.get("breakdown_us") or {}
+        print(f"  {name + ' compute per tick [us]':30s} p50 {_f(cp.get('p50'))} p99 {_f(cp.get('p99'))} "
+              f"max {_f(cp.get('max'))}   overruns {lp.get('overruns')} of {lp.get('ticks')} ticks, "
+              f"skipped {lp.get('skipped_deadlines')}")
+        for part in parts:
+            d = bd.get(part) or {}
+            label = {"rx": "receive + decode", "logic": "logic", "model": "model", "tx": "encode + send",
+                     "log": "logging"}[part]
+            print(f"    {label:28s} p50 {_f(d.get('p50'))} p99 {_f(d.get('p99'))} max {_f(d.get('max'))}")
+    sc = loop.get("sensor_to_command_us", {}) or {}
     print(f"  sensor->command [us]     p50 {_f(sc.get('p50'))} p99 {_f(sc.get('p99'))} max {_f(sc.get('max'))}")
     return {"tcu_loop": loop, "cyclictest": cyc, "ratio": ratio}
 

@@ -32,9 +32,14 @@ def test_sweep_command_writes_report_and_rerunnable_cases(tmp_path):
     # seed 25: two light cases (1277 kg and 1100 kg, downhill) that shift early; any seed
     # exercises the same code, the launch of a heavy case only costs simulated seconds
     proc = subprocess.run([sys.executable, "-m", "hil_scripts.cli", "sweep", "--n", "2", "--seed", "25",
-                           "--out", str(tmp_path)], capture_output=True, text=True, check=True)
+                           "--out", str(tmp_path)], capture_output=True, text=True)
     assert "shifts/s" in proc.stdout
     rep = json.loads((tmp_path / "sweep.json").read_text())
+    # the exit code says whether every case of the gate controller (ofb-int) passed
+    assert proc.returncode == (1 if rep["controllers"]["ofb-int"]["failing_cases"] else 0), proc.stderr
+    gate = subprocess.run([sys.executable, "-m", "hil_scripts.cli", "sweep", "--n", "2", "--seed", "25", "--gate", "sf",
+                           "--out", str(tmp_path / "sf")], capture_output=True, text=True)
+    assert gate.returncode == (1 if rep["controllers"]["sf"]["failing_cases"] else 0)
     assert set(rep["controllers"]) == {"sf", "ofb", "ofb-int"} and rep["n"] == 2
     for c in rep["controllers"].values():
         assert 0.0 <= c["pass_rate"] <= 1.0
