@@ -35,6 +35,10 @@ ENV_UDP_PORT = "CAN_HIL_UDP_PORT"
 UDP = "udp_multicast"
 VCAN0 = Path("/sys/class/net/vcan0")
 _KEYS = ("interface", "channel", "bitrate", "udp_hop_limit", "udp_port")
+# Interfaces where python-can filters in Python after reading each frame: a filter there
+# saves nothing (the frame is read and unpacked anyway) and makes recv(0) return None
+# for a dropped frame; the node layer checks IDs itself (dbc/node/io.py).
+SOFTWARE_FILTERED = frozenset({UDP, "virtual"})
 
 __all__ = [
     "BusError", "UdpGroup", "add_bus_arguments", "open_bus", "choose_udp_group", "udp_env",
@@ -161,8 +165,9 @@ def open_bus(args_or_kwargs: argparse.Namespace | Mapping[str, Any] | None = Non
     """Open the bus (choice in module doc); return it and a one-line description.
 
     `node`: install receive filters for the messages this node receives (``receives``,
-    default: all it does not send), so it never sees its own frames where the bus filters
-    in the kernel or the controller (see module doc; dbc.node.io drops the rest).
+    default: all it does not send), so it never sees its own frames, where the bus filters
+    in the kernel or the controller; not on SOFTWARE_FILTERED interfaces (dbc.node.io drops
+    the rest by ID).
     """
     opts = _options(args_or_kwargs)
     kwargs: dict[str, Any]
@@ -194,7 +199,7 @@ def open_bus(args_or_kwargs: argparse.Namespace | Mapping[str, Any] | None = Non
             kwargs["port"] = opts["udp_port"]
         kwargs["hop_limit"] = opts["udp_hop_limit"]
         kwargs["fd"] = False
-    if node is not None:
+    if node is not None and kwargs.get("interface") not in SOFTWARE_FILTERED:
         kwargs["can_filters"] = receive_filters(node, receives=receives)
     where = f"interface={kwargs.get('interface', '(python-can config)')} " \
             f"channel={kwargs.get('channel', '(python-can config)')}"

@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any, Mapping, NamedTuple
 
 import can
 from cantools.database.can import Database, Message
@@ -40,9 +40,9 @@ def counter_signal(message_name: str) -> str:
     return f"{message_name}_Counter"
 
 
-@dataclass(frozen=True)
-class Decoded:
-    """One decoded frame: physical signal values and the E2E verdict (None: not protected)."""
+class Decoded(NamedTuple):
+    """One decoded frame: physical signal values and the E2E verdict (None: not protected).
+    (A named tuple: one is made for each frame a node uses, 3-4 a millisecond.)"""
 
     name: str
     signals: dict[str, Any]
@@ -121,7 +121,8 @@ class Codec:
         data: dict[str, Any] = {}
         for sig, lo, hi, choices in spec.fields:
             value = signals[sig]
-            if isinstance(value, str) or hasattr(type(value), "name") and not isinstance(value, (int, float)):
+            if type(value) is not float and (isinstance(value, str) or hasattr(type(value), "name")
+                                             and not isinstance(value, (int, float))):
                 if str(value) not in (choices or ()):
                     raise ValueError(f"message {name}: signal {sig}: expected one of "
                                      f"{sorted(choices or ())}, got {str(value)!r}")

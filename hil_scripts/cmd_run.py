@@ -363,7 +363,7 @@ class HilRun:
             # file, created once every other node listens.
             self._spawn("recorder", "hil_scripts.recorder",
                         ["--out", str(out / "trace.log"), "--counts", str(nodes / "recorder.json"),
-                         "--timestamps", "virtual" if lock else "wall", *([] if lock else ["--batch-s", "0.002"]),
+                         "--timestamps", "virtual" if lock else "wall", "--batch-s", "0.002",
                          *([] if lock or a.no_rt else ["--rt"])])
             node_specs = [sp for sp in specs if sp.sender == "INJECTOR"]
             if node_specs or kill_specs:

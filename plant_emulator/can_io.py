@@ -68,7 +68,9 @@ class PlantCanIO:
         """This step's frames from the outputs ``y`` (PlantOutputs, or the compiled model's
         output row, plant_emulator.core.OUTPUT_FIELDS)."""
         if isinstance(y, PlantOutputs):
-            y = np.array([float(getattr(y, f)) for f in Y._fields])
+            y = [float(getattr(y, f)) for f in Y._fields]
+        else:
+            y = y.tolist()  # Python floats: cheaper to index and to encode than numpy scalars
         io = self.io
         f = [io.frame(TIME, {"SimTime": step * SAMPLE_S, "VehicleSpeed": y[Y.vehicle_speed_m_s]})]
         if step % POWERTRAIN_PERIOD_STEPS == 0:

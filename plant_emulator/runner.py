@@ -27,7 +27,7 @@ import numpy as np
 
 from dbc.messages import SAMPLE_S, SPEEDS
 from dbc.node.hardening import GcWatch, harden
-from dbc.node.io import drain
+from dbc.node.io import drain, recv_soon
 from dbc.node.loop import LoopStats, RtLoop, RunningClock
 from dbc.node.shell import (StopFlag, add_node_arguments, check_node_arguments, frames_on_wire, open_node_bus,
                             run_node, write_outputs)
@@ -39,6 +39,8 @@ from .plant import Plant, ValveCommand
 from .scenario import load_scenario
 
 PROG = "plant-emulator"
+# lockstep: the TCU answers within a step; poll this long before blocking (dbc.node.io.recv_soon)
+LOCKSTEP_SPIN_S = 0.002
 LOG_COLUMNS = ("step", "wall_s", "cmd_a_a", "cmd_b_a", "deenergized") + core.OUTPUT_FIELDS + (
     "rx_us", "model_us", "tx_us", "log_us")
 _N0 = 5  # the outputs' first column in the log
@@ -116,7 +118,7 @@ class PlantProcess:
             while st["n_debug"] < need:
                 if self.flag.stop:
                     return False
-                frame = self.bus.recv(0.2)
+                frame = recv_soon(self.bus, LOCKSTEP_SPIN_S, 0.2)
                 if frame is None:
                     if time.monotonic() - last > self.args.lockstep_timeout:
                         raise TimeoutError(f"lockstep: no TCU step {need - 1} within {self.args.lockstep_timeout:g} s")

@@ -128,9 +128,10 @@ class TcuCanIO:
     def fill_inputs(self, row: np.ndarray, t_s: float, now_s: float) -> bool:
         """Write the logic's input row (tcu.core.INPUT_FIELDS) for sample time t_s, judging
         timeouts on the receive clock now_s; returns speeds_valid."""
-        f = self.faults(now_s)
+        io = self.io
+        valid = not (io.timed_out(SPEEDS, now_s) | io.timed_out(POWERTRAIN, now_s)
+                     | (self.kind is ControllerKind.SF and self._truth_missing(now_s)))
         L = self.latest
-        valid = not (f["speed_timeout"] or f["powertrain_timeout"] or f["truth_timeout"])
         p = L.pressure_b if L.pressure_b is not None else (0.0 if self.kind is ControllerKind.SF else np.nan)
         row[0], row[1], row[2], row[3], row[4] = t_s, L.turbine, L.slip, L.engine, L.output_speed
         row[5], row[6], row[7], row[8] = L.throttle, L.engine_torque, p, 1.0 if valid else 0.0

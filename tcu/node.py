@@ -34,13 +34,15 @@ LOG_COLUMNS = ("t_s", "sample_step", "cmd_wall_s", "valve_a_current_a", "valve_b
                "target_gear", "slip_ref_rad_s", "slip_error_rad_s", "pressure_b_est_kpa", "pressure_b_des_kpa",
                "integral_state", "speeds_valid", "in_slip_rad_s", "in_turbine_speed_rad_s",
                "rx_us", "logic_us", "tx_us", "log_us")
-_OUT_TO_LOG = [(LOG_COLUMNS.index(c), getattr(_O, f)) for c, f in (
+_OUT_TO_LOG = np.array([(LOG_COLUMNS.index(c), getattr(_O, f)) for c, f in (
     ("valve_a_current_a", "valve_a_current_a"), ("valve_b_current_a", "valve_b_current_a"),
     ("phase", "shift_phase"), ("gear", "current_gear"), ("target_gear", "target_gear"),
     ("slip_ref_rad_s", "slip_ref_rad_s"), ("slip_error_rad_s", "slip_error_rad_s"),
     ("pressure_b_est_kpa", "pressure_b_est_kpa"), ("pressure_b_des_kpa", "pressure_b_des_kpa"),
-    ("integral_state", "integral_state"))]
+    ("integral_state", "integral_state"))])
+_LOG_J, _OUT_J = _OUT_TO_LOG[:, 0], _OUT_TO_LOG[:, 1]
 COL = {c: j for j, c in enumerate(LOG_COLUMNS)}
+_IDLE = int(ShiftPhase.IDLE)
 
 
 class TcuNode:
@@ -90,13 +92,12 @@ class TcuNode:
         r = self._row = self.log.next_row()
         r[0] = t
         r[1] = k if self.mode == "lockstep" else self.io.latest.speeds_step
-        for j, q in _OUT_TO_LOG:
-            r[j] = o[q]
+        r[_LOG_J] = o[_OUT_J]
         r[13] = 1.0 if valid else 0.0
         r[14] = lg.inp[0, 2]
         r[15] = lg.inp[0, 1]
         self.k_next = k + 1
-        if self.done_at is None and o[_O.current_gear] == 2 and o[_O.shift_phase] == ShiftPhase.IDLE:
+        if self.done_at is None and o[_O.current_gear] == 2 and o[_O.shift_phase] == _IDLE:
             self.done_at = k
             self.shift_completed = True
         if self.n_after is not None and self.done_at is not None and k - self.done_at >= self.n_after:

@@ -22,7 +22,7 @@ from pathlib import Path
 
 from dbc.messages import SAMPLE_S
 from dbc.node.hardening import GcWatch, cpus, harden
-from dbc.node.io import drain
+from dbc.node.io import drain, recv_soon
 from dbc.node.loop import LoopStats, RtLoop, RunningClock
 from dbc.node.shell import (StopFlag, add_node_arguments, check_node_arguments, open_node_bus, run_node,
                             wait_for_file, write_outputs)
@@ -34,6 +34,8 @@ from .node import TcuNode, breakdown_us
 from .phases import ControllerKind
 
 PROG = "tcu"
+# lockstep: the plant answers within a step; poll this long before blocking (dbc.node.io.recv_soon)
+LOCKSTEP_SPIN_S = 0.002
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -72,7 +74,7 @@ class TcuProcess:
         last = time.monotonic()
         t_first = None
         while not self.flag.stop:
-            frame = self.bus.recv(0.2)
+            frame = recv_soon(self.bus, LOCKSTEP_SPIN_S, 0.2)
             if frame is None:
                 if time.monotonic() - last > a.lockstep_timeout:
                     raise TimeoutError(f"lockstep: no frame from the plant for {a.lockstep_timeout:g} s "

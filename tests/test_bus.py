@@ -65,6 +65,22 @@ def test_command_line_udp_gets_hop_limit_zero_and_classic(fake):
     assert "hop_limit=0" in desc
 
 
+def test_node_filters_where_the_bus_filters_in_the_kernel(fake):
+    """SocketCAN (and hardware) filter before the frame reaches Python: the node's filter holds
+    just what it receives. python-can filters udp_multicast in Python after unpacking: no
+    filter there, the node layer drops by ID."""
+    bus, _ = open_bus(parse(["--interface", "socketcan", "--channel", "vcan0"]), node="TCU",
+                      receives=("PLANT_Speeds", "PLANT_Time"))
+    ids = {f["can_id"] for f in bus.kwargs["can_filters"]}
+    db = load_database()
+    assert ids == {db.get_message_by_name(n).frame_id for n in ("PLANT_Speeds", "PLANT_Time")}
+    bus, _ = open_bus(parse(["--interface", "udp_multicast", "--channel", "239.1.2.3"]), node="TCU",
+                      receives=("PLANT_Speeds",))
+    assert "can_filters" not in bus.kwargs
+    with pytest.raises(ValueError, match="'PLANT_Nope' is not a message"):
+        open_bus(parse(["--interface", "socketcan", "--channel", "vcan0"]), node="TCU", receives=("PLANT_Nope",))
+
+
 def test_python_can_config_used_and_udp_hop_limit_forced(fake):
     fake.setattr(bus_mod, "_python_can_config",
                  lambda: {"interface": "udp_multicast", "channel": "239.9.9.9", "hop_limit": 5})
@@ -159,25 +175,25 @@ def test_netns_command_shape():
 UDP_SCRIPT = textwrap.dedent("""
     import json
     from dbc.bus import open_bus
-    from dbc.codec import Codec
+    from dbc.node.io import NodeIO
     out = {}
     tcu, out["tcu"] = open_bus({}, node="TCU")
     plant, out["plant"] = open_bus({}, node="PLANT")
-    spy, _ = open_bus({})  # no filter: shows that a sender hears its own frames
-    ptx, ttx, rx = Codec(), Codec(), Codec()
-    plant.send(ptx.frame("PLANT_Speeds", dict(TurbineSpeed=400.0, ClutchBSlip=266.5, EngineSpeed=410.0)))
-    got = tcu.recv(5.0)
-    d = rx.decode_frame(got, 0.0)
+    spy, _ = open_bus({})
+    tcu_io, plant_io = NodeIO("TCU", ("PLANT_Speeds",)), NodeIO("PLANT", ("TCU_ValveCmd",))
+    plant.send(plant_io.frame("PLANT_Speeds", dict(TurbineSpeed=400.0, ClutchBSlip=266.5, EngineSpeed=410.0)))
+    d = tcu_io.receive(tcu.recv(5.0), 0.0)
     out["tcu_rx"] = [d.name, d.e2e.value, d.signals["ClutchBSlip"]]
-    tcu.send(ttx.frame("TCU_ValveCmd", dict(ValveB_Current=0.5, ValveA_Current=0.1)))
-    got = plant.recv(5.0)
-    d = rx.decode_frame(got, 0.0)
-    out["plant_rx"] = [d.name, d.e2e.value, d.signals["ValveB_Current"]]
+    tcu.send(tcu_io.frame("TCU_ValveCmd", dict(ValveB_Current=0.5, ValveA_Current=0.1)))
+    # udp_multicast hands a sender its own frame back: the node layer drops it by ID
+    own = tcu_io.receive(tcu.recv(5.0), 0.0)
+    out["tcu_own"] = [own is None, tcu_io.own_echoes]
+    got = [plant_io.receive(plant.recv(5.0), 0.0) for _ in range(2)]  # its own PLANT_Speeds first
+    out["plant_rx"] = [got[0] is None, got[1].name, got[1].e2e.value, got[1].signals["ValveB_Current"]]
     seen = []
     while (m := spy.recv(1.0)) is not None:
         seen.append(m.arbitration_id)
     out["spy"] = seen
-    # Own frames filtered: nothing more is waiting for either node.
     out["tcu_extra"] = tcu.recv(0.2) is not None
     out["plant_extra"] = plant.recv(0.2) is not None
     for b in (tcu, plant, spy):
@@ -201,7 +217,8 @@ def test_udp_multicast_between_two_buses_in_private_netns():
     assert f"channel={group.group} port={group.port} hop_limit=0" in out["tcu"]
     assert out["tcu_rx"][:2] == ["PLANT_Speeds", "ok"]
     assert out["tcu_rx"][2] == pytest.approx(266.5, abs=0.01)
-    assert out["plant_rx"][:2] == ["TCU_ValveCmd", "ok"]
-    assert out["plant_rx"][2] == pytest.approx(0.5, abs=1e-4)
+    assert out["tcu_own"] == [True, 1]
+    assert out["plant_rx"][:3] == [True, "TCU_ValveCmd", "ok"]
+    assert out["plant_rx"][3] == pytest.approx(0.5, abs=1e-4)
     assert out["spy"] == [0xA0, 0xA1]
     assert not out["tcu_extra"] and not out["plant_extra"]

@@ -22,6 +22,7 @@ dbc.e2e), extended to "no valid and plausible frame" for the protected messages.
 from __future__ import annotations
 
 import select
+import time
 from collections import Counter, defaultdict
 from typing import Iterable
 
@@ -31,7 +32,7 @@ from .. import load_database
 from ..bus import own_ids
 from ..codec import Codec, Decoded
 
-__all__ = ["NodeIO", "FrameCounters", "drain"]
+__all__ = ["NodeIO", "FrameCounters", "drain", "recv_soon"]
 
 
 class FrameCounters:
@@ -106,20 +107,19 @@ class NodeIO:
     def _implausible(self, name: str, signals: dict) -> bool:
         lim = self._limits.get(name)
         if lim is None:
-            lim = self._limits[name] = [(sg.name, sg.minimum, sg.maximum) for sg in self.codec.message(name).signals
-                                        if not sg.name.endswith(("_CRC", "_Counter"))]
+            lim = self._limits[name] = _range_checks(self.codec.message(name))
         for sig, lo, hi in lim:
-            v = signals.get(sig)
-            if not isinstance(v, (int, float)):
-                continue
-            if v != v or (lo is not None and v < lo - 1e-9) or (hi is not None and v > hi + 1e-9):
+            v = signals[sig]
+            if v != v or v < lo or v > hi:
                 return True
         return False
 
     def timed_out(self, name: str, now_s: float) -> bool:
         """E2E timeout of a protected message, or valid-but-implausible frames only for as long."""
-        out = self.codec.is_timed_out(name, now_s)
-        mon = self.codec.monitors[name]
+        mon = self.codec.monitors.get(name)
+        if mon is None:
+            self.codec.is_timed_out(name, now_s)  # the error naming an unprotected or unknown message
+        out = mon.is_timed_out(now_s)
         last_ok = self._last_ok_s.get(name)
         implausible = (not out and last_ok is not None and mon.last_valid_s is not None
                        and mon.last_valid_s > last_ok and now_s - last_ok > mon.timeout_s + mon.tolerance_s)
@@ -146,6 +146,36 @@ class NodeIO:
                 "timeouts_at_s": {n: m.timeouts_at_s for n, m in self.codec.monitors.items() if m.timeouts_at_s},
                 "malformed_frames": self.codec.malformed_frames, "clipped_values": self.codec.clipped_values,
                 "own_echoes": self.own_echoes, "ignored_frames": self.ignored}
+
+
+def _range_checks(message) -> list[tuple[str, float, float]]:
+    """(signal, min, max) for the signals of `message` whose raw bits can carry a value outside
+    their DBC range (the others cannot be out of range: no check needed)."""
+    out = []
+    for sg in message.signals:
+        if sg.name.endswith(("_CRC", "_Counter")) or sg.choices:
+            continue
+        lo = -float("inf") if sg.minimum is None else sg.minimum - 1e-9
+        hi = float("inf") if sg.maximum is None else sg.maximum + 1e-9
+        raw_lo, raw_hi = (-(1 << (sg.length - 1)), (1 << (sg.length - 1)) - 1) if sg.is_signed else \
+            (0, (1 << sg.length) - 1)
+        a, b = sorted((raw_lo * sg.scale + sg.offset, raw_hi * sg.scale + sg.offset))
+        if sg.is_float or a < lo or b > hi:
+            out.append((sg.name, lo, hi))
+    return out
+
+
+def recv_soon(bus: can.BusABC, spin_s: float, timeout_s: float) -> can.Message | None:
+    """The next frame, when one is due any moment (lockstep: the peer answers within a step):
+    poll for up to spin_s, then wait up to timeout_s. Polling skips the wake-up of a blocked
+    process (tens of µs in a VM) on each of the peer's frames."""
+    t_end = time.perf_counter() + spin_s
+    while True:
+        frame = bus.recv(0)
+        if frame is not None:
+            return frame
+        if time.perf_counter() > t_end:
+            return bus.recv(timeout_s)
 
 
 def drain(bus: can.BusABC, handle) -> int:
