@@ -66,11 +66,14 @@ def run(args) -> int:
     summary = json.loads((args.out / "summary.json").read_text())
     result = report(summary["loop"], cyc_stats)
     timeouts = {n: r["timeouts"] for n, r in summary["frames"].items() if not n.startswith("_") and r.get("timeouts")}
-    print(f"  timeouts                 {timeouts or 'none'}")
-    result["timeouts"] = timeouts
+    # The trace's view too: a sender gap the receivers' monitors tolerated (or did not see)
+    gaps = {f["message"]: f["count"] for f in summary.get("faults", []) if f["kind"] == "timeout"}
+    print(f"  timeouts (receivers)     {timeouts or 'none'}")
+    print(f"  timeouts (trace)         {gaps or 'none'}")
+    result["timeouts"], result["trace_timeouts"] = timeouts, gaps
     (args.out / "bench.json").write_text(json.dumps(result, indent=2) + "\n")
     print(f"  written to {args.out}/bench.json")
-    return 0 if not timeouts else 1
+    return 0 if not timeouts and not gaps else 1
 
 
 def _start_cyclictest(args):

@@ -44,7 +44,7 @@ from typing import Any
 import can
 
 from dbc import load_database
-from dbc.e2e import data_id_of
+from dbc.e2e import SAMPLING_TOLERANCE_PERIODS, data_id_of
 
 __all__ = ["FaultSpec", "KillSpec", "parse_fault", "parse_kill", "REACTIONS", "faults_seen",
            "WIRE_KINDS", "NODE_KINDS", "GRAMMAR"]
@@ -470,6 +470,7 @@ def faults_seen(record_or_frames, *, timeout_periods: int = 3, until_tcu_end: bo
             e.recovered = t
 
     virtual = bool(frames) and all(f.timestamp < 1e8 for f in frames[:50])
+    limit_periods = timeout_periods + SAMPLING_TOLERANCE_PERIODS
     wall0 = sim0 = None
     last_sim = -1.0
     last_seen: dict[int, float] = {}
@@ -498,12 +499,14 @@ def faults_seen(record_or_frames, *, timeout_periods: int = 3, until_tcu_end: bo
             if st < last_sim - 0.5:
                 hit("plant-restart", "PLANT_Time", "PLANT_Time.SimTime back to 0", t)
             last_sim = st
-        # timeouts: 1 ms messages not seen for > timeout_periods periods (checked on every frame)
+        # timeouts: periodic messages not seen for > timeout_periods periods, with the receivers'
+        # half period of sampling tolerance, so that the trace and the nodes judge alike
         for mid, seen in last_seen.items():
             m = by_id[mid]
-            if m.cycle_time and not silent.get(mid) and t - seen > timeout_periods * m.cycle_time / 1000 + 1e-6:
+            if m.cycle_time and not silent.get(mid) and t - seen > limit_periods * m.cycle_time / 1000 + 1e-6:
                 silent[mid] = True
-                hit("timeout", m.name, f"no {m.name} for > {timeout_periods} periods", seen + timeout_periods * m.cycle_time / 1000)
+                hit("timeout", m.name, f"no {m.name} for > {limit_periods:g} periods",
+                    seen + limit_periods * m.cycle_time / 1000)
         # a node is silent when none of its frames came for 20 ms (killed, hung)
         for node, seen in node_last.items():
             if not node_silent.get(node) and t - seen > 0.020:

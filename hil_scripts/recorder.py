@@ -22,7 +22,7 @@ import can
 from dbc import load_database
 from dbc.bus import add_bus_arguments, open_bus
 from dbc.node.hardening import enlarge_receive_buffer, harden
-from dbc.node.io import drain
+from dbc.node.io import Drain
 from dbc.node.shell import StopFlag, set_parent_death_signal
 
 PROG = "recorder"
@@ -90,17 +90,18 @@ def main(argv: list[str] | None = None) -> int:
                 frame.timestamp = clock.stamp(frame)
             writer.on_message_received(frame)
 
+        drain = Drain(bus)
         while not flag.stop:
             if args.batch_s > 0:
                 # Realtime: read what has queued every batch_s instead of waking on each frame,
                 # so the nodes' sends do not wake this process ~7 times a millisecond.
                 time.sleep(args.batch_s)
-                drain(bus, record)
+                drain(record)
             else:
                 frame = bus.recv(0.2)
                 if frame is not None:
                     record(frame)
-        drain(bus, record)  # what is queued after the stop request
+        drain(record)  # what is queued after the stop request
     finally:
         writer.stop()
         bus.shutdown()

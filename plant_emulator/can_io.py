@@ -64,24 +64,30 @@ class PlantCanIO:
             return ValveCommand(0.0, 0.0), True
         return self.latest, False
 
-    def frames(self, y, step: int, deenergized: bool) -> list[can.Message]:
+    def frames(self, y, step: int, deenergized: bool, *, speeds_early: bool = False):
         """This step's frames from the outputs ``y`` (PlantOutputs, or the compiled model's
-        output row, plant_emulator.core.OUTPUT_FIELDS)."""
+        output row, plant_emulator.core.OUTPUT_FIELDS), each encoded when it is taken.
+        Lockstep: PLANT_Speeds last (the TCU steps on it, with the rest of the step in hand).
+        ``speeds_early`` (realtime): PLANT_Speeds right after PLANT_Time, the sensor frame on
+        the bus before the review frames are encoded (the TCU reads the latest at its tick)."""
         if isinstance(y, PlantOutputs):
             y = [float(getattr(y, f)) for f in Y._fields]
         else:
             y = y.tolist()  # Python floats: cheaper to index and to encode than numpy scalars
         io = self.io
-        f = [io.frame(TIME, {"SimTime": step * SAMPLE_S, "VehicleSpeed": y[Y.vehicle_speed_m_s]})]
+        yield io.frame(TIME, {"SimTime": step * SAMPLE_S, "VehicleSpeed": y[Y.vehicle_speed_m_s]})
+        speeds = {"TurbineSpeed": y[Y.turbine_speed_rad_s], "ClutchBSlip": y[Y.clutch_b_slip_rad_s],
+                  "EngineSpeed": y[Y.engine_speed_rad_s]}
+        if speeds_early:
+            yield io.frame(SPEEDS, speeds)
         if step % POWERTRAIN_PERIOD_STEPS == 0:
-            f.append(io.frame(POWERTRAIN, {"EngineTorque": y[Y.engine_torque_nm], "OutputSpeed": y[Y.output_speed_rad_s],
-                                           "ThrottlePos": y[Y.throttle_pct]}))
-        f.append(io.frame(TRUTH, {"PressureB": y[Y.pressure_b_kpa], "PressureA": y[Y.pressure_a_kpa],
-                                  "OutputTorque": y[Y.output_torque_nm], "VehicleAccel": y[Y.vehicle_accel_m_s2],
-                                  "ValvesDeenergized": int(deenergized)}))
-        f.append(io.frame(SPEEDS, {"TurbineSpeed": y[Y.turbine_speed_rad_s], "ClutchBSlip": y[Y.clutch_b_slip_rad_s],
-                                   "EngineSpeed": y[Y.engine_speed_rad_s]}))
-        return f
+            yield io.frame(POWERTRAIN, {"EngineTorque": y[Y.engine_torque_nm], "OutputSpeed": y[Y.output_speed_rad_s],
+                                        "ThrottlePos": y[Y.throttle_pct]})
+        yield io.frame(TRUTH, {"PressureB": y[Y.pressure_b_kpa], "PressureA": y[Y.pressure_a_kpa],
+                               "OutputTorque": y[Y.output_torque_nm], "VehicleAccel": y[Y.vehicle_accel_m_s2],
+                               "ValvesDeenergized": int(deenergized)})
+        if not speeds_early:
+            yield io.frame(SPEEDS, speeds)
 
     def report(self) -> dict:
         return self.io.report()

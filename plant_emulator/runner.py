@@ -27,7 +27,7 @@ import numpy as np
 
 from dbc.messages import SAMPLE_S, SPEEDS
 from dbc.node.hardening import GcWatch, harden
-from dbc.node.io import drain, recv_soon
+from dbc.node.io import Drain, recv_soon
 from dbc.node.loop import LoopStats, RtLoop, RunningClock
 from dbc.node.shell import (StopFlag, add_node_arguments, check_node_arguments, frames_on_wire, open_node_bus,
                             run_node, write_outputs)
@@ -42,9 +42,9 @@ PROG = "plant-emulator"
 # lockstep: the TCU answers within a step; poll this long before blocking (dbc.node.io.recv_soon)
 LOCKSTEP_SPIN_S = 0.002
 LOG_COLUMNS = ("step", "wall_s", "cmd_a_a", "cmd_b_a", "deenergized") + core.OUTPUT_FIELDS + (
-    "rx_us", "model_us", "tx_us", "log_us")
+    "rx_us", "model_us", "tx_us", "log_us", "rx_idle_us")
 _N0 = 5  # the outputs' first column in the log
-_RX, _MODEL, _TX, _LOG = (LOG_COLUMNS.index(c) for c in ("rx_us", "model_us", "tx_us", "log_us"))
+_RX, _MODEL, _TX, _LOG, _IDLE = (LOG_COLUMNS.index(c) for c in ("rx_us", "model_us", "tx_us", "log_us", "rx_idle_us"))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -75,7 +75,7 @@ class PlantProcess:
         y = self.plant.y
         r = self._row = self.log.next_row()
         r[1] = time.time()  # sample time of this step's sensor frames
-        for i, f in enumerate(self.io.frames(y, step, deen)):
+        for i, f in enumerate(self.io.frames(y, step, deen, speeds_early=self.args.mode == "realtime")):
             self.bus.send(f)
             if i == 0 and between is not None:
                 between()  # lockstep: after PLANT_Time, the TCU's late step (see run_lockstep)
@@ -161,28 +161,41 @@ class PlantProcess:
         io, plant, bus, pc = self.io, self.plant, self.bus, time.perf_counter_ns
         step = 0
         clock = RunningClock(loop)
-        applied, deen = io.command(clock.now(time.monotonic()))
+        mono = time.monotonic
+        applied, deen = io.command(clock.now(mono()))
+
+        def receive_now(f):  # a frame taken as it arrives, judged on our running time
+            io.receive(f, clock.now(mono()))
+
+        drain = Drain(bus)
+
+        def idle():
+            drain(receive_now)
+
         while not self.flag.stop and step < self.n_max:
-            k = loop.wait()
+            k = loop.wait(idle, drain.fd)
             t0 = pc()
-            if k > step:  # ticks were skipped: catch the physics up (not the bus)
+            # commands arrive between ticks (idle); take what came since the last look
+            now = clock.now(mono())
+            drain(receive_now)
+            cmd, cmd_deen = io.command(now)
+            t1 = pc()
+            if k > step:  # ticks were skipped: catch the physics up (not the bus), command held
                 plant.step_raw(applied.valve_a_current_a, applied.valve_b_current_a, (k - step) * SAMPLE_S)
                 step = k
-            t1 = pc()
-            self.publish(step, applied, deen)
             t2 = pc()
-            now = clock.now(time.monotonic())  # the command judged on our running time
-            drain(bus, lambda f: io.receive(f, now))
+            self.publish(step, applied, deen)  # this step's state and the command that led to it
             t3 = pc()
-            applied, deen = io.command(now)
+            applied, deen = cmd, cmd_deen
             plant.step_raw(applied.valve_a_current_a, applied.valve_b_current_a, SAMPLE_S)
             step += 1
             t4 = pc()
             r = self._row
-            r[_RX] = (t3 - t2) / 1e3
-            r[_MODEL] = ((t1 - t0) + (t4 - t3)) / 1e3
-            r[_TX] = (t2 - t1) / 1e3
+            r[_RX] = (t1 - t0) / 1e3
+            r[_MODEL] = ((t2 - t1) + (t4 - t3)) / 1e3
+            r[_TX] = (t3 - t2) / 1e3
             r[_LOG] = (pc() - t4) / 1e3
+            r[_IDLE] = loop.idle_ns / 1e3
             loop.done()
         self.end_reason = f"signal {self.flag.signal}" if self.flag.stop else "max duration"
 
@@ -202,7 +215,7 @@ class PlantProcess:
 
 def breakdown(log: TickLog) -> dict:
     out = {}
-    for part in ("rx_us", "model_us", "tx_us", "log_us"):
+    for part in ("rx_us", "model_us", "tx_us", "log_us", "rx_idle_us"):
         v = log.column(part)
         v = v[np.isfinite(v)]
         if len(v):

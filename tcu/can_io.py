@@ -154,14 +154,19 @@ class TcuCanIO:
         """TCU_ValveCmd and TCU_Debug every tick, TCU_Status every 10th (tick % 10 == 0);
         ``out``: the logic's output row (or TcuOutputs)."""
         o = outputs_row(out)
-        frames = [self.command_frame(o[_O.valve_a_current_a], o[_O.valve_b_current_a]),
-                  self.io.frame(DEBUG, {
-                      "SlipRef": o[_O.slip_ref_rad_s], "SlipError": o[_O.slip_error_rad_s],
-                      "PressureB_Est": o[_O.pressure_b_est_kpa], "PressureB_Des": o[_O.pressure_b_des_kpa],
-                      "IntegralState": o[_O.integral_state]})]
+        frames = [self.command_frame(o[_O.valve_a_current_a], o[_O.valve_b_current_a]), self.debug_frame(o)]
         if tick % STATUS_PERIOD_TICKS == 0:
-            frames.append(self.io.frame(STATUS, self.status_signals(o, now_s, loop_overruns, loop_time_max_us)))
+            frames.append(self.status_frame(o, now_s, loop_overruns, loop_time_max_us))
         return frames
+
+    def debug_frame(self, o) -> can.Message:
+        return self.io.frame(DEBUG, {
+            "SlipRef": o[_O.slip_ref_rad_s], "SlipError": o[_O.slip_error_rad_s],
+            "PressureB_Est": o[_O.pressure_b_est_kpa], "PressureB_Des": o[_O.pressure_b_des_kpa],
+            "IntegralState": o[_O.integral_state]})
+
+    def status_frame(self, o, now_s: float, loop_overruns: int = 0, loop_time_max_us: float = 0.0) -> can.Message:
+        return self.io.frame(STATUS, self.status_signals(o, now_s, loop_overruns, loop_time_max_us))
 
     def status_signals(self, out, now_s: float, loop_overruns: int = 0, loop_time_max_us: float = 0.0) -> dict:
         o = outputs_row(out)

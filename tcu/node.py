@@ -22,7 +22,7 @@ from dbc.node.ticklog import TickLog
 
 from . import core
 from .calibration import Calibration
-from .can_io import TcuCanIO
+from .can_io import STATUS_PERIOD_TICKS, TcuCanIO
 from .logic import TcuLogic
 from .phases import ControllerKind, ShiftPhase
 
@@ -33,7 +33,7 @@ _O = core.O
 LOG_COLUMNS = ("t_s", "sample_step", "cmd_wall_s", "valve_a_current_a", "valve_b_current_a", "phase", "gear",
                "target_gear", "slip_ref_rad_s", "slip_error_rad_s", "pressure_b_est_kpa", "pressure_b_des_kpa",
                "integral_state", "speeds_valid", "in_slip_rad_s", "in_turbine_speed_rad_s",
-               "rx_us", "logic_us", "tx_us", "log_us")
+               "rx_us", "logic_us", "tx_us", "log_us", "rx_idle_us")
 _OUT_TO_LOG = np.array([(LOG_COLUMNS.index(c), getattr(_O, f)) for c, f in (
     ("valve_a_current_a", "valve_a_current_a"), ("valve_b_current_a", "valve_b_current_a"),
     ("phase", "shift_phase"), ("gear", "current_gear"), ("target_gear", "target_gear"),
@@ -108,15 +108,20 @@ class TcuNode:
             return False
         return True
 
-    def frames(self, k: int, now_s: float, *, loop_overruns: int = 0, loop_time_max_us: float = 0.0) -> list[can.Message]:
-        """This step's frames (compute() first), in the order to send them."""
-        frames = self.io.output_frames(self.logic.out[0], k, now_s, loop_overruns=loop_overruns,
-                                       loop_time_max_us=loop_time_max_us)
+    def frames(self, k: int, now_s: float, *, loop_overruns: int = 0, loop_time_max_us: float = 0.0):
+        """This step's frames (compute() first), in the order to send them, each encoded when
+        it is taken: the command first, so it is on the bus before the review frames are
+        encoded. In lockstep TCU_Debug goes last: it releases the plant's next step (not the
+        command: a fault on TCU_ValveCmd must not stall the handshake)."""
+        io, o = self.io, self.logic.out[0]
+        yield io.command_frame(o[_O.valve_a_current_a], o[_O.valve_b_current_a])
+        status = k % STATUS_PERIOD_TICKS == 0
+        if self.mode != "lockstep":
+            yield io.debug_frame(o)
+        if status:
+            yield io.status_frame(o, now_s, loop_overruns, loop_time_max_us)
         if self.mode == "lockstep":
-            # TCU_Debug last: it releases the plant's next step. Not the command: a fault on
-            # TCU_ValveCmd must not stall the handshake.
-            frames = [frames[0], *frames[2:], frames[1]]
-        return frames
+            yield io.debug_frame(o)
 
     def note(self, column: str, value: float) -> None:
         """Put a figure of this step into its log row (timings, the command's send time)."""
@@ -127,7 +132,7 @@ class TcuNode:
         """compute() and frames() together; None when the run is over."""
         if not self.compute(k, now_s):
             return None
-        return self.frames(k, now_s, **kw)
+        return list(self.frames(k, now_s, **kw))
 
     def report(self) -> dict:
         return {"frames": self.io.report(), "shift_completed": self.shift_completed,
@@ -138,7 +143,7 @@ class TcuNode:
 def breakdown_us(log: TickLog) -> dict:
     """Where the ticks' time went, from the log: p50/p99/max per part (µs)."""
     out = {}
-    for part in ("rx_us", "logic_us", "tx_us", "log_us"):
+    for part in ("rx_us", "logic_us", "tx_us", "log_us", "rx_idle_us"):
         v = log.column(part)
         v = v[np.isfinite(v)]
         if len(v):

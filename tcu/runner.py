@@ -22,14 +22,14 @@ from pathlib import Path
 
 from dbc.messages import SAMPLE_S
 from dbc.node.hardening import GcWatch, cpus, harden
-from dbc.node.io import drain, recv_soon
+from dbc.node.io import Drain, recv_soon
 from dbc.node.loop import LoopStats, RtLoop, RunningClock
 from dbc.node.shell import (StopFlag, add_node_arguments, check_node_arguments, open_node_bus, run_node,
                             wait_for_file, write_outputs)
 
 from . import core
 from .calibration import load_calibration
-from .can_io import tcu_receives
+from .can_io import STATUS_PERIOD_TICKS, tcu_receives
 from .node import TcuNode, breakdown_us
 from .phases import ControllerKind
 
@@ -47,8 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--go-file", type=Path,
                    help="power on only once this file exists (a launcher that starts the nodes together "
                         "creates it when the plant and the recorder listen)")
-    p.add_argument("--phase-us", type=float, default=300.0,
-                   help="realtime: tick this long after the plant's sample is sent (default 300 us)")
+    p.add_argument("--phase-us", type=float, default=150.0,
+                   help="realtime: tick this long after the plant's PLANT_Speeds arrives (default 150 us)")
     add_node_arguments(p, max_duration_s=12.0, default_cpu="the last one",
                        start_help="give up if no PLANT_Speeds within this (s)")
     return p
@@ -90,8 +90,11 @@ class TcuProcess:
                     return
                 # LoopTimeMax is wall time, the one thing that would differ between two
                 # lockstep runs: it is sent as 0 there (the figures are in the statistics).
-                self.send(node.frames(k, k * SAMPLE_S))
-                node.note("cmd_wall_s", time.time())
+                cmd_wall = None
+                for f in node.frames(k, k * SAMPLE_S):
+                    self.bus.send(f)
+                    cmd_wall = cmd_wall or time.time()
+                node.note("cmd_wall_s", cmd_wall)
                 dt = time.perf_counter_ns() - t0
                 self.stats.compute.add(dt)
         self.node.end_reason = f"signal {self.flag.signal}"
@@ -127,12 +130,22 @@ class TcuProcess:
         clock = RunningClock(loop)
         pc = time.perf_counter_ns
         self.stepping_t0 = time.perf_counter()
+        mono = time.monotonic
+
+        def receive_now(f):  # a frame taken as it arrives, judged on our running time
+            node.receive(f, clock.now(mono()))
+
+        drain = Drain(bus)
+
+        def idle():
+            drain(receive_now)
+
         while not self.flag.stop:
-            k = loop.wait()
-            now = clock.now(time.monotonic())  # frames and timeouts judged on our running time
+            k = loop.wait(idle, drain.fd)
+            now = clock.now(mono())  # what is left in the queue, and the timeouts, judged now
             woke_wall = time.time()
             t0 = pc()
-            drain(bus, lambda f: node.receive(f, now))
+            drain(lambda f: node.receive(f, now))
             t1 = pc()
             # Keep the phase: the plant's publish time moves with its load (a late tick
             # publishes late), and a TCU tick that drifts onto the plant's edge sees samples
@@ -148,14 +161,17 @@ class TcuProcess:
             going = node.compute(k, now)
             t2 = pc()
             if going:
-                frames = node.frames(k, now, loop_overruns=loop.stats.overruns,
-                                     loop_time_max_us=self._tmax_ns / 1000.0)
-                if len(frames) > 2:
+                cmd_wall = None
+                for f in node.frames(k, now, loop_overruns=loop.stats.overruns,
+                                     loop_time_max_us=self._tmax_ns / 1000.0):
+                    bus.send(f)
+                    cmd_wall = cmd_wall or time.time()  # the command is the first frame
+                node.note("cmd_wall_s", cmd_wall)
+                if k % STATUS_PERIOD_TICKS == 0:
                     self._tmax_ns = 0  # LoopTimeMax: the longest tick since the last TCU_Status
-                self.send(frames)
-                node.note("cmd_wall_s", time.time())
             t3 = pc()
             node.note("rx_us", (t1 - t0) / 1e3)
+            node.note("rx_idle_us", loop.idle_ns / 1e3)
             node.note("logic_us", (t2 - t1) / 1e3)
             node.note("tx_us", (t3 - t2) / 1e3)
             node.note("log_us", (pc() - t3) / 1e3)

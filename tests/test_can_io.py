@@ -19,7 +19,7 @@ T = 0.001
 
 
 def plant_frames(tx: PlantCanIO, y, k, deen=False):
-    return tx.frames(y, k, deen)
+    return list(tx.frames(y, k, deen))
 
 
 @pytest.fixture(scope="module")
@@ -162,7 +162,7 @@ def test_plant_receive_command_and_deenergize():
 
 def test_plant_reports_deenergized_in_truth(y0):
     tx = PlantCanIO()
-    truth = [f for f in tx.frames(y0, 1, True) if f.arbitration_id == 0x5B0][0]
+    truth = [f for f in list(tx.frames(y0, 1, True)) if f.arbitration_id == 0x5B0][0]
     assert Codec().decode(truth.arbitration_id, truth.data, 0.0).signals["ValvesDeenergized"] == 1
     assert all(f.arbitration_id != 0x1A0 for f in tx.frames(y0, 3, False))  # powertrain every 10th step
 

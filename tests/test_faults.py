@@ -228,7 +228,8 @@ def test_faults_seen_from_frames():
             j += 1
     seen = {(f["kind"], f["message"]): f for f in faults_seen(out)}
     to = seen[("timeout", "PLANT_Speeds")]
-    assert to["first_detected_s"] == pytest.approx(0.012, abs=1e-5) and to["recovered_s"] == pytest.approx(0.018, abs=1e-5)
+    # last frame at 9 ms; timed out 3.5 periods later (3 + the receivers' half-period tolerance)
+    assert to["first_detected_s"] == pytest.approx(0.0125, abs=1e-5) and to["recovered_s"] == pytest.approx(0.018, abs=1e-5)
     assert seen[("counter", "PLANT_Speeds")]["first_detected_s"] == pytest.approx(0.018, abs=1e-5)
     assert seen[("corrupt-crc", "PLANT_Speeds")]["first_detected_s"] == pytest.approx(0.030, abs=1e-5)
 

@@ -32,7 +32,7 @@ from .. import load_database
 from ..bus import own_ids
 from ..codec import Codec, Decoded
 
-__all__ = ["NodeIO", "FrameCounters", "drain", "recv_soon"]
+__all__ = ["NodeIO", "FrameCounters", "Drain", "drain", "recv_soon"]
 
 
 class FrameCounters:
@@ -178,28 +178,41 @@ def recv_soon(bus: can.BusABC, spin_s: float, timeout_s: float) -> can.Message |
             return bus.recv(timeout_s)
 
 
-def drain(bus: can.BusABC, handle) -> int:
-    """Hand every frame already queued on `bus` to handle(frame); never block.
+class Drain:
+    """Hand every frame already queued on `bus` to handle(frame); never block. ``Drain(bus)``
+    once, then ``drain(handle)`` as often as wanted: an empty queue costs one poll() call.
 
     ``bus.recv(0)`` returns None when the queue is empty, but also when the bus's software
-    filters dropped the frame it read (python-can filters in Python on udp_multicast): after
-    a None the socket itself is asked whether more is waiting."""
-    n = 0
-    try:
-        fd = bus.fileno()
-    except (NotImplementedError, AttributeError, OSError, ValueError):
-        fd = -1
-    poll = None
-    while True:
-        frame = bus.recv(0)
-        if frame is not None:
-            handle(frame)
-            n += 1
-            continue
-        if fd is None or fd < 0:
-            return n
-        if poll is None:
-            poll = select.poll()
-            poll.register(fd, select.POLLIN)
-        if not poll.poll(0):
-            return n
+    filters dropped the frame it read: after a None the socket itself is asked whether more
+    is waiting."""
+
+    def __init__(self, bus: can.BusABC) -> None:
+        self.bus = bus
+        try:
+            fd = bus.fileno()
+        except (NotImplementedError, AttributeError, OSError, ValueError):
+            fd = -1
+        self.fd = fd if fd is not None and fd >= 0 else None  # to wait on, where there is one
+        self._poll = None
+        if fd is not None and fd >= 0:
+            self._poll = select.poll()
+            self._poll.register(fd, select.POLLIN)
+
+    def __call__(self, handle) -> int:
+        poll, recv = self._poll, self.bus.recv
+        if poll is not None and not poll.poll(0):
+            return 0
+        n = 0
+        while True:
+            frame = recv(0)
+            if frame is not None:
+                handle(frame)
+                n += 1
+                continue
+            if poll is None or not poll.poll(0):
+                return n
+
+
+def drain(bus: can.BusABC, handle) -> int:
+    """Drain(bus)(handle), for a one-off read of the queue."""
+    return Drain(bus)(handle)

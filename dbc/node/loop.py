@@ -5,6 +5,10 @@ monotonic clock up to it, so the wake-up is accurate to a few µs when the OS le
 It sleeps in slices of at most ``idle_slice_s``: in a virtual machine a vCPU that idles
 longer than the host's halt-polling window (KVM: 200 µs by default) gives its physical CPU
 away, and the next tick then runs on cold caches, at about half speed (docs/timing.md).
+Between slices it can run the node's ``idle`` work (its receive queue: frames are taken as
+they arrive, as a CAN receive interrupt would, and the tick reads the latest), while the
+deadline is more than ``spin_s`` + ``idle_margin_s`` away; given the bus's file descriptor
+(``wake_fd``) a slice ends early when a frame arrives.
 Deadlines are absolute (``t0 + k * period``): lateness never accumulates. A tick whose work
 ends after the next deadline is an overrun; missed deadlines are skipped (counted), never
 caught up in a burst. Nothing here reads the clock for the logic: the loop hands out tick
@@ -15,6 +19,7 @@ no allocation in a tick.
 """
 from __future__ import annotations
 
+import select
 import time
 
 import numpy as np
@@ -95,13 +100,16 @@ class RtLoop:
     """Absolute-deadline periodic loop: ``start()``, then ``wait()`` before each tick's work
     and ``done()`` after it."""
 
-    def __init__(self, period_s: float = 0.001, spin_s: float = 150e-6,
-                 stats: LoopStats | None = None, idle_slice_s: float = 100e-6) -> None:
+    def __init__(self, period_s: float = 0.001, spin_s: float = 100e-6,
+                 stats: LoopStats | None = None, idle_slice_s: float = 100e-6,
+                 idle_margin_s: float = 30e-6) -> None:
         if not period_s > 0:
             raise ValueError(f"loop period: expected > 0 s, got {period_s!r}")
         self.period_ns = int(round(period_s * 1e9))
         self.spin_ns = int(round(spin_s * 1e9))
         self.slice_ns = max(int(round(idle_slice_s * 1e9)), 1)
+        self.idle_margin_ns = int(round(idle_margin_s * 1e9))
+        self.idle_ns = 0  # idle work done in the last wait()
         self.stats = stats or LoopStats()
         self.t0_ns = 0
         self.k = 0  # index of the deadline being waited for / worked on
@@ -114,9 +122,11 @@ class RtLoop:
     def deadline_ns(self, k: int) -> int:
         return self.t0_ns + k * self.period_ns
 
-    def wait(self) -> int:
-        """Block until the next deadline; return the tick index (skips missed deadlines)."""
+    def wait(self, idle=None, wake_fd: int | None = None) -> int:
+        """Block until the next deadline; return the tick index (skips missed deadlines).
+        ``idle()``: work to do between sleep slices (see the module doc)."""
         mono = time.monotonic_ns
+        sleep = time.sleep if wake_fd is None else (lambda s: select.select((wake_fd,), (), (), s))
         k = self.k + 1
         now = mono()
         late_k = (now - self.t0_ns) // self.period_ns  # last deadline already passed
@@ -125,9 +135,16 @@ class RtLoop:
             k = int(late_k)
         deadline = self.t0_ns + k * self.period_ns
         remaining = deadline - now - self.spin_ns
+        self.idle_ns = 0
         while remaining > 0:
-            time.sleep(min(remaining, self.slice_ns) / 1e9)
+            sleep(min(remaining, self.slice_ns) / 1e9)
             remaining = deadline - mono() - self.spin_ns
+            if idle is not None and remaining > self.idle_margin_ns:
+                t = mono()
+                idle()
+                now = mono()
+                self.idle_ns += now - t
+                remaining = deadline - now - self.spin_ns
         while (now := mono()) < deadline:
             pass
         self.k = k
