@@ -1,4 +1,4 @@
-"""Opening the CAN bus, the same way for every process (DESIGN.md §2, §3).
+"""Opening the CAN bus, the same way for every process (docs/architecture.md).
 
 Choice, first match wins:
 

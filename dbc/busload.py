@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from cantools.database.can import Database, Message
 
 BITRATES = (500_000, 1_000_000)
-# DESIGN.md §4: the control set must stay under this share of a 500 kbit/s bus.
+# The message-set contract (docs/message-set.md): the control set must stay under this share of a 500 kbit/s bus.
 CONTROL_LIMIT = 0.60
 CONTROL_LIMIT_BITRATE = 500_000
 # Control set: the two 1 ms loop frames plus every 10 ms frame.

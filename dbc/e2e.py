@@ -1,4 +1,4 @@
-"""AUTOSAR E2E profile 2 as used on this bus (DESIGN.md §4).
+"""AUTOSAR E2E profile 2 as used on this bus (docs/message-set.md).
 
 Layout: byte 0 = CRC-8/AUTOSAR (poly 0x2F) over bytes 1..n-1 followed by the one-byte data ID,
 exactly ``cantools.autosar.compute_profile2_crc(payload, data_id)``; byte 1 low nibble = alive

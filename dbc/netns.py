@@ -1,6 +1,6 @@
 """Run a command inside a private network namespace whose loopback carries IPv4 multicast.
 
-For tests and end-to-end runs over python-can's udp_multicast (DESIGN.md §3): inside
+For tests and end-to-end runs over python-can's udp_multicast: inside
 ``unshare -n`` only ``lo`` exists, so no frame can leave the host or reach another run.
 Needs root (or user namespaces) and iproute2's ``ip``.
 """

@@ -17,7 +17,7 @@ from tcu.calibration import Calibration
 from .closed_loop import SAMPLE_S, SimOptions, run_cases
 from .metrics import summarize
 
-# Robustness ranges for random variants: the DESIGN scenario keys between light and heavy,
+# Robustness ranges for random variants: the contract scenario keys (docs/plant-model.md) between light and heavy,
 # and the valve/clutch mismatch keys around their shipped values.
 VARIANT_RANGES = {
     "engine.torque_scale": (0.85, 1.15),

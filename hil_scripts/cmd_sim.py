@@ -110,7 +110,7 @@ def comparison_markdown(rows) -> str:
     head = ("| scenario | controller | shift done | inertia phase [s] | max slip err [rad/s] | paper Fig. 4 [rad/s] "
             "| RMS slip err [rad/s] | lock-up jerk [m/s³] | clutch-B energy [kJ] | max observer err [kPa] |")
     lines = ["# Controller comparison (offline, `tcu-hil sim --compare`)", "",
-             "Plant mismatch of DESIGN §5 on in every scenario; the controller keeps its nominal calibration.",
+             "Plant/controller mismatch (docs/plant-model.md) on in every scenario; the controller keeps its nominal calibration.",
              "Paper figures exist for the nominal scenario only (Fig. 4).", "", head,
              "|" + "---|" * 10]
     for r in rows:

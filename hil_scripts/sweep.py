@@ -18,7 +18,7 @@ from tcu.calibration import Calibration
 from .batch import set_threads, simulate_batch, with_overrides
 from .closed_loop import SimOptions
 
-# Issue 5's envelope: dotted scenario key -> (low, high), uniform.
+# The sweep envelope: dotted scenario key -> (low, high), uniform.
 ENVELOPE = {
     "vehicle.mass_kg": (1100.0, 2200.0),
     "road.grade_deg": (-5.0, 8.0),

@@ -368,7 +368,7 @@ def _at_rows(dec: Decoded, message: str, signal: str) -> np.ndarray:
 # --- derived quantities --------------------------------------------------------------------
 def clutch_b_power(slip_rad_s: np.ndarray, pressure_kpa: np.ndarray, cal) -> np.ndarray:
     """Friction power of clutch B [W] = slip x T_B with the controller's nominal clutch model:
-    T_B = mu(|slip|) R N max(A p - F_s, 0) sign(slip) (DESIGN §5), mu from the calibration's table.
+    T_B = mu(|slip|) R N max(A p - F_s, 0) sign(slip), mu from the calibration's table.
     The plant's own clutch differs (mu and spring scale of the scenario): this is the nominal
     estimate, not the plant's internal figure."""
     cb = cal.clutch_b

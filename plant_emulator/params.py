@@ -1,8 +1,8 @@
 """Plant parameters: frozen dataclasses, one per section, units in the field names.
 
-Defaults are the DESIGN.md section 5 nominal *starting* parameters (no plant/controller
+Defaults are typical nominal parameters (docs/plant-model.md) (no plant/controller
 mismatch: valve tau 20 ms, gain scale 1, no dead time, mu/spring scale 1).  The shipped
-scenario files (``scenarios/*.toml``) switch the DESIGN mismatch on explicitly.
+scenario files (``scenarios/*.toml``) switch the plant/controller mismatch on explicitly.
 
 Tables are pairs of tuples (breakpoints, values); they are linearly interpolated and
 clamped beyond their ends.  Breakpoints must be strictly increasing.

@@ -49,7 +49,7 @@ class PlantOutputs:
     turbine_speed_rad_s: float
     turbine_torque_nm: float
     output_speed_rad_s: float          # transmission output = carrier
-    clutch_b_slip_rad_s: float         # turbine - output (DESIGN x2)
+    clutch_b_slip_rad_s: float         # turbine - output (the controlled slip)
     ring_speed_rad_s: float
     pressure_a_kpa: float
     pressure_b_kpa: float

@@ -99,8 +99,8 @@ class SlipControllerCal:
     # Gains for ofb-int, the controller the TCU runs. kappa1 is lowered from the paper's 82
     # (and h from an earlier 5000): the plant's drive shaft puts an antiresonance near 75 rad/s
     # above which the clutch-slip loop gain rises ~3x, and with 4-6 ms of valve dead time
-    # (unknown to the controller, DESIGN section 5) kappa1 = 82 made the loop ring at
-    # ~145 rad/s over half of the issue-5 envelope. The integral carries the feedforward
+    # (unknown to the controller, docs/plant-model.md) kappa1 = 82 made the loop ring at
+    # ~145 rad/s over half of the sweep envelope. The integral carries the feedforward
     # mismatch instead. kappa2 (pressure loop) is raised from the paper's 15: kappa2 = 15
     # leaves it slower than the valve itself (1/tau = 50 1/s) and the Fig. 4-6 figures out
     # of reach (paper_gains.toml reproduces those runs).
@@ -162,7 +162,7 @@ class ShiftCal:
     fast_fill_s: float = 0.049
     fill_s: float = 0.15  # fast fill + hold at kiss point
     # above the nominal kiss point while filling: high enough that a weak valve or a
-    # stiffer spring (issue-5 envelope: gain x0.85, spring x1.3) still strokes the piston
+    # stiffer spring (sweep envelope: gain x0.85, spring x1.3) still strokes the piston
     fill_hold_margin_kpa: float = 130.0
     torque_phase_s: float = 0.12
     # Torque hand-over estimate: the engine's reported torque (PLANT_Powertrain.EngineTorque)
@@ -177,7 +177,7 @@ class ShiftCal:
     # below zero: the engine flares) means clutch B carries less than its model says
     # (weak valve, low mu, stiff spring, late fill): B's pressure gets an integral and a
     # proportional adder on the flare beyond the threshold, and A stops releasing.
-    # 250 / 5: the issue-5 sweep (N = 1000, seed 1) passes 99.1 % of ofb-int shifts, against
+    # 250 / 5: the sweep (N = 1000, seed 1) passes 99.1 % of ofb-int shifts, against
     # 98.5 % with no adder and 97.4 % with twice these gains. Stronger, the adder leaves B's
     # pressure far above what the inertia-phase law asks for at the hand-over, and its first
     # samples dump it (commands near 0 A): the slip flares back and the loop rings.

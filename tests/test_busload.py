@@ -1,4 +1,4 @@
-"""Bus load: worst-case frame length formula and the DESIGN §4 control-set limit."""
+"""Bus load: worst-case frame length formula and the message set's control-set limit."""
 import argparse
 
 import pytest

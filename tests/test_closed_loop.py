@@ -1,5 +1,5 @@
 """Closed loop, offline: the 3 controllers x 3 scenarios through `tcu-hil sim --compare`,
-as a user runs it, checked against the issue's figures. Simulated time only.
+as a user runs it, checked against the published figures (README). Simulated time only.
 
 Tolerances: the simulation is deterministic, so the figures are checked against the
 requirement itself (the paper's 7.2 rad/s nominal, 10 rad/s heavy/light, 0.40 +- 0.05 s).

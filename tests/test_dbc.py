@@ -1,4 +1,4 @@
-"""The DBC is the interface contract (DESIGN.md §4): names, layout, resolution, attributes."""
+"""The DBC is the interface contract (docs/message-set.md): names, layout, resolution, attributes."""
 import warnings
 
 import cantools

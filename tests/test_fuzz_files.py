@@ -1,4 +1,4 @@
-"""Fuzzing the file inputs (issue 5, Fuzzing): arbitrary scenario and calibration files are
+"""Fuzzing the file inputs : arbitrary scenario and calibration files are
 either loaded or rejected with a clear error.
 
 * ``load_scenario(path)`` returns PlantParams or raises ScenarioError, one line, naming the

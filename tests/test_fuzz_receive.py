@@ -1,4 +1,4 @@
-"""Fuzzing the receive paths (issue 5, Fuzzing): arbitrary frames into the TCU's and the
+"""Fuzzing the receive paths : arbitrary frames into the TCU's and the
 plant's frame handling (tcu.can_io.TcuCanIO / PlantCanIO -> TcuLogic / Plant).
 
 Properties:

@@ -1,6 +1,6 @@
 """End to end: `hil_scripts/vcan-vm -- COMMAND` on a real SocketCAN vcan0 in a QEMU guest.
 
-The machine's kernel has no SocketCAN (DESIGN.md section 3); vcan-vm boots Debian's stock
+The machine's kernel has no SocketCAN; vcan-vm boots Debian's stock
 kernel under TCG with the host's root shared read-only, so the host's Python, venv and
 can-utils run in the guest. Skipped with the reason where qemu, busybox-static or the kernel
 package cannot be had (.ci/run installs them; this test never runs apt-get: it forbids
@@ -179,7 +179,7 @@ def _fast_scenario(path: Path) -> Path:
 
 
 def test_tcu_hil_run_on_vcan0_in_guest_candump_equals_trace(vm_ready, tmp_path):
-    """The issue's check (review figures use PLANT_Time.SimTime, so candump's wall-clock
+    """The check (review figures use PLANT_Time.SimTime, so candump's wall-clock
     timestamps do not matter for the shift figures): in the guest, `tcu-hil run --interface socketcan --channel vcan0
     --mode lockstep` completes while can-utils' candump -L records the same run beside the
     project's recorder; candump's frames == trace.log's frames, and (with `tcu-hil review`)
@@ -241,7 +241,7 @@ def test_tcu_hil_run_on_vcan0_in_guest_candump_equals_trace(vm_ready, tmp_path):
     for sa, sb in zip(a["shifts"], b["shifts"]):
         for key, va in sa.items():
             if isinstance(va, (int, float)) and not isinstance(va, bool):
-                # the issue's tolerances: tracking error 0.1 rad/s, durations 2 ms
+                # the tolerances: tracking error 0.1 rad/s, durations 2 ms
                 tol = 0.1 if key.endswith("rad_s") else 2e-3 if key.endswith("_s") else 1e-3 * abs(va)
                 assert sb[key] == pytest.approx(va, abs=max(tol, 1e-9)), key
             else:
