@@ -76,6 +76,12 @@ def run(args) -> int:
     return 0 if not timeouts and not gaps else 1
 
 
+def tcu_cpu() -> int:
+    """The CPU the TCU pins itself to by default (the last one this process may use)."""
+    from dbc.node.hardening import cpus
+    return (cpus() or [0])[-1]
+
+
 def _start_cyclictest(args):
     exe = shutil.which("cyclictest")
     if exe is None:
@@ -85,7 +91,10 @@ def _start_cyclictest(args):
     loops = int(args.duration * 1000) + 1000  # a little longer than the TCU run (start-up)
     cmd = [exe, "-q", "-m", "-i", "1000", "-l", str(loops), "-h", "20000", "-t", "1"]
     if not args.no_rt:
-        cmd += ["-p", "79"]  # just below the TCU's SCHED_FIFO 80
+        # On the TCU's CPU, just above its SCHED_FIFO 80: the platform's wake-up latency on
+        # that CPU under the same load (a host that preempts a busy vCPU delays both), not
+        # the TCU's compute time
+        cmd += ["-p", "81", "-a", str(tcu_cpu())]
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -131,7 +140,8 @@ def report(loop: dict, cyc: dict | None) -> dict:
     elif cyc:
         print(f"  cyclictest: {cyc['error']}")
     plant = loop.get("plant") or {}
-    for name, lp, parts in (("TCU", loop, ("rx", "logic", "tx", "log")), ("plant", plant, ("rx", "model", "tx", "log"))):
+    for name, lp, parts in (("TCU", loop, ("rx", "logic", "tx", "log", "idle", "busy")),
+                            ("plant", plant, ("rx", "model", "tx", "log", "idle", "busy"))):
         cp, bd = lp.get("compute_us") or {}, lp.get("breakdown_us") or {}
         print(f"  {name + ' compute per tick [us]':30s} p50 {_f(cp.get('p50'))} p99 {_f(cp.get('p99'))} "
               f"max {_f(cp.get('max'))}   overruns {lp.get('overruns')} of {lp.get('ticks')} ticks, "
@@ -139,7 +149,8 @@ def report(loop: dict, cyc: dict | None) -> dict:
         for part in parts:
             d = bd.get(part) or {}
             label = {"rx": "receive + decode", "logic": "logic", "model": "model", "tx": "encode + send",
-                     "log": "logging"}[part]
+                     "log": "logging", "idle": "(idle time: receive, review)",
+                     "busy": "(busy per ms: tick + idle)"}[part]
             print(f"    {label:28s} p50 {_f(d.get('p50'))} p99 {_f(d.get('p99'))} max {_f(d.get('max'))}")
     sc = loop.get("sensor_to_command_us", {}) or {}
     print(f"  sensor->command [us]     p50 {_f(sc.get('p50'))} p99 {_f(sc.get('p99'))} max {_f(sc.get('max'))}")

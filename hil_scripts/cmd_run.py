@@ -495,7 +495,9 @@ def _read_json(path: Path) -> dict:
 
 
 def sensor_to_command_us(tcu: dict, plant: dict) -> dict:
-    """TCU command send time minus the plant's send time of the speeds sample it used (µs)."""
+    """TCU command send time minus the plant's send time of the speeds sample it used (µs):
+    from just before the plant's send of PLANT_Speeds to just after the TCU's send of the
+    TCU_ValveCmd computed from it, on the host's wall clock."""
     from dbc.node.loop import percentiles_us
     idx = tcu["sample_step"].astype(int)
     steps = plant["step"].astype(int)

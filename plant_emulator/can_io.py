@@ -67,17 +67,19 @@ class PlantCanIO:
     def frames(self, y, step: int, deenergized: bool, *, speeds_early: bool = False):
         """This step's frames from the outputs ``y`` (PlantOutputs, or the compiled model's
         output row, plant_emulator.core.OUTPUT_FIELDS), each encoded when it is taken.
+        PLANT_Time first: receivers take the step of the speeds that follow from it.
         Lockstep: PLANT_Speeds last (the TCU steps on it, with the rest of the step in hand).
-        ``speeds_early`` (realtime): PLANT_Speeds right after PLANT_Time, the sensor frame on
-        the bus before the review frames are encoded (the TCU reads the latest at its tick)."""
+        ``speeds_early`` (realtime): PLANT_Speeds right after PLANT_Time, on the bus before
+        the review frames are encoded (the TCU reads the latest at its tick). The outputs are
+        read when the first frame is taken: the rest may be taken after the model stepped on."""
         if isinstance(y, PlantOutputs):
             y = [float(getattr(y, f)) for f in Y._fields]
         else:
             y = y.tolist()  # Python floats: cheaper to index and to encode than numpy scalars
         io = self.io
-        yield io.frame(TIME, {"SimTime": step * SAMPLE_S, "VehicleSpeed": y[Y.vehicle_speed_m_s]})
         speeds = {"TurbineSpeed": y[Y.turbine_speed_rad_s], "ClutchBSlip": y[Y.clutch_b_slip_rad_s],
                   "EngineSpeed": y[Y.engine_speed_rad_s]}
+        yield io.frame(TIME, {"SimTime": step * SAMPLE_S, "VehicleSpeed": y[Y.vehicle_speed_m_s]})
         if speeds_early:
             yield io.frame(SPEEDS, speeds)
         if step % POWERTRAIN_PERIOD_STEPS == 0:

@@ -31,7 +31,7 @@ from dbc.node.io import Drain, recv_soon
 from dbc.node.loop import LoopStats, RtLoop, RunningClock
 from dbc.node.shell import (StopFlag, add_node_arguments, check_node_arguments, frames_on_wire, open_node_bus,
                             run_node, write_outputs)
-from dbc.node.ticklog import TickLog
+from dbc.node.ticklog import TickLog, breakdown_us
 
 from . import core
 from .can_io import PlantCanIO, plant_receives
@@ -42,9 +42,10 @@ PROG = "plant-emulator"
 # lockstep: the TCU answers within a step; poll this long before blocking (dbc.node.io.recv_soon)
 LOCKSTEP_SPIN_S = 0.002
 LOG_COLUMNS = ("step", "wall_s", "cmd_a_a", "cmd_b_a", "deenergized") + core.OUTPUT_FIELDS + (
-    "rx_us", "model_us", "tx_us", "log_us", "rx_idle_us")
+    "rx_us", "model_us", "tx_us", "log_us", "idle_us", "late_us")
 _N0 = 5  # the outputs' first column in the log
-_RX, _MODEL, _TX, _LOG, _IDLE = (LOG_COLUMNS.index(c) for c in ("rx_us", "model_us", "tx_us", "log_us", "rx_idle_us"))
+_RX, _MODEL, _TX, _LOG, _IDLE, _LATE = (LOG_COLUMNS.index(c) for c in ("rx_us", "model_us", "tx_us", "log_us",
+                                                                        "idle_us", "late_us"))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -70,20 +71,32 @@ class PlantProcess:
         self._row = None
         self.gc = GcWatch()
 
-    def publish(self, step: int, applied: ValveCommand, deen: bool, between=None) -> None:
-        """Send this step's frames and log it; ``between``: run after PLANT_Time (lockstep)."""
+    def publish(self, step: int, applied: ValveCommand, deen: bool, between=None):
+        """Send this step's frames and log it; ``between``: run after PLANT_Time (lockstep).
+        Realtime: send PLANT_Time and PLANT_Speeds, and return the rest of the step's frames
+        (PLANT_Powertrain, PLANT_Truth) to send in the idle time after the model's step."""
         y = self.plant.y
         r = self._row = self.log.next_row()
-        r[1] = time.time()  # sample time of this step's sensor frames
-        for i, f in enumerate(self.io.frames(y, step, deen, speeds_early=self.args.mode == "realtime")):
-            self.bus.send(f)
-            if i == 0 and between is not None:
-                between()  # lockstep: after PLANT_Time, the TCU's late step (see run_lockstep)
+        r[1] = time.time()  # wall time of this step's sensor frame (realtime: its send)
+        frames = self.io.frames(y, step, deen, speeds_early=self.args.mode == "realtime")
+        rest = None
+        if self.args.mode == "realtime":
+            self.bus.send(next(frames))  # PLANT_Time
+            speeds = next(frames)
+            r[1] = time.time()
+            self.bus.send(speeds)
+            rest = frames
+        else:
+            for i, f in enumerate(frames):
+                self.bus.send(f)
+                if i == 0 and between is not None:
+                    between()  # lockstep: after PLANT_Time, the TCU's late step (see run_lockstep)
         r[0] = step
         r[2] = applied.valve_a_current_a
         r[3] = applied.valve_b_current_a
         r[4] = 1.0 if deen else 0.0
         r[_N0:_N0 + core.N_OUT] = y
+        return rest
 
     def wait_power_on(self, now_fn) -> ValveCommand | None:
         t_end = time.monotonic() + self.args.start_timeout
@@ -168,13 +181,21 @@ class PlantProcess:
             io.receive(f, clock.now(mono()))
 
         drain = Drain(bus)
+        review = iter(())  # this step's frames after PLANT_Time and PLANT_Speeds
 
-        def idle():
-            drain(receive_now)
+        def idle():  # one item at a time: the loop checks its deadline after each
+            f = next(review, None)
+            if f is not None:
+                bus.send(f)
+                return 1
+            return drain.one(receive_now)
 
         while not self.flag.stop and step < self.n_max:
             k = loop.wait(idle, drain.fd)
             t0 = pc()
+            for f in review:  # what the idle time had no room for (rare)
+                bus.send(f)
+            tf = pc()
             # commands arrive between ticks (idle); take what came since the last look
             now = clock.now(mono())
             drain(receive_now)
@@ -184,18 +205,19 @@ class PlantProcess:
                 plant.step_raw(applied.valve_a_current_a, applied.valve_b_current_a, (k - step) * SAMPLE_S)
                 step = k
             t2 = pc()
-            self.publish(step, applied, deen)  # this step's state and the command that led to it
+            review = self.publish(step, applied, deen)  # this step's state and the command that led to it
             t3 = pc()
             applied, deen = cmd, cmd_deen
             plant.step_raw(applied.valve_a_current_a, applied.valve_b_current_a, SAMPLE_S)
             step += 1
             t4 = pc()
             r = self._row
-            r[_RX] = (t1 - t0) / 1e3
+            r[_RX] = (t1 - tf) / 1e3
             r[_MODEL] = ((t2 - t1) + (t4 - t3)) / 1e3
-            r[_TX] = (t3 - t2) / 1e3
+            r[_TX] = ((t3 - t2) + (tf - t0)) / 1e3
             r[_LOG] = (pc() - t4) / 1e3
             r[_IDLE] = loop.idle_ns / 1e3
+            r[_LATE] = loop.late_ns / 1e3
             loop.done()
         self.end_reason = f"signal {self.flag.signal}" if self.flag.stop else "max duration"
 
@@ -214,14 +236,8 @@ class PlantProcess:
 
 
 def breakdown(log: TickLog) -> dict:
-    out = {}
-    for part in ("rx_us", "model_us", "tx_us", "log_us", "rx_idle_us"):
-        v = log.column(part)
-        v = v[np.isfinite(v)]
-        if len(v):
-            out[part[:-3]] = {"p50": round(float(np.percentile(v, 50)), 1),
-                              "p99": round(float(np.percentile(v, 99)), 1), "max": round(float(v.max()), 1)}
-    return out
+    """Where the ticks' time went (see dbc.node.ticklog.breakdown_us)."""
+    return breakdown_us(log, ("rx", "model", "tx", "log"))
 
 
 def main(argv: list[str] | None = None, wrap_bus=None) -> int:

@@ -19,6 +19,7 @@ import numpy as np
 
 from dbc.messages import SAMPLE_S, SPEEDS, TIME
 from dbc.node.ticklog import TickLog
+from dbc.node.ticklog import breakdown_us as _breakdown_us
 
 from . import core
 from .calibration import Calibration
@@ -33,7 +34,7 @@ _O = core.O
 LOG_COLUMNS = ("t_s", "sample_step", "cmd_wall_s", "valve_a_current_a", "valve_b_current_a", "phase", "gear",
                "target_gear", "slip_ref_rad_s", "slip_error_rad_s", "pressure_b_est_kpa", "pressure_b_des_kpa",
                "integral_state", "speeds_valid", "in_slip_rad_s", "in_turbine_speed_rad_s",
-               "rx_us", "logic_us", "tx_us", "log_us", "rx_idle_us")
+               "rx_us", "logic_us", "tx_us", "log_us", "idle_us", "late_us")
 _OUT_TO_LOG = np.array([(LOG_COLUMNS.index(c), getattr(_O, f)) for c, f in (
     ("valve_a_current_a", "valve_a_current_a"), ("valve_b_current_a", "valve_b_current_a"),
     ("phase", "shift_phase"), ("gear", "current_gear"), ("target_gear", "target_gear"),
@@ -141,13 +142,6 @@ class TcuNode:
 
 
 def breakdown_us(log: TickLog) -> dict:
-    """Where the ticks' time went, from the log: p50/p99/max per part (µs)."""
-    out = {}
-    for part in ("rx_us", "logic_us", "tx_us", "log_us", "rx_idle_us"):
-        v = log.column(part)
-        v = v[np.isfinite(v)]
-        if len(v):
-            out[part[:-3]] = {"p50": round(float(np.percentile(v, 50)), 1),
-                              "p99": round(float(np.percentile(v, 99)), 1), "max": round(float(v.max()), 1)}
-    return out
+    """Where the ticks' time went (see dbc.node.ticklog.breakdown_us)."""
+    return _breakdown_us(log, ("rx", "logic", "tx", "log"))
 

@@ -47,8 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--go-file", type=Path,
                    help="power on only once this file exists (a launcher that starts the nodes together "
                         "creates it when the plant and the recorder listen)")
-    p.add_argument("--phase-us", type=float, default=150.0,
-                   help="realtime: tick this long after the plant's PLANT_Speeds arrives (default 150 us)")
+    p.add_argument("--phase-us", type=float, default=200.0,
+                   help="realtime: tick this long after the plant's PLANT_Speeds arrives (default 200 us)")
     add_node_arguments(p, max_duration_s=12.0, default_cpu="the last one",
                        start_help="give up if no PLANT_Speeds within this (s)")
     return p
@@ -136,15 +136,26 @@ class TcuProcess:
             node.receive(f, clock.now(mono()))
 
         drain = Drain(bus)
+        # The tick sends the command; this step's review frames (TCU_Debug, TCU_Status) go
+        # out in the idle time right after it, as a lower-priority task of an ECU would send
+        # them, so that they never delay the command or the next tick.
+        review = iter(())
 
-        def idle():
-            drain(receive_now)
+        def idle():  # one item at a time: the loop checks its deadline after each
+            f = next(review, None)
+            if f is not None:
+                bus.send(f)
+                return 1
+            return drain.one(receive_now)
 
         while not self.flag.stop:
             k = loop.wait(idle, drain.fd)
             now = clock.now(mono())  # what is left in the queue, and the timeouts, judged now
             woke_wall = time.time()
             t0 = pc()
+            for f in review:  # what the idle time had no room for (rare): before this step's
+                bus.send(f)
+            tf = pc()
             drain(lambda f: node.receive(f, now))
             t1 = pc()
             # Keep the phase: the plant's publish time moves with its load (a late tick
@@ -161,19 +172,18 @@ class TcuProcess:
             going = node.compute(k, now)
             t2 = pc()
             if going:
-                cmd_wall = None
-                for f in node.frames(k, now, loop_overruns=loop.stats.overruns,
-                                     loop_time_max_us=self._tmax_ns / 1000.0):
-                    bus.send(f)
-                    cmd_wall = cmd_wall or time.time()  # the command is the first frame
-                node.note("cmd_wall_s", cmd_wall)
+                review = node.frames(k, now, loop_overruns=loop.stats.overruns,
+                                     loop_time_max_us=self._tmax_ns / 1000.0)
+                bus.send(next(review))  # TCU_ValveCmd
+                node.note("cmd_wall_s", time.time())
                 if k % STATUS_PERIOD_TICKS == 0:
                     self._tmax_ns = 0  # LoopTimeMax: the longest tick since the last TCU_Status
             t3 = pc()
-            node.note("rx_us", (t1 - t0) / 1e3)
-            node.note("rx_idle_us", loop.idle_ns / 1e3)
+            node.note("rx_us", (t1 - tf) / 1e3)
+            node.note("idle_us", loop.idle_ns / 1e3)
+            node.note("late_us", loop.late_ns / 1e3)
             node.note("logic_us", (t2 - t1) / 1e3)
-            node.note("tx_us", (t3 - t2) / 1e3)
+            node.note("tx_us", ((t3 - t2) + (tf - t0)) / 1e3)
             node.note("log_us", (pc() - t3) / 1e3)
             self._tmax_ns = max(self._tmax_ns, loop.done())
             if not going:

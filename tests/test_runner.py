@@ -26,6 +26,52 @@ def test_loop_counts_ticks_and_never_catches_up():
     assert "ticks=1" in format_stats("tcu", s)
 
 
+class _FakeTime:
+    """Simulated time for RtLoop: sleep() advances it, every clock read costs 1 µs."""
+
+    def __init__(self) -> None:
+        self.ns = 0
+
+    def monotonic_ns(self) -> int:
+        self.ns += 1_000
+        return self.ns
+
+    def sleep(self, s: float) -> None:
+        self.ns += int(s * 1e9)
+
+
+@pytest.mark.parametrize("cost_us", [10, 60])
+def test_idle_work_runs_one_item_at_a_time_and_keeps_the_deadline(monkeypatch, cost_us):
+    """Idle work is called again at once while it has something to do, never within spin +
+    margin of the deadline, and an item that fits in that window never makes the tick late."""
+    import dbc.node.loop as loopmod
+    fake = _FakeTime()
+    monkeypatch.setattr(loopmod, "time", fake)
+    loop = RtLoop(0.001, spin_s=50e-6, idle_margin_s=30e-6)
+    loop.start(t0_ns=1_000_000)  # the first deadline 1 ms ahead
+    items, starts = [1] * 40, []
+
+    def idle():
+        if not items:
+            return 0
+        starts.append(fake.ns)
+        items.pop()
+        fake.ns += cost_us * 1000
+        return 1
+
+    k = loop.wait(idle)
+    deadline = loop.deadline_ns(k)
+    assert k == 0 and loop.stats.skipped == 0
+    assert all(deadline - t > 80_000 for t in starts)  # spin 50 + margin 30 µs
+    gaps = [b - a for a, b in zip(starts, starts[1:])]
+    assert max(gaps) <= (cost_us + 10) * 1000  # no sleep while there is work
+    if items:  # stopped only because the next item would start inside spin + margin
+        assert starts[-1] + (cost_us + 10) * 1000 > deadline - 80_000
+    assert len(starts) == (40 if cost_us == 10 else len(starts)) and len(starts) >= 10
+    assert 0 <= loop.late_ns <= 2_000  # the spin ends on the deadline (1 µs clock reads)
+    assert loop.idle_ns >= len(starts) * cost_us * 1000
+
+
 def test_loop_stats_summary_keys_and_capacity():
     st = LoopStats(capacity=3)
     for v in (1000, 2000, 3000, 4000):  # ns; the fourth is past the preallocated capacity

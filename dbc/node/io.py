@@ -198,6 +198,18 @@ class Drain:
             self._poll = select.poll()
             self._poll.register(fd, select.POLLIN)
 
+    def one(self, handle) -> int:
+        """Hand at most one queued frame to handle(frame): idle work between sleep slices,
+        where the loop looks at its deadline again after each frame (a burst of frames must
+        not run the node past its tick)."""
+        if self._poll is not None and not self._poll.poll(0):
+            return 0
+        frame = self.bus.recv(0)
+        if frame is None:
+            return 0
+        handle(frame)
+        return 1
+
     def __call__(self, handle) -> int:
         poll, recv = self._poll, self.bus.recv
         if poll is not None and not poll.poll(0):

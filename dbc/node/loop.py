@@ -5,10 +5,12 @@ monotonic clock up to it, so the wake-up is accurate to a few µs when the OS le
 It sleeps in slices of at most ``idle_slice_s``: in a virtual machine a vCPU that idles
 longer than the host's halt-polling window (KVM: 200 µs by default) gives its physical CPU
 away, and the next tick then runs on cold caches, at about half speed (docs/timing.md).
-Between slices it can run the node's ``idle`` work (its receive queue: frames are taken as
-they arrive, as a CAN receive interrupt would, and the tick reads the latest), while the
-deadline is more than ``spin_s`` + ``idle_margin_s`` away; given the bus's file descriptor
-(``wake_fd``) a slice ends early when a frame arrives.
+Between slices it runs the node's ``idle`` work while the deadline is more than ``spin_s`` +
+``idle_margin_s`` away: one small item per call (one received frame: frames are taken as they
+arrive, as a CAN receive interrupt would, and the tick reads the latest; or one deferred
+review frame to send), so that the deadline is looked at again after each. ``idle()`` returns
+whether it did something; it is called again at once if so, else the loop sleeps. Given the
+bus's file descriptor (``wake_fd``) a slice ends early when a frame arrives.
 Deadlines are absolute (``t0 + k * period``): lateness never accumulates. A tick whose work
 ends after the next deadline is an overrun; missed deadlines are skipped (counted), never
 caught up in a burst. Nothing here reads the clock for the logic: the loop hands out tick
@@ -100,7 +102,7 @@ class RtLoop:
     """Absolute-deadline periodic loop: ``start()``, then ``wait()`` before each tick's work
     and ``done()`` after it."""
 
-    def __init__(self, period_s: float = 0.001, spin_s: float = 100e-6,
+    def __init__(self, period_s: float = 0.001, spin_s: float = 50e-6,
                  stats: LoopStats | None = None, idle_slice_s: float = 100e-6,
                  idle_margin_s: float = 30e-6) -> None:
         if not period_s > 0:
@@ -110,6 +112,7 @@ class RtLoop:
         self.slice_ns = max(int(round(idle_slice_s * 1e9)), 1)
         self.idle_margin_ns = int(round(idle_margin_s * 1e9))
         self.idle_ns = 0  # idle work done in the last wait()
+        self.late_ns = 0  # how late the last wait() woke
         self.stats = stats or LoopStats()
         self.t0_ns = 0
         self.k = 0  # index of the deadline being waited for / worked on
@@ -137,19 +140,24 @@ class RtLoop:
         remaining = deadline - now - self.spin_ns
         self.idle_ns = 0
         while remaining > 0:
-            sleep(min(remaining, self.slice_ns) / 1e9)
-            remaining = deadline - mono() - self.spin_ns
             if idle is not None and remaining > self.idle_margin_ns:
                 t = mono()
-                idle()
+                worked = idle()
                 now = mono()
                 self.idle_ns += now - t
                 remaining = deadline - now - self.spin_ns
+                if worked:
+                    continue  # more may be waiting: look again before sleeping
+                if remaining <= 0:
+                    break
+            sleep(min(remaining, self.slice_ns) / 1e9)
+            remaining = deadline - mono() - self.spin_ns
         while (now := mono()) < deadline:
             pass
         self.k = k
         self.stats.ticks += 1
-        self.stats.lateness.add(now - deadline)
+        self.late_ns = now - deadline
+        self.stats.lateness.add(self.late_ns)
         self.tick_start_ns = now
         return k
 

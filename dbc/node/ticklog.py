@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["TickLog"]
+__all__ = ["TickLog", "breakdown_us"]
 
 
 class TickLog:
@@ -37,3 +37,23 @@ class TickLog:
 
     def save(self, path: Path) -> None:
         np.savez(path, **{c: self.data[:self.n, j] for j, c in enumerate(self.columns)})
+
+
+def breakdown_us(log: TickLog, parts: tuple[str, ...]) -> dict:
+    """Where a node's time went, from its log's ``<part>_us`` columns: p50/p99/max per part
+    (µs), plus ``busy``: the tick's parts and the idle-time work (``idle_us``) together, what
+    the node took of each millisecond."""
+    out = {}
+    cols = {p: log.column(p + "_us") for p in parts + ("idle",) if p + "_us" in log.index}
+    for part, v in cols.items():
+        v = v[np.isfinite(v)]
+        if len(v):
+            out[part] = {"p50": round(float(np.percentile(v, 50)), 1),
+                         "p99": round(float(np.percentile(v, 99)), 1), "max": round(float(v.max()), 1)}
+    if cols:
+        busy = np.sum(list(cols.values()), axis=0)
+        busy = busy[np.isfinite(busy)]
+        if len(busy):
+            out["busy"] = {"p50": round(float(np.percentile(busy, 50)), 1),
+                           "p99": round(float(np.percentile(busy, 99)), 1), "max": round(float(busy.max()), 1)}
+    return out
