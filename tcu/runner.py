@@ -16,6 +16,7 @@ are written on every exit path.
 from __future__ import annotations
 
 import argparse
+import select
 import sys
 import time
 from pathlib import Path
@@ -49,6 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "creates it when the plant and the recorder listen)")
     p.add_argument("--phase-us", type=float, default=200.0,
                    help="realtime: tick this long after the plant's PLANT_Speeds arrives (default 200 us)")
+    p.add_argument("--sample-wait-us", type=float, default=300.0,
+                   help="realtime: when the tick finds no new PLANT_Speeds, wait this long for it (default "
+                        "300 us; once per gap: a plant that stopped costs one waited tick)")
     add_node_arguments(p, max_duration_s=12.0, default_cpu="the last one",
                        start_help="give up if no PLANT_Speeds within this (s)")
     return p
@@ -62,6 +66,7 @@ class TcuProcess:
         self.stats = LoopStats(self.node.n_max + 1000)
         self.flag = StopFlag()
         self.gc = None  # GcWatch, from the power-on
+        self.sample_waits = self.sample_waits_found = 0  # realtime: ticks that waited for a late sample
         self._tmax_ns = 0
 
     def send(self, frames) -> None:
@@ -127,6 +132,9 @@ class TcuProcess:
         loop.start(time.monotonic_ns() - max(age_ns, 0) + int(self.args.phase_us * 1000))
         target_ns = int(self.args.phase_us * 1000)
         last_step = None
+        used_ts, expecting = None, False  # the PLANT_Speeds in use (its receive time)
+        wait_ns = int(self.args.sample_wait_us * 1000)
+        mono_ns = time.monotonic_ns
         clock = RunningClock(loop)
         pc = time.perf_counter_ns
         self.stepping_t0 = time.perf_counter()
@@ -157,13 +165,29 @@ class TcuProcess:
                 bus.send(f)
             tf = pc()
             drain(lambda f: node.receive(f, now))
+            waited = False
+            if expecting and io.latest.speeds_rx_ts == used_ts:
+                # The sample of this step is late: a VM pause stops both nodes, and the plant,
+                # waking with us, publishes a few tens of µs after. Wait a bounded time rather
+                # than step on the old sample; a plant that stopped costs one such wait.
+                waited = True
+                wait_end = mono_ns() + wait_ns
+                while io.latest.speeds_rx_ts == used_ts and (left := wait_end - mono_ns()) > 0:
+                    if drain.fd is not None:
+                        select.select((drain.fd,), (), (), left / 1e9)
+                    drain(receive_now)
+                self.sample_waits += 1
+                self.sample_waits_found += io.latest.speeds_rx_ts != used_ts
+                now = clock.now(mono())
             t1 = pc()
             # Keep the phase: the plant's publish time moves with its load (a late tick
             # publishes late), and a TCU tick that drifts onto the plant's edge sees samples
             # twice or not at all and doubles the loop delay. Nudge our deadlines (at most
             # 20 us per tick) so that a fresh PLANT_Speeds is phase_us old when we wake.
             ts, st = io.latest.speeds_rx_ts, io.latest.speeds_step
-            if ts and st != last_step:
+            expecting = ts != used_ts  # fresh: wait for the next one if it is late; stale: don't
+            used_ts = ts
+            if ts and st != last_step and not waited:
                 err_ns = int((woke_wall - ts) * 1e9) - target_ns
                 loop.t0_ns -= max(-20_000, min(20_000, err_ns // 8))
                 last_step = st
@@ -196,6 +220,8 @@ class TcuProcess:
         loop["rt"] = {k: v for k, v in rt_applied.items() if not k.startswith("_")}
         loop["breakdown_us"] = breakdown_us(self.node.log)
         loop["gc"] = self.gc.report() if self.gc else None
+        if self.args.mode == "realtime":
+            loop["sample_waits"] = {"ticks": self.sample_waits, "sample_came": self.sample_waits_found}
         stepping = getattr(self, "stepping_s", None)
         if stepping:  # lockstep: simulated seconds per wall second of stepping
             loop["realtime_factor"] = round(self.stats.ticks * SAMPLE_S / stepping, 3)
