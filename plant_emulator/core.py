@@ -210,10 +210,8 @@ def build(params_list: Sequence[PlantParams]) -> PlantArrays:
         raise ValueError("plant: needs at least one PlantParams")
     ds = [derive(p, NOMINAL_DT_S / p.integration.substeps) for p in params_list]
     n = len(ds)
-    k = np.zeros(n, CONST_DTYPE)
-    for i, d in enumerate(ds):
-        for name in CONST_DTYPE.names:
-            k[name][i] = d[name]
+    names = CONST_DTYPE.names
+    k = np.array([tuple(d[name] for name in names) for d in ds], CONST_DTYPE)  # one pass, not per field
     L = max(len(d[t][0]) for d in ds for t in _TABLES)
     tx, ty, tsl = np.zeros((n, 5, L)), np.zeros((n, 5, L)), np.zeros((n, 5, L))
     tn = np.zeros((n, 5), np.int64)
