@@ -18,7 +18,6 @@ Robustness rules for the 1 ms loop:
 """
 from __future__ import annotations
 
-import math
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any, Mapping, NamedTuple

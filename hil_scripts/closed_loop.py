@@ -19,7 +19,6 @@ that would overflow ``record_cap_s`` after the shift start is cut and flagged.
 """
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -203,7 +202,6 @@ def run_cases(params_list: list[PlantParams], cal: Calibration | list[Calibratio
     cals = list(cal) if isinstance(cal, (list, tuple)) else [cal] * n
     if len(cals) != n:
         raise ValueError(f"closed loop: {n} cases but {len(cals)} calibrations")
-    delays = {c.timing.actuation_delay_samples for c in cals}
     plant = _repeat(pcore.build(params_list), nk)
     if isinstance(cal, Calibration):
         tcu = tcore.build([cal] * nk, kinds)
@@ -227,7 +225,6 @@ def run_cases(params_list: list[PlantParams], cal: Calibration | list[Calibratio
     O = np.zeros((rows, len(tcore.OUTPUT_FIELDS)))
     _cases(tuple(plant), tuple(tcu), D, X, O, rec, cnt, launched, done, cut, nk, n_max,
            options.after_shift_s / SAMPLE_S, ring)
-    _ = delays
     out = []
     for c in range(n):
         row = []

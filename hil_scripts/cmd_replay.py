@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
 
 from dbc import load_database
 from tcu.calibration import load_calibration
@@ -103,5 +102,3 @@ def run(args) -> int:
           + (", replay.png" if rep.get("figure") else ""))
     return 0 if rep["identical"] else 1
 
-
-_ = np  # numpy imported for plot arrays

@@ -323,7 +323,7 @@ class HilRun:
         return "hil_scripts.with_faults", [*fault_argv, "--", {"tcu": "tcu", "plant": "plant-emulator"}[name], *argv]
 
     def execute(self) -> int:
-        a, out, nodes = self.args, self.out, self.nodes
+        out, nodes = self.out, self.nodes
         out.mkdir(parents=True, exist_ok=True)
         clear_outputs(out)
         nodes.mkdir()

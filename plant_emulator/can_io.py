@@ -9,7 +9,6 @@ periods) -> valves de-energized (0 A), reported in PLANT_Truth.ValvesDeenergized
 from __future__ import annotations
 
 import can
-import numpy as np
 
 from dbc.codec import Codec
 from dbc.messages import DEBUG, POWERTRAIN, SAMPLE_S, SPEEDS, TIME, TRUTH, VALVE_CMD, period_ticks

@@ -602,7 +602,7 @@ def step_all(K, S, TX, TY, TSL, TN, DBUF, DPOS, DLEN, ia, ib, dt):
 @njit(cache=True)
 def outputs(K, S, i, y):
     """Variant i's outputs into y (OUTPUT_FIELDS order; flags as 0/1)."""
-    k, s = K[i], S[i]
+    s = S[i]
     y[0] = s.t
     y[1] = s.thr
     y[2] = s.we

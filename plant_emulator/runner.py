@@ -23,7 +23,6 @@ import argparse
 import sys
 import time
 
-import numpy as np
 
 from dbc.messages import SAMPLE_S, SPEEDS
 from dbc.node.hardening import GcWatch, harden

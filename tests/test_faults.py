@@ -345,7 +345,7 @@ def test_freeze_valve_counter_deenergizes_valves(matrix):
 def test_random_drop_and_corrupt_reproducible(matrix):
     args = ("--fault", "drop:PLANT_Speeds:0.02", "--fault", "corrupt-crc:PLANT_Speeds:0.01", "--fault-seed", "7")
     a = hil_run(matrix / "drop1", *args)
-    b = hil_run(matrix / "drop2", *args)
+    hil_run(matrix / "drop2", *args)
     pa = [(m.arbitration_id, bytes(m.data)) for m in trace(matrix / "drop1")]
     pb = [(m.arbitration_id, bytes(m.data)) for m in trace(matrix / "drop2")]
     assert per_message(pa) == per_message(pb)  # seeded, lockstep: bit for bit, message by message
