@@ -616,11 +616,17 @@ def print_summary(s: dict, out: Path) -> None:
     print(f"  RMS slip error        {_fmt(s['rms_slip_error_rad_s'])} rad/s")
     print(f"  lock-up jerk max      {_fmt(s['lockup_jerk_max_m_s3'], 1)} m/s^3")
     wl, cp = lp.get("wake_lateness_us") or {}, lp.get("compute_us") or {}
-    print(f"  TCU loop              ticks {lp.get('ticks')} overruns {lp.get('overruns')} "
-          f"lateness p50/p99/max {wl.get('p50')}/{wl.get('p99')}/{wl.get('max')} us  "
-          f"compute p50/p99/max {cp.get('p50')}/{cp.get('p99')}/{cp.get('max')} us")
-    sc = lp.get("sensor_to_command_us") or {}
-    print(f"  sensor->command       p50 {sc.get('p50')} p99 {sc.get('p99')} max {sc.get('max')} us")
+    if s["mode"] == "lockstep":  # virtual time: how fast it stepped, not how it kept time
+        print(f"  TCU loop              ticks {lp.get('ticks')}  realtime factor {lp.get('realtime_factor')} "
+              f"(simulated s per wall s of stepping)")
+    else:
+        print(f"  TCU loop              ticks {lp.get('ticks')} overruns {lp.get('overruns')} "
+              f"lateness p50/p99/max {wl.get('p50')}/{wl.get('p99')}/{wl.get('max')} us  "
+              f"compute p50/p99/max {cp.get('p50')}/{cp.get('p99')}/{cp.get('max')} us")
+        sc = lp.get("sensor_to_command_us") or {}
+        print(f"  sensor->command       p50 {sc.get('p50')} p99 {sc.get('p99')} max {sc.get('max')} us")
+        timeouts = {n: r["timeouts"] for n, r in s["frames"].items() if not n.startswith("_") and r.get("timeouts")}
+        print(f"  timeouts              {timeouts or 'none'}")
     rej = sum(r.get("e2e_rejected", 0) for n, r in s["frames"].items() if not n.startswith("_"))
     print(f"  E2E rejected frames   {rej}")
     if s.get("metrics_unavailable"):
