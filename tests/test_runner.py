@@ -102,23 +102,30 @@ def test_bad_scenario_is_one_line():
 
 def test_running_clock_leaves_out_the_time_the_node_did_not_run():
     """A node that skipped deadlines (it did not run) does not blame its peer for the frames
-    missing over that time: its running clock stands still for them."""
+    missing over that time: its running clock stands still for them, from the moment the
+    pause is over, before the loop has counted the skipped deadlines."""
     from dbc.node.loop import RunningClock
     loop = RtLoop(0.001)
+    loop.start(t0_ns=5_000_000_000)  # tick 0 due at 5.000 s
     clock = RunningClock(loop)
     assert clock.now(5.0) == 5.0
-    loop.stats.skipped = 20  # a 20 ms pause of this process or of the whole machine
-    assert clock.now(5.030) == pytest.approx(5.010)
-    # E2E judged on it: the peer's frames 22 ms apart, 20 of them our pause: 2 ms, in time;
-    # 24 ms apart: 4 ms on our running time, a timeout (more than 3 periods)
+    loop.k = 0  # working on tick 0; tick 1 due at 5.001
+    assert clock.now(5.0015) == pytest.approx(5.0015)  # late, but within a period: no credit
+    assert clock.now(5.0205) == pytest.approx(5.0015)  # a 20 ms pause, not yet counted by the loop
+    loop.stats.skipped, loop.k = 19, 20  # the loop's next look: deadlines 1..19 skipped, tick 20
+    assert clock.now(5.0205) == pytest.approx(5.0015)
+    # E2E judged on it. Frame 1 at 5.0005; a 21 ms pause; frame 2 at 5.0225, judged as the
+    # node wakes: 1 ms apart on the running clock, in time. Then the peer stops while our
+    # loop ticks on (deadlines 22..26 met): frame 3 at 5.027 is 4.5 ms after frame 2, a
+    # timeout (more than 3 periods and the half-period tolerance).
     from dbc.e2e import E2EMonitor, E2EProtector
     p, m = E2EProtector(26), E2EMonitor(26, 0.001)
-    loop.stats.skipped = 0
-    m.check(p.protect(bytes(8)), clock.now(5.000))
-    loop.stats.skipped = 20
-    assert m.check(p.protect(bytes(8)), clock.now(5.022)).value == "ok" and m.timeouts == 0
-    loop.stats.skipped = 40
-    assert m.check(p.protect(bytes(8)), clock.now(5.046)).value == "ok" and m.timeouts == 1
+    loop.stats.skipped, loop.k = 0, 0
+    m.check(p.protect(bytes(8)), clock.now(5.0005))
+    assert m.check(p.protect(bytes(8)), clock.now(5.0225)).value == "ok" and m.timeouts == 0
+    loop.stats.skipped, loop.k = 21, 26
+    assert clock.now(5.027) == pytest.approx(5.006)
+    assert m.check(p.protect(bytes(8)), clock.now(5.027)).value == "ok" and m.timeouts == 1
 
 
 def test_node_ignores_stop_signals_once_outputs_are_written():

@@ -132,11 +132,7 @@ class RtLoop:
         sleep = time.sleep if wake_fd is None else (lambda s: select.select((wake_fd,), (), (), s))
         k = self.k + 1
         now = mono()
-        late_k = (now - self.t0_ns) // self.period_ns  # last deadline already passed
-        if late_k > k:  # the previous tick ran past one or more deadlines: skip them
-            self.stats.skipped += int(late_k - k)
-            k = int(late_k)
-        deadline = self.t0_ns + k * self.period_ns
+        k, deadline = self._skip_missed(k, now)
         remaining = deadline - now - self.spin_ns
         self.idle_ns = 0
         while remaining > 0:
@@ -151,15 +147,29 @@ class RtLoop:
                 if remaining <= 0:
                     break
             sleep(min(remaining, self.slice_ns) / 1e9)
-            remaining = deadline - mono() - self.spin_ns
+            now = mono()
+            # slept through a whole period (the process or the machine paused): skip to the
+            # deadline now due before anything is judged on the running clock
+            k, deadline = self._skip_missed(k, now)
+            remaining = deadline - now - self.spin_ns
         while (now := mono()) < deadline:
             pass
+        k, deadline = self._skip_missed(k, now)  # a pause in the spin itself
         self.k = k
         self.stats.ticks += 1
         self.late_ns = now - deadline
         self.stats.lateness.add(self.late_ns)
         self.tick_start_ns = now
         return k
+
+    def _skip_missed(self, k: int, now: int) -> tuple[int, int]:
+        """Tick k, or the last deadline already passed if deadline k was missed by more than
+        a period (the missed ones counted as skipped); and its deadline."""
+        late_k = (now - self.t0_ns) // self.period_ns
+        if late_k > k:
+            self.stats.skipped += int(late_k - k)
+            k = int(late_k)
+        return k, self.t0_ns + k * self.period_ns
 
     def done(self) -> int:
         """End of the tick's work: record compute time (ns); count an overrun if past the next deadline."""
@@ -183,4 +193,9 @@ class RunningClock:
         self.loop = loop
 
     def now(self, monotonic_s: float) -> float:
-        return monotonic_s - self.loop.stats.skipped * self.loop.period_ns / 1e9
+        lp = self.loop
+        # deadlines passed beyond the one being waited for or worked towards: a pause the
+        # loop has not counted yet (it skips them at its next look at the clock)
+        behind = (int(monotonic_s * 1e9) - lp.t0_ns) // lp.period_ns - (lp.k + 1)
+        missed = lp.stats.skipped + (behind if behind > 0 else 0)
+        return monotonic_s - missed * lp.period_ns / 1e9
