@@ -26,7 +26,7 @@ import time
 
 from dbc.messages import SAMPLE_S, SPEEDS
 from dbc.node.hardening import GcWatch, harden
-from dbc.node.io import Drain, recv_soon
+from dbc.node.io import Drain, IdleWork, recv_soon
 from dbc.node.loop import LoopStats, RtLoop, RunningClock
 from dbc.node.shell import (StopFlag, add_node_arguments, check_node_arguments, frames_on_wire, open_node_bus,
                             run_node, write_outputs)
@@ -180,20 +180,12 @@ class PlantProcess:
             io.receive(f, clock.now(mono()))
 
         drain = Drain(bus)
-        review = iter(())  # this step's frames after PLANT_Time and PLANT_Speeds
-
-        def idle():  # one item at a time: the loop checks its deadline after each
-            f = next(review, None)
-            if f is not None:
-                bus.send(f)
-                return 1
-            return drain.one(receive_now)
+        idle = IdleWork(bus, drain, receive_now)  # and this step's frames after PLANT_Speeds
 
         while not self.flag.stop and step < self.n_max:
             k = loop.wait(idle, drain.fd)
             t0 = pc()
-            for f in review:  # what the idle time had no room for (rare)
-                bus.send(f)
+            idle.flush()  # what the idle time had no room for (rare)
             tf = pc()
             # commands arrive between ticks (idle); take what came since the last look
             now = clock.now(mono())
@@ -204,7 +196,7 @@ class PlantProcess:
                 plant.step_raw(applied.valve_a_current_a, applied.valve_b_current_a, (k - step) * SAMPLE_S)
                 step = k
             t2 = pc()
-            review = self.publish(step, applied, deen)  # this step's state and the command that led to it
+            idle.defer(self.publish(step, applied, deen))  # this step's state and the command that led to it
             t3 = pc()
             applied, deen = cmd, cmd_deen
             plant.step_raw(applied.valve_a_current_a, applied.valve_b_current_a, SAMPLE_S)

@@ -23,7 +23,7 @@ from pathlib import Path
 
 from dbc.messages import SAMPLE_S
 from dbc.node.hardening import GcWatch, cpus, harden
-from dbc.node.io import Drain, recv_soon
+from dbc.node.io import Drain, IdleWork, recv_soon
 from dbc.node.loop import LoopStats, RtLoop, RunningClock
 from dbc.node.shell import (StopFlag, add_node_arguments, check_node_arguments, open_node_bus, run_node,
                             wait_for_file, write_outputs)
@@ -145,24 +145,16 @@ class TcuProcess:
 
         drain = Drain(bus)
         # The tick sends the command; this step's review frames (TCU_Debug, TCU_Status) go
-        # out in the idle time right after it, as a lower-priority task of an ECU would send
-        # them, so that they never delay the command or the next tick.
-        review = iter(())
-
-        def idle():  # one item at a time: the loop checks its deadline after each
-            f = next(review, None)
-            if f is not None:
-                bus.send(f)
-                return 1
-            return drain.one(receive_now)
+        # out in the idle time right after it, so that they never delay the command or the
+        # next tick.
+        idle = IdleWork(bus, drain, receive_now)
 
         while not self.flag.stop:
             k = loop.wait(idle, drain.fd)
             now = clock.now(mono())  # what is left in the queue, and the timeouts, judged now
             woke_wall = time.time()
             t0 = pc()
-            for f in review:  # what the idle time had no room for (rare): before this step's
-                bus.send(f)
+            idle.flush()  # what the idle time had no room for (rare): before this step's
             tf = pc()
             drain(lambda f: node.receive(f, now))
             waited = False
@@ -196,9 +188,10 @@ class TcuProcess:
             going = node.compute(k, now)
             t2 = pc()
             if going:
-                review = node.frames(k, now, loop_overruns=loop.stats.overruns,
+                frames = node.frames(k, now, loop_overruns=loop.stats.overruns,
                                      loop_time_max_us=self._tmax_ns / 1000.0)
-                bus.send(next(review))  # TCU_ValveCmd
+                bus.send(next(frames))  # TCU_ValveCmd
+                idle.defer(frames)
                 node.note("cmd_wall_s", time.time())
                 if k % STATUS_PERIOD_TICKS == 0:
                     self._tmax_ns = 0  # LoopTimeMax: the longest tick since the last TCU_Status

@@ -72,6 +72,29 @@ def test_idle_work_runs_one_item_at_a_time_and_keeps_the_deadline(monkeypatch, c
     assert loop.idle_ns >= len(starts) * cost_us * 1000
 
 
+def test_idle_work_sends_deferred_frames_first_then_receives_one_frame_a_call():
+    from dbc.node.io import Drain, IdleWork
+    import can
+    bus = can.Bus(interface="virtual", channel="idle-work-test", receive_own_messages=False)
+    peer = can.Bus(interface="virtual", channel="idle-work-test")
+    try:
+        got = []
+        idle = IdleWork(bus, Drain(bus), got.append)
+        for i in range(2):
+            peer.send(can.Message(arbitration_id=0x10 + i, data=b"", is_extended_id=False))
+        idle.defer(can.Message(arbitration_id=0x20 + i, data=b"", is_extended_id=False) for i in range(3))
+        assert [idle() for _ in range(3)] == [1, 1, 1] and got == []  # the deferred frames go first
+        assert [m.arbitration_id for m in (peer.recv(1), peer.recv(1), peer.recv(1))] == [0x20, 0x21, 0x22]
+        assert idle() == 1 and [m.arbitration_id for m in got] == [0x10]  # then one frame a call
+        assert idle() == 1 and idle() == 0 and [m.arbitration_id for m in got] == [0x10, 0x11]
+        idle.defer(can.Message(arbitration_id=0x30, data=b"", is_extended_id=False) for _ in range(2))
+        idle.flush()  # the next tick sends what is left, all of it
+        assert idle() == 0 and peer.recv(1).arbitration_id == 0x30 and peer.recv(1).arbitration_id == 0x30
+    finally:
+        bus.shutdown()
+        peer.shutdown()
+
+
 def test_loop_stats_summary_keys_and_capacity():
     st = LoopStats(capacity=3)
     for v in (1000, 2000, 3000, 4000):  # ns; the fourth is past the preallocated capacity

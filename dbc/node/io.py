@@ -32,7 +32,7 @@ from .. import load_database
 from ..bus import own_ids
 from ..codec import Codec, Decoded
 
-__all__ = ["NodeIO", "FrameCounters", "Drain", "drain", "recv_soon"]
+__all__ = ["NodeIO", "FrameCounters", "Drain", "IdleWork", "drain", "recv_soon"]
 
 
 class FrameCounters:
@@ -223,6 +223,32 @@ class Drain:
                 continue
             if poll is None or not poll.poll(0):
                 return n
+
+
+class IdleWork:
+    """A realtime node's work between its loop's sleep slices (``RtLoop.wait(idle)``), one item
+    per call: a frame the tick left to send (``defer``: the step's review frames, which a
+    control loop sends after its command, as an ECU's lower-priority task would), else one
+    received frame for ``handle``. ``flush()`` at the start of a tick sends what the idle time
+    had no room for."""
+
+    def __init__(self, bus: can.BusABC, drain_: Drain, handle) -> None:
+        self.bus, self.drain, self.handle = bus, drain_, handle
+        self.pending = iter(())
+
+    def defer(self, frames) -> None:
+        self.pending = iter(frames)
+
+    def flush(self) -> None:
+        for f in self.pending:
+            self.bus.send(f)
+
+    def __call__(self) -> int:
+        f = next(self.pending, None)
+        if f is not None:
+            self.bus.send(f)
+            return 1
+        return self.drain.one(self.handle)
 
 
 def drain(bus: can.BusABC, handle) -> int:
