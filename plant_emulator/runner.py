@@ -210,6 +210,7 @@ class PlantProcess:
             r[_IDLE] = loop.idle_ns / 1e3
             r[_LATE] = loop.late_ns / 1e3
             loop.done()
+        idle.flush()  # the last step's frames: every step complete on the wire
         self.end_reason = f"signal {self.flag.signal}" if self.flag.stop else "max duration"
 
     def report(self, rt: dict) -> dict:

@@ -148,7 +148,7 @@ class TcuProcess:
         # out in the idle time right after it, so that they never delay the command or the
         # next tick.
         idle = IdleWork(bus, drain, receive_now)
-
+        going = True
         while not self.flag.stop:
             k = loop.wait(idle, drain.fd)
             now = clock.now(mono())  # what is left in the queue, and the timeouts, judged now
@@ -204,8 +204,10 @@ class TcuProcess:
             node.note("log_us", (pc() - t3) / 1e3)
             self._tmax_ns = max(self._tmax_ns, loop.done())
             if not going:
-                return
-        self.node.end_reason = f"signal {self.flag.signal}"
+                break
+        idle.flush()  # the last step's review frames: every step's frames complete on the wire
+        if going:
+            self.node.end_reason = f"signal {self.flag.signal}"
 
     def report(self, rt_applied: dict) -> dict:
         loop = self.stats.summary(SAMPLE_S if self.args.mode == "realtime" else None)
