@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dbc.node.hardening import cpus
 from plant_emulator import PlantParams, load_scenario
 from tcu.calibration import Calibration
 
@@ -104,10 +105,7 @@ def simulate_batch(params_list: list[PlantParams], cal: Calibration | list[Calib
 
 def default_jobs() -> int:
     """Threads for a batch: the CPUs this process may run on."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not Linux
-        return max(1, os.cpu_count() or 1)
+    return max(1, len(cpus()) or os.cpu_count() or 1)
 
 
 def set_threads(jobs: int | None) -> int:

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
+from dbc.messages import POWERTRAIN, SAMPLE_S, period_ticks
 from plant_emulator import PlantParams
 from plant_emulator import core as pcore
 from tcu import core as tcore
@@ -32,8 +33,7 @@ from tcu.phases import ControllerKind
 
 from .record import COLUMNS, RunRecord
 
-SAMPLE_S = 0.001
-POWERTRAIN_PERIOD_SAMPLES = 10  # PLANT_Powertrain is a 10 ms frame (dbc/tcu_hil.dbc)
+POWERTRAIN_PERIOD_SAMPLES = period_ticks(POWERTRAIN)  # its signals are held between frames
 RECORD_COLUMNS = COLUMNS + ("loop_gain_scale",)
 _NC = len(RECORD_COLUMNS)
 _Y, _O = pcore.Y, tcore.O

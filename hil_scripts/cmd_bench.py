@@ -21,9 +21,10 @@ from pathlib import Path
 import numpy as np
 
 from dbc.bus import add_bus_arguments
+from dbc.node.hardening import allowed_cpu
 from dbc.netns import netns_command, netns_unavailable_reason
 
-from .cmd_run import HilRun, choose_bus
+from .cmd_run import HilRun, choose_bus, frame_timeouts
 
 
 def add_parser(sub):
@@ -65,7 +66,7 @@ def run(args) -> int:
         cyc_stats = _finish_cyclictest(cyc)
     summary = json.loads((args.out / "summary.json").read_text())
     result = report(summary["loop"], cyc_stats)
-    timeouts = {n: r["timeouts"] for n, r in summary["frames"].items() if not n.startswith("_") and r.get("timeouts")}
+    timeouts = frame_timeouts(summary)
     # The trace's view too: a sender gap the receivers' monitors tolerated (or did not see)
     gaps = {f["message"]: f["count"] for f in summary.get("faults", []) if f["kind"] == "timeout"}
     print(f"  timeouts (receivers)     {timeouts or 'none'}")
@@ -74,12 +75,6 @@ def run(args) -> int:
     (args.out / "bench.json").write_text(json.dumps(result, indent=2) + "\n")
     print(f"  written to {args.out}/bench.json")
     return 0 if not timeouts and not gaps else 1
-
-
-def tcu_cpu() -> int:
-    """The CPU the TCU pins itself to by default (the last one this process may use)."""
-    from dbc.node.hardening import cpus
-    return (cpus() or [0])[-1]
 
 
 def _start_cyclictest(args):
@@ -94,7 +89,7 @@ def _start_cyclictest(args):
         # On the TCU's CPU, just above its SCHED_FIFO 80: the platform's wake-up latency on
         # that CPU under the same load (a host that preempts a busy vCPU delays both), not
         # the TCU's compute time
-        cmd += ["-p", "81", "-a", str(tcu_cpu())]
+        cmd += ["-p", "81", "-a", str(allowed_cpu(-1) or 0)]  # the TCU's default CPU
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 

@@ -54,7 +54,6 @@ from .metrics import summarize
 from .record import COLUMNS, RunRecord
 
 CONTROLLERS = ("sf", "ofb", "ofb-int")
-SAMPLE_S = 0.001
 _BUS_KEYS = ("interface", "channel", "bitrate", "udp_hop_limit", "udp_port")
 
 
@@ -494,6 +493,11 @@ def _read_json(path: Path) -> dict:
         return {}
 
 
+def frame_timeouts(summary: dict) -> dict:
+    """Timeouts the receiving nodes counted, per message (only those with any)."""
+    return {n: r["timeouts"] for n, r in summary["frames"].items() if not n.startswith("_") and r.get("timeouts")}
+
+
 def sensor_to_command_us(tcu: dict, plant: dict) -> dict:
     """TCU command send time minus the plant's send time of the speeds sample it used (µs):
     from just before the plant's send of PLANT_Speeds to just after the TCU's send of the
@@ -625,8 +629,7 @@ def print_summary(s: dict, out: Path) -> None:
               f"compute p50/p99/max {cp.get('p50')}/{cp.get('p99')}/{cp.get('max')} us")
         sc = lp.get("sensor_to_command_us") or {}
         print(f"  sensor->command       p50 {sc.get('p50')} p99 {sc.get('p99')} max {sc.get('max')} us")
-        timeouts = {n: r["timeouts"] for n, r in s["frames"].items() if not n.startswith("_") and r.get("timeouts")}
-        print(f"  timeouts              {timeouts or 'none'}")
+        print(f"  timeouts              {frame_timeouts(s) or 'none'}")
     rej = sum(r.get("e2e_rejected", 0) for n, r in s["frames"].items() if not n.startswith("_"))
     print(f"  E2E rejected frames   {rej}")
     if s.get("metrics_unavailable"):

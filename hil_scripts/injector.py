@@ -24,7 +24,7 @@ from dbc import load_database
 from dbc.bus import add_bus_arguments, open_bus
 from dbc.e2e import data_id_of, profile2_crc
 from dbc.node.hardening import harden
-from dbc.node.shell import StopFlag, set_parent_death_signal
+from dbc.node.shell import StopFlag, run_node
 
 from .faultbus import fault_rng
 from .faults import NODE_KINDS, FaultSpec, parse_fault, parse_kill
@@ -108,20 +108,16 @@ def _pid(node: str, args, pids: dict[str, int]) -> int | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    set_parent_death_signal()
+    return run_node(PROG, build_parser(), _main, argv)
+
+
+def _main(args, _wrap_bus=None) -> int:
     flag = StopFlag()
-    try:
-        specs = [parse_fault(t) for t in args.fault]
-        actions = sorted([parse_kill(t, "kill") for t in args.kill] + [parse_kill(t, "restart") for t in args.restart],
-                         key=lambda k: k.at_s)
-        pids = {k: int(v) for k, _, v in (p.partition("=") for p in args.pid)}
-        bus, desc = open_bus(args)
-    except (ValueError, OSError) as exc:
-        if args.debug:
-            raise
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
+    specs = [parse_fault(t) for t in args.fault]
+    actions = sorted([parse_kill(t, "kill") for t in args.kill] + [parse_kill(t, "restart") for t in args.restart],
+                     key=lambda k: k.at_s)
+    pids = {k: int(v) for k, _, v in (p.partition("=") for p in args.pid)}
+    bus, desc = open_bus(args)
     if args.rt:
         harden(PROG, fifo_priority=60, lock_memory=False, dma_latency=False)
     senders = [_Sender(s, fault_rng(args.seed, i, s)) for i, s in enumerate(specs) if s.kind in NODE_KINDS]

@@ -23,7 +23,7 @@ from dbc import load_database
 from dbc.bus import add_bus_arguments, open_bus
 from dbc.node.hardening import enlarge_receive_buffer, harden
 from dbc.node.io import Drain
-from dbc.node.shell import StopFlag, set_parent_death_signal
+from dbc.node.shell import StopFlag, run_node
 
 PROG = "recorder"
 
@@ -61,16 +61,12 @@ class VirtualClock:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    set_parent_death_signal()
+    return run_node(PROG, build_parser(), _main, argv)
+
+
+def _main(args, _wrap_bus=None) -> int:
     flag = StopFlag()
-    try:
-        bus, desc = open_bus(args)
-    except (ValueError, OSError) as exc:
-        if args.debug:
-            raise
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
+    bus, desc = open_bus(args)
     rcvbuf = enlarge_receive_buffer(bus)
     if args.rt:
         harden(PROG, fifo_priority=50, lock_memory=False, dma_latency=False)

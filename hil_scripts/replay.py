@@ -197,7 +197,9 @@ def _replay_realtime(frames, node: TcuNode, own, by_id) -> ReplayResult:
             rec.put(by_id, slot, msg)
             if slot == 0 or not started:
                 continue
-            # a tick of tcu.runner.TcuProcess.run_realtime: drain the queue at `now`, step, send
+            # a tick of tcu.runner.TcuProcess.run_realtime: the frames since the last tick
+            # (the process takes them as they arrive, between ticks; judged here at the
+            # tick, less than a period later), then the step and its frames
             t_first = ts if t_first is None else t_first
             k = int(round((ts - t_first) / SAMPLE_S))
             for f in pending:

@@ -35,12 +35,12 @@ import numpy as np
 
 from dbc import load_database
 from dbc.busload import frame_bits
+from dbc.messages import SAMPLE_S
 from dbc.codec import Codec
 from tcu.phases import ControllerKind, ShiftPhase
 
 from .record import COLUMNS, RunRecord
 
-SAMPLE_S = 0.001
 GAP_PERIODS = 3
 CANDUMP_SUFFIXES = (".log", ".candump")
 _HEX = frozenset(string.hexdigits)

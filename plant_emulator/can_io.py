@@ -30,8 +30,8 @@ def plant_receives(mode: str) -> tuple[str, ...]:
 
 class PlantCanIO:
     """Plant receive path (TCU_ValveCmd -> command, E2E, timeout -> de-energize) and send
-    path (outputs -> PLANT_Time, PLANT_Powertrain every 10th step, PLANT_Truth, PLANT_Speeds,
-    in that order: PLANT_Speeds last, so a receiver holding it has the rest of the step)."""
+    path (outputs -> PLANT_Time, PLANT_Powertrain every 10th step, PLANT_Truth, PLANT_Speeds;
+    the order is ``frames``')."""
 
     def __init__(self, *, timeout_periods: int = 3, start_s: float | None = None,
                  codec: Codec | None = None) -> None:

@@ -1,16 +1,17 @@
 """`plant-emulator`: the plant process. Steps the plant at 1 ms, sends PLANT_Time,
-PLANT_Powertrain (every 10th step), PLANT_Truth and PLANT_Speeds (last) for every step,
-and applies TCU_ValveCmd.
+PLANT_Speeds, PLANT_Powertrain (every 10th step) and PLANT_Truth for every step, and applies
+TCU_ValveCmd.
 
 It compiles (or loads from its cache) the model before the bus opens, and starts stepping
 when the TCU's first valid TCU_ValveCmd (the power-on command) arrives.
 
 * ``realtime``: free-running 1 ms loop on absolute deadlines (dbc.node.loop). Each tick:
-  publish the state, drain the receive queue, step 1 ms with the latest valid command;
-  command timed out (no valid frame for 3 periods) -> valves de-energized (0 A), reported in
+  take the latest valid command (frames are received between ticks), send PLANT_Time and
+  PLANT_Speeds, step 1 ms with the command, and leave PLANT_Powertrain/PLANT_Truth to the
+  idle time after the tick (docs/timing.md); command timed out (no valid frame for 3 periods) -> valves de-energized (0 A), reported in
   PLANT_Truth. Deadlines the loop skipped (the process did not run) are caught up in the
   physics with the command held, not on the bus.
-* ``lockstep``: after publishing step k it waits for the TCU's step k (its TCU_Debug, the last
+* ``lockstep``: after publishing step k (PLANT_Speeds last) it waits for the TCU's step k (its TCU_Debug, the last
   frame of a TCU step), then steps with the latest valid command as of the TCU's step k-1 (the
   one-sample bus delay of `tcu-hil sim`). Timeouts run on virtual time (a frame per step), so
   a missing or invalid command frame still advances the plant (with the held command) and
@@ -25,7 +26,7 @@ import time
 
 
 from dbc.messages import SAMPLE_S, SPEEDS
-from dbc.node.hardening import GcWatch, harden
+from dbc.node.hardening import GcWatch, allowed_cpu, harden
 from dbc.node.io import Drain, IdleWork, recv_soon
 from dbc.node.loop import LoopStats, RtLoop, RunningClock
 from dbc.node.shell import (StopFlag, add_node_arguments, check_node_arguments, frames_on_wire, open_node_bus,
@@ -76,16 +77,16 @@ class PlantProcess:
         (PLANT_Powertrain, PLANT_Truth) to send in the idle time after the model's step."""
         y = self.plant.y
         r = self._row = self.log.next_row()
-        r[1] = time.time()  # wall time of this step's sensor frame (realtime: its send)
         frames = self.io.frames(y, step, deen, speeds_early=self.args.mode == "realtime")
         rest = None
         if self.args.mode == "realtime":
             self.bus.send(next(frames))  # PLANT_Time
             speeds = next(frames)
-            r[1] = time.time()
+            r[1] = time.time()  # wall time of this step's sensor frame: its send
             self.bus.send(speeds)
             rest = frames
         else:
+            r[1] = time.time()  # wall time of this step's frames
             for i, f in enumerate(frames):
                 self.bus.send(f)
                 if i == 0 and between is not None:
@@ -246,7 +247,7 @@ def _main(args, wrap_bus) -> int:
     rt = {}
     try:
         if args.mode == "realtime" and not args.no_rt:
-            rt = harden(PROG, fifo_priority=70, cpu=args.cpu if args.cpu is not None else 0)
+            rt = harden(PROG, fifo_priority=70, cpu=args.cpu if args.cpu is not None else allowed_cpu(0))
         else:
             rt = harden(PROG, fifo_priority=None, lock_memory=False, dma_latency=False)
         if args.ready_file:

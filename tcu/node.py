@@ -18,8 +18,7 @@ import can
 import numpy as np
 
 from dbc.messages import SAMPLE_S, SPEEDS, TIME
-from dbc.node.ticklog import TickLog
-from dbc.node.ticklog import breakdown_us as _breakdown_us
+from dbc.node.ticklog import TickLog, breakdown_us as _breakdown_us
 
 from . import core
 from .calibration import Calibration
@@ -30,7 +29,8 @@ from .phases import ControllerKind, ShiftPhase
 _O = core.O
 # per step: sample time, the plant step of the speeds used, the command's send time (wall
 # clock, for the sensor-to-command latency), outputs, the inputs that matter for review,
-# and where the tick's time went (receive + decode, logic, encode + send, logging)
+# where the tick's time went (receive + decode, logic, encode + send, logging), the idle-time
+# work before it and how late it woke (realtime)
 LOG_COLUMNS = ("t_s", "sample_step", "cmd_wall_s", "valve_a_current_a", "valve_b_current_a", "phase", "gear",
                "target_gear", "slip_ref_rad_s", "slip_error_rad_s", "pressure_b_est_kpa", "pressure_b_des_kpa",
                "integral_state", "speeds_valid", "in_slip_rad_s", "in_turbine_speed_rad_s",

@@ -2,8 +2,10 @@
 TCU_ValveCmd + TCU_Debug every step and TCU_Status every 10th.
 
 Modes:
-* ``realtime``: fixed 1 ms loop on absolute deadlines (dbc.node.loop). Each tick: drain the
-  receive queue, judge timeouts, step the logic at t = tick * 1 ms, send, log.
+* ``realtime``: fixed 1 ms loop on absolute deadlines (dbc.node.loop). Each tick: take what
+  is left in the receive queue (frames are received between ticks), judge timeouts, step the
+  logic at t = tick * 1 ms, send TCU_ValveCmd, log; TCU_Debug and TCU_Status follow in the
+  idle time after the tick (docs/timing.md).
 * ``lockstep``: virtual time, one step per PLANT_Speeds frame (tcu.node has the rules). The
   plant does the rest of the handshake: it waits for our TCU_Debug before advancing.
 
@@ -22,7 +24,7 @@ import time
 from pathlib import Path
 
 from dbc.messages import SAMPLE_S
-from dbc.node.hardening import GcWatch, cpus, harden
+from dbc.node.hardening import GcWatch, allowed_cpu, harden
 from dbc.node.io import Drain, IdleWork, recv_soon
 from dbc.node.loop import LoopStats, RtLoop, RunningClock
 from dbc.node.shell import (StopFlag, add_node_arguments, check_node_arguments, open_node_bus, run_node,
@@ -241,8 +243,7 @@ def _main(args, wrap_bus) -> int:
     rt = {}
     try:
         if args.mode == "realtime" and not args.no_rt:
-            ncpu = len(cpus()) or 1
-            rt = harden(PROG, fifo_priority=80, cpu=args.cpu if args.cpu is not None else max(ncpu - 1, 0))
+            rt = harden(PROG, fifo_priority=80, cpu=args.cpu if args.cpu is not None else allowed_cpu(-1))
         else:
             rt = harden(PROG, fifo_priority=None, lock_memory=False, dma_latency=False)
         if args.ready_file:

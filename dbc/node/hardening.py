@@ -29,6 +29,13 @@ def cpus() -> list[int]:
         return []
 
 
+def allowed_cpu(position: int) -> int | None:
+    """The allowed CPU at `position` of the sorted list (0: the first, -1: the last), where
+    the nodes pin themselves by default: the TCU on the last, the plant on the first."""
+    c = cpus()
+    return c[position] if c else None
+
+
 def harden(prog: str, *, fifo_priority: int | None = 80, cpu: int | None = None,
            lock_memory: bool = True, dma_latency: bool = True) -> dict:
     """Apply real-time settings where permitted; return what was applied (for the summary).

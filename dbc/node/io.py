@@ -32,7 +32,7 @@ from .. import load_database
 from ..bus import own_ids
 from ..codec import Codec, Decoded
 
-__all__ = ["NodeIO", "FrameCounters", "Drain", "IdleWork", "drain", "recv_soon"]
+__all__ = ["NodeIO", "FrameCounters", "Drain", "IdleWork", "recv_soon"]
 
 
 class FrameCounters:
@@ -249,8 +249,3 @@ class IdleWork:
             self.bus.send(f)
             return 1
         return self.drain.one(self.handle)
-
-
-def drain(bus: can.BusABC, handle) -> int:
-    """Drain(bus)(handle), for a one-off read of the queue."""
-    return Drain(bus)(handle)

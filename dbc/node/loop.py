@@ -67,7 +67,7 @@ class LoopStats:
     def __init__(self, capacity: int = 100_000) -> None:
         self.ticks = 0
         self.overruns = 0  # ticks whose work ended after the next deadline
-        self.skipped = 0  # deadlines skipped after an overrun (not caught up)
+        self.skipped = 0  # deadlines missed (overrun, or a pause) and skipped, not caught up
         self.lateness = _Samples(capacity)
         self.compute = _Samples(capacity)
         self.sensor_age = _Samples(capacity)
