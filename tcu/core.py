@@ -157,14 +157,6 @@ def build(cals: Sequence[Calibration], kinds: Sequence[ControllerKind]) -> TcuAr
     return arrays
 
 
-def set_kind(arrays: TcuArrays, rows, cal: Calibration, kind: ControllerKind) -> None:
-    """Make variants ``rows`` controller ``kind`` from here (the kind's own constants). Before
-    the inertia phase no state depends on the kind, so a launch can be handed to any."""
-    d = constants(cal, kind)
-    for name in CONST_DTYPE.names:
-        arrays.c[name][rows] = d[name]
-
-
 # --- compiled logic ----------------------------------------------------------------------
 @njit(cache=True, inline="always")
 def _interp(x, tx, ty, tn, j):
