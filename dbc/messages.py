@@ -25,3 +25,17 @@ def period_s(name: str, db=None) -> float:
 def period_ticks(name: str, db=None) -> int:
     """A message's period in 1 ms loop ticks (it is sent on ticks k % period_ticks == 0)."""
     return max(1, round(period_s(name, db) / SAMPLE_S))
+
+
+DIAG_FUNCTIONAL, DIAG_PHYSICAL, DIAG_RESPONSE = "DIAG_FunctionalRequest", "DIAG_TCU_PhysRequest", "DIAG_TCU_Response"
+
+
+def is_diagnostic(message) -> bool:
+    """A message of the ISO-TP diagnostic channel (DBC attribute DiagRequest/DiagResponse):
+    its payload is ISO-TP frames of any length up to 8, not signals."""
+    attrs = message.dbc.attributes if message.dbc is not None else {}
+    return any(a in attrs and attrs[a].value in (1, "Yes") for a in ("DiagRequest", "DiagResponse"))
+
+
+def diagnostic_ids(db=None) -> frozenset[int]:
+    return frozenset(m.frame_id for m in (db or load_database()).messages if is_diagnostic(m))

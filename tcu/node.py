@@ -23,6 +23,7 @@ from dbc.node.ticklog import TickLog, breakdown_us as _breakdown_us
 from . import core
 from .calibration import Calibration
 from .can_io import STATUS_PERIOD_TICKS, TcuCanIO
+from .diag.diagnostics import Diagnostics
 from .logic import TcuLogic
 from .phases import ControllerKind, ShiftPhase
 
@@ -48,7 +49,8 @@ _IDLE = int(ShiftPhase.IDLE)
 
 class TcuNode:
     def __init__(self, cal: Calibration, controller: ControllerKind | str, *, mode: str = "realtime",
-                 timeout_periods: int = 3, max_duration_s: float = 12.0, after_shift_s: float = 0.6) -> None:
+                 timeout_periods: int = 3, max_duration_s: float = 12.0, after_shift_s: float = 0.6,
+                 diagnostics: bool = False, nvm_path=None, diag_rng=None) -> None:
         self.cal = cal
         self.kind = ControllerKind.parse(controller) if isinstance(controller, str) else controller
         self.mode = mode
@@ -65,17 +67,25 @@ class TcuNode:
         self.k_next = 0  # lockstep: the next step
         self._speeds_id = self.io.ids[SPEEDS]
         self._row = None
+        self.loop_overruns = 0  # the runner's count, for the diagnostic DID
+        self.calibration_changes: list[dict] = []
+        # the UDS server (tcu.diag); None: no diagnostics (offline replay of a run without them)
+        self.diag = Diagnostics(self, nvm_path=nvm_path, rng=diag_rng) if diagnostics else None
 
     def power_on_frames(self) -> list[can.Message]:
         """The power-on command (brake A held, clutch B empty: the logic's initial state)."""
         return [self.io.command_frame(self.cal.shift.hold_a_current_a, 0.0)]
 
     def receive(self, frame: can.Message, now_s: float) -> str | None:
+        if self.diag is not None and self.diag.feed(frame):
+            return None
         return self.io.receive(frame, now_s)
 
     def lockstep_steps(self, frame: can.Message) -> range:
         """Lockstep: take one received frame; the steps it makes due (k, at now = k ms)."""
         k = self.k_next
+        if self.diag is not None and self.diag.feed(frame):
+            return range(0)
         name = self.io.receive(frame, k * SAMPLE_S)
         if name == TIME and self.io.latest.sim_step > k:
             return range(k, self.io.latest.sim_step)  # the speeds of these steps never came
@@ -90,6 +100,8 @@ class TcuNode:
         t = k * SAMPLE_S
         valid = self.io.fill_inputs(lg.inp[0], t, now_s)
         o = lg.step_raw()[0]
+        if self.diag is not None:  # the routine's valve override, the monitors, calibration writes
+            self.diag.after_step(k, t, o)
         r = self._row = self.log.next_row()
         r[0] = t
         r[1] = k if self.mode == "lockstep" else self.io.latest.speeds_step
@@ -124,6 +136,25 @@ class TcuNode:
         if self.mode == "lockstep":
             yield io.debug_frame(o)
 
+    def set_calibration(self, cal: Calibration) -> None:
+        """Use ``cal`` from the next step (the diagnostics call this between shifts only)."""
+        consts = core.constants(cal, self.kind)
+        c = self.logic.arrays.c
+        for name in c.dtype.names:
+            c[name][0] = consts[name]
+        self.cal = cal
+        self.calibration_changes.append({"at_step": self.k_next, "source": "diagnostics"})
+
+    def power_on_logic(self, cal: Calibration) -> None:
+        """The logic as at power-on (a hard ECUReset): 1st gear, idle, the power-on calibration."""
+        self.set_calibration(cal)
+        a = self.logic.arrays
+        core.power_on(a.c, a.s, a.uh, a.sh, 0)
+
+    def diag_work(self, send, now_s: float) -> int:
+        """One item of diagnostic work (idle time); 0 when there is none or no diagnostics."""
+        return 0 if self.diag is None else self.diag.work(send, now_s)
+
     def note(self, column: str, value: float) -> None:
         """Put a figure of this step into its log row (timings, the command's send time)."""
         if self._row is not None:
@@ -138,7 +169,8 @@ class TcuNode:
     def report(self) -> dict:
         return {"frames": self.io.report(), "shift_completed": self.shift_completed,
                 "end_reason": self.end_reason, "controller": self.kind.label,
-                "calibration": self.cal.source, "log_rows_lost": self.log.lost}
+                "calibration": self.cal.source, "log_rows_lost": self.log.lost,
+                **({"diagnostics": self.diag.report()} if self.diag is not None else {})}
 
 
 def breakdown_us(log: TickLog) -> dict:

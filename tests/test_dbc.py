@@ -21,6 +21,9 @@ CONTRACT = {
                                  "ValvesDeenergized"}),
     "PLANT_Time": ("PLANT", 1, {"SimTime", "VehicleSpeed"}),
 }
+# the ISO-TP diagnostic channel: IDs fixed by the TCU's diagnostic addressing
+DIAGNOSTIC = {"DIAG_FunctionalRequest": (0x7DF, "TESTER"), "DIAG_TCU_PhysRequest": (0x7E1, "TESTER"),
+              "DIAG_TCU_Response": (0x7E9, "TCU")}
 PROTECTED = {"PLANT_Speeds", "TCU_ValveCmd", "PLANT_Powertrain"}
 # (max resolution per bit, range that must be representable)
 RESOLUTION = {
@@ -43,7 +46,16 @@ def test_loads_strict_without_warnings():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         db = cantools.database.load_file(str(DBC_PATH), strict=True)
-    assert {m.name for m in db.messages} == set(CONTRACT)
+    assert {m.name for m in db.messages} == set(CONTRACT) | set(DIAGNOSTIC)
+
+
+def test_diagnostic_channel(db):
+    from dbc.messages import diagnostic_ids, is_diagnostic
+    for name, (frame_id, sender) in DIAGNOSTIC.items():
+        m = db.get_message_by_name(name)
+        assert (m.frame_id, m.senders, m.length, is_diagnostic(m)) == (frame_id, [sender], 8, True), name
+    assert diagnostic_ids(db) == {0x7DF, 0x7E1, 0x7E9}
+    assert not any(is_diagnostic(db.get_message_by_name(n)) for n in CONTRACT)
 
 
 def test_load_database_is_cached(db):
@@ -112,7 +124,10 @@ def test_resolution_and_ranges(db):
 
 def test_minimum_maximum_fit_raw_bits(db):
     """Clipping to [minimum, maximum] must give raw values that fit the signal's bits."""
+    from dbc.messages import is_diagnostic
     for m in db.messages:
+        if is_diagnostic(m):
+            continue  # ISO-TP bytes, not a physical value
         for s in m.signals:
             raw_lo, raw_hi = (-(1 << (s.length - 1)), (1 << (s.length - 1)) - 1) if s.is_signed \
                 else (0, (1 << s.length) - 1)

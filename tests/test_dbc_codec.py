@@ -6,9 +6,10 @@ from hypothesis import given, settings, strategies as st
 from dbc import load_database
 from dbc.codec import Codec, Decoded, counter_signal, crc_signal
 from dbc.e2e import E2EStatus
+from dbc.messages import is_diagnostic
 
 DB = load_database()
-MESSAGES = [m.name for m in DB.messages]
+MESSAGES = [m.name for m in DB.messages if not is_diagnostic(m)]  # diagnostic frames carry ISO-TP bytes
 PROTECTED = ["PLANT_Speeds", "TCU_ValveCmd", "PLANT_Powertrain"]
 
 

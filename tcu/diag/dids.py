@@ -1,0 +1,123 @@
+"""The TCU's data identifiers (DIDs): one table, used by the server to answer 0x22/0x2E, by
+the tester's codecs and in docs/diagnostics.md. Every value is big-endian; physical value
+= raw x scale."""
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass
+from importlib import metadata
+
+from ..phases import ControllerKind, ShiftPhase
+
+__all__ = ["Did", "DIDS", "BY_ID", "CAL_DIDS", "SNAPSHOT_DIDS", "IDENTIFICATION", "did_table_markdown"]
+
+
+@dataclass(frozen=True)
+class Did:
+    did: int
+    name: str
+    fmt: str  # struct format of the raw value ('>h', '>f', ...) or 'ascii:N' (N characters)
+    scale: float = 1.0
+    unit: str = ""
+    kind: str = "live"  # 'ident' | 'live' | 'cal' (writable with 0x2E)
+    cal_key: str | None = None  # 'section.field' of the calibration, for 'cal'
+    lo: float = -math.inf  # the range a write must fall in (cal)
+    hi: float = math.inf
+    choices: tuple[str, ...] = ()  # enumerated values, index = raw
+
+    @property
+    def size(self) -> int:
+        return int(self.fmt.split(":")[1]) if self.fmt.startswith("ascii:") else struct.calcsize(self.fmt)
+
+    def encode(self, value) -> bytes:
+        """The raw bytes of a physical value (clamped into the raw range, never raising for a
+        live value that ran outside it: a diagnostic read must not fail on a wild value)."""
+        if self.fmt.startswith("ascii:"):
+            return str(value).encode("ascii", "replace")[: self.size].ljust(self.size, b" ")
+        if self.fmt.endswith("f"):
+            return struct.pack(self.fmt, float(value))
+        raw = 0 if value != value else round(float(value) / self.scale)
+        bits = 8 * self.size
+        lo, hi = (-(1 << (bits - 1)), (1 << (bits - 1)) - 1) if self.fmt[-1].islower() else (0, (1 << bits) - 1)
+        return struct.pack(self.fmt, min(max(raw, lo), hi))
+
+    def decode(self, data: bytes):
+        if len(data) != self.size:
+            raise ValueError(f"DID 0x{self.did:04X} {self.name}: expected {self.size} bytes, got {len(data)}")
+        if self.fmt.startswith("ascii:"):
+            return data.decode("ascii", "replace").rstrip()
+        (raw,) = struct.unpack(self.fmt, data)
+        if self.choices:
+            return self.choices[raw] if raw < len(self.choices) else raw
+        return float(raw) if self.fmt.endswith("f") else raw * self.scale if self.scale != 1.0 else raw
+
+
+@dataclass(frozen=True)
+class Identification:
+    vin: str = "WTCUHIL0000000001"  # 17 characters (ISO 3779)
+    serial_number: str = "TCUHIL-000001"
+    software_version: str = ""
+
+    def value(self, name: str) -> str:
+        if name == "software_version":
+            return self.software_version or _package_version()
+        return getattr(self, name)
+
+
+def _package_version() -> str:
+    try:
+        return metadata.version("tcu-hil")
+    except metadata.PackageNotFoundError:
+        return "unknown"
+
+
+IDENTIFICATION = Identification()
+_PHASES = tuple(p.name.lower() for p in sorted(ShiftPhase, key=int))
+_KINDS = tuple(k.name.lower().replace("_", "-") for k in sorted(ControllerKind, key=int))
+_SESSIONS = ("none", "default", "programming", "extended")
+
+DIDS: tuple[Did, ...] = (
+    Did(0xF190, "vin", "ascii:17", kind="ident"),
+    Did(0xF18C, "serial_number", "ascii:16", kind="ident"),
+    Did(0xF195, "software_version", "ascii:8", kind="ident"),
+    Did(0xF186, "active_session", ">B", kind="ident", choices=_SESSIONS),
+    Did(0x0100, "sim_time", ">I", 0.001, "s"),
+    Did(0x0101, "current_gear", ">B"),
+    Did(0x0102, "target_gear", ">B"),
+    Did(0x0103, "shift_phase", ">B", choices=_PHASES),
+    Did(0x0104, "turbine_speed", ">h", 0.1, "rad/s"),
+    Did(0x0105, "clutch_b_slip", ">h", 0.1, "rad/s"),
+    Did(0x0106, "pressure_b_est", ">h", 0.1, "kPa"),
+    Did(0x0107, "integral_state", ">f", 1.0, "rad"),
+    Did(0x0108, "loop_overruns", ">I"),
+    Did(0x0109, "controller_kind", ">B", choices=_KINDS),
+    Did(0x010A, "output_speed", ">h", 0.1, "rad/s"),
+    Did(0x010B, "engine_speed", ">h", 0.1, "rad/s"),
+    Did(0x0110, "calibration_pending", ">B"),
+    Did(0x0111, "calibration_applied_at", ">I", 0.001, "s"),
+    Did(0x0200, "kappa1", ">f", 1.0, "1/s", "cal", "slip_controller.kappa1_per_s", 1.0, 500.0),
+    Did(0x0201, "kappa2", ">f", 1.0, "1/s", "cal", "slip_controller.kappa2_per_s", 1.0, 2000.0),
+    Did(0x0202, "h", ">f", 1.0, "1/s^2", "cal", "slip_controller.h_per_s2", 0.0, 20000.0),
+    Did(0x0203, "kappa1_without_integral", ">f", 1.0, "1/s", "cal",
+        "slip_controller.kappa1_without_integral_per_s", 1.0, 500.0),
+    Did(0x0204, "tau2", ">f", 1.0, "s", "cal", "slip_controller.tau2_s", 0.0005, 0.1),
+    Did(0x0205, "observer_l1", ">f", 1.0, "", "cal", "observer.l1", -100000.0, -1.0),
+    Did(0x0206, "observer_l2", ">f", 1.0, "", "cal", "observer.l2", -100000.0, -1.0),
+)
+BY_ID = {d.did: d for d in DIDS}
+BY_NAME = {d.name: d for d in DIDS}
+CAL_DIDS = tuple(d for d in DIDS if d.kind == "cal")
+# the freeze frame taken at a DTC's first failure (record 1 of 0x19 0x04), as these DIDs
+SNAPSHOT_DIDS = tuple(BY_NAME[n] for n in ("sim_time", "turbine_speed", "clutch_b_slip", "output_speed",
+                                           "engine_speed", "current_gear", "shift_phase"))
+
+
+def did_table_markdown() -> str:
+    """The DID table of docs/diagnostics.md (a test checks that the doc has it)."""
+    rows = ["| DID | name | kind | bytes | raw | scale | unit | write range |", "|---|---|---|---|---|---|---|---|"]
+    for d in DIDS:
+        rng = f"{d.lo:g} .. {d.hi:g}" if d.kind == "cal" else ""
+        raw = d.fmt if not d.choices else d.fmt + " " + "/".join(f"{i}={c}" for i, c in enumerate(d.choices))
+        rows.append(f"| 0x{d.did:04X} | {d.name} | {d.kind} | {d.size} | `{raw}` | {d.scale:g} | {d.unit} | {rng} |")
+    return "\n".join(rows)

@@ -1,0 +1,115 @@
+"""The node's state as the UDS server sees it: live DIDs, the freeze frame, the conditions of
+the routine and the resets, and the monitors that drive the DTC memory. Reads the logic's
+input and output rows (tcu.core.INPUT_FIELDS / OUTPUT_FIELDS) and the receive path's
+counters; writes nothing."""
+from __future__ import annotations
+
+from dbc.messages import POWERTRAIN, SAMPLE_S, SPEEDS
+
+from .. import core
+from ..phases import ControllerKind, ShiftPhase
+
+_I, _O = core.I, core.O
+_IDLE, _FAULT = int(ShiftPhase.IDLE), int(ShiftPhase.FAULT)
+_NOT_SHIFTING = (_IDLE, _FAULT)
+_ABORTS = (int(ShiftPhase.ABORT_RAMP), int(ShiftPhase.ABORT_RETURN))
+
+
+class LiveData:
+    def __init__(self, node) -> None:
+        self.node = node  # tcu.node.TcuNode
+        self._inp, self._out = node.logic.inp[0], node.logic.out[0]
+        self._values = {
+            "sim_time": lambda: self.node.k_next * SAMPLE_S if self.node.k_next else 0.0,
+            "current_gear": lambda: self._out[_O.current_gear], "target_gear": lambda: self._out[_O.target_gear],
+            "shift_phase": lambda: self._out[_O.shift_phase], "turbine_speed": lambda: self._inp[_I.turbine_speed_rad_s],
+            "clutch_b_slip": lambda: self._inp[_I.clutch_b_slip_rad_s],
+            "pressure_b_est": lambda: self._out[_O.pressure_b_est_kpa],
+            "integral_state": lambda: self._out[_O.integral_state],
+            "loop_overruns": lambda: self.node.loop_overruns, "controller_kind": lambda: int(self.node.kind),
+            "output_speed": lambda: self._inp[_I.output_speed_rad_s],
+            "engine_speed": lambda: self._inp[_I.engine_speed_rad_s],
+        }
+
+    def value(self, name: str):
+        return self._values[name]()
+
+    def freeze_frame(self) -> dict:
+        from .dids import SNAPSHOT_DIDS
+        return {d.name: float(self.value(d.name)) for d in SNAPSHOT_DIDS}
+
+    # conditions
+    @property
+    def phase_idle(self) -> bool:
+        return int(self._out[_O.shift_phase]) == _IDLE
+
+    @property
+    def not_shifting(self) -> bool:
+        return int(self._out[_O.shift_phase]) in _NOT_SHIFTING
+
+    @property
+    def gear(self) -> int:
+        return int(self._out[_O.current_gear])
+
+    @property
+    def output_speed(self) -> float:
+        return float(self._inp[_I.output_speed_rad_s])
+
+    @property
+    def turbine_speed(self) -> float:
+        return float(self._inp[_I.turbine_speed_rad_s])
+
+    @property
+    def engine_speed(self) -> float:
+        return float(self._inp[_I.engine_speed_rad_s])
+
+    @property
+    def throttle(self) -> float:
+        return float(self._inp[_I.throttle_pct])
+
+    @property
+    def speeds_valid(self) -> bool:
+        return bool(self._inp[_I.speeds_valid])
+
+
+class Monitors:
+    """The tests behind the DTCs, evaluated every ``period`` steps (docs/diagnostics.md):
+    timeouts as the receive path judges them, rejected frames since the last evaluation, the
+    shift's outcome, and (sf only) the truth's timeout."""
+
+    def __init__(self, node, memory, live: LiveData) -> None:
+        self.node, self.memory, self.live = node, memory, live
+        self._rejected = {SPEEDS: 0, POWERTRAIN: 0}
+        self._malformed = 0
+        self._shift_judged = False
+
+    def _rejected_since(self, name: str) -> bool:
+        c = self.node.io.counters
+        n = c.e2e_rejected[name] + c.out_of_range[name]
+        new, self._rejected[name] = n > self._rejected[name], n
+        return new
+
+    def evaluate(self, now_s: float) -> None:
+        io, mem, ff = self.node.io, self.memory, self.live.freeze_frame
+        nio = io.io
+        mem.report("speeds_timeout", nio.timed_out(SPEEDS, now_s), ff)
+        mal = nio.codec.malformed_frames
+        bad_speeds = self._rejected_since(SPEEDS) | (mal > self._malformed)
+        self._malformed = mal
+        mem.report("speeds_invalid", bad_speeds, ff)
+        mem.report("powertrain_timeout", nio.timed_out(POWERTRAIN, now_s), ff)
+        mem.report("powertrain_invalid", self._rejected_since(POWERTRAIN), ff)
+        if self.node.kind is ControllerKind.SF:
+            mem.report("truth_timeout", io._truth_timed_out, ff)
+        out = self.live._out
+        phase = int(out[_O.shift_phase])
+        if phase in _ABORTS or out[_O.shift_aborted]:
+            if not self._shift_judged:
+                mem.report("shift_aborted", True, ff)
+                self._shift_judged = True
+        elif phase == _IDLE and int(out[_O.current_gear]) == 2:
+            if not self._shift_judged:
+                mem.report("shift_aborted", False, ff)
+                self._shift_judged = True
+        elif phase != _IDLE:
+            self._shift_judged = False  # a shift in progress: judged at its end

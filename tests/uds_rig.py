@@ -1,0 +1,124 @@
+"""An in-memory lockstep rig for the diagnostics tests: the compiled plant, the TCU node with
+its UDS server, and a tester's ISO-TP stack (can-isotp), connected by lists of frames, in one
+thread and on simulated time (no bus, no clock, no sleep). The frames and the step order
+are those of the lockstep processes: the TCU steps on step k's frames, the plant applies the
+command of the TCU's step k-1."""
+from __future__ import annotations
+
+import dataclasses
+import random
+from collections import deque
+
+import isotp
+from udsoncan import Response
+
+from dbc.messages import SAMPLE_S
+from plant_emulator.can_io import PlantCanIO
+from plant_emulator.plant import Plant
+from plant_emulator.scenario import load_scenario
+from tcu.calibration import load_calibration
+from tcu.node import TcuNode
+
+T = SAMPLE_S
+
+
+class Rig:
+    def __init__(self, scenario="nominal", controller="ofb-int", *, cal=None, nvm=None, launch_delay_s=None,
+                 diagnostics=True, padding=None, seed=1):
+        params = load_scenario(scenario)
+        if launch_delay_s is not None:
+            params = dataclasses.replace(params, driver=dataclasses.replace(params.driver,
+                                                                            launch_delay_s=launch_delay_s))
+        self.plant = Plant(params)
+        self.pio = PlantCanIO(start_s=0.0)
+        self.node = TcuNode(cal or load_calibration(), controller, mode="lockstep", max_duration_s=12.0,
+                            after_shift_s=0.3, diagnostics=diagnostics, nvm_path=nvm, diag_rng=random.Random(seed))
+        self.to_tester: deque = deque()
+        tp = {"tx_padding": padding, "tx_data_min_length": 8 if padding is not None else None, "blocking_send": False}
+        self.tester = isotp.TransportLayerLogic(
+            rxfn=lambda timeout: self.to_tester.popleft() if self.to_tester else None, txfn=self._tester_tx,
+            address=isotp.Address(isotp.AddressingMode.Normal_11bits, txid=0x7E1, rxid=0x7E9), params=tp)
+        self.functional = isotp.TransportLayerLogic(
+            rxfn=lambda timeout: None, txfn=self._tester_tx,
+            address=isotp.Address(isotp.AddressingMode.Normal_11bits, txid=0x7DF, rxid=0x7E9), params=tp)
+        self.sent_by_tcu = []
+        self.k = 0
+        self.running = True
+        self.prev_cmd = None
+        for f in self.node.power_on_frames():
+            self.pio.receive(f, 0.0)
+        self._plant_frames(0)
+
+    def _tester_tx(self, msg):
+        import can
+        self.node.receive(can.Message(arbitration_id=msg.arbitration_id, data=bytes(msg.data),
+                                      is_extended_id=False), self.k * T)
+
+    def _plant_frames(self, k):
+        cmd, deen = self.pio.command(k * T)
+        self._pending = list(self.pio.frames(self.plant.outputs() if k == 0 else self.plant.y, k, deen))
+
+    def step(self) -> bool:
+        """One 1 ms step of both nodes, then the diagnostic work and the tester's stack."""
+        if not self.running:
+            return False
+        node, k = self.node, self.k
+        steps = []
+        for f in self._pending:
+            steps += list(node.lockstep_steps(f))
+        for s in steps:
+            if not node.compute(s, s * T):
+                self.running = False
+                return False
+            for g in node.frames(s, s * T):
+                self.pio.receive(g, (k + 1) * T)
+        cmd, deen = self.pio.command((k + 1) * T)
+        applied = self.prev_cmd if self.prev_cmd is not None else cmd
+        self.prev_cmd = cmd
+        self.plant.step_raw(applied.valve_a_current_a, applied.valve_b_current_a, T)
+        self.k = k + 1
+        self._pending = list(self.pio.frames(self.plant.y, self.k, deen))
+        self.service()
+        return True
+
+    def service(self):
+        """The TCU's diagnostic work (bounded, as its idle time would do) and the tester's stack."""
+        for _ in range(64):
+            if not self.node.diag_work(self._tcu_sent, self.k * T):
+                break
+        self.tester.process()
+        self.functional.process()
+
+    def _tcu_sent(self, frame):
+        self.sent_by_tcu.append(frame)
+        self.to_tester.append(isotp.CanMessage(arbitration_id=frame.arbitration_id, data=bytes(frame.data),
+                                               dlc=frame.dlc, extended_id=False))
+
+    def run_until(self, t_s: float) -> None:
+        while self.k * T < t_s and self.step():
+            pass
+
+    def request(self, payload: bytes, *, functional=False, max_steps=3000) -> bytes | None:
+        """Send one request; step until its final response (skipping 0x78 pending); None if none."""
+        stack = self.functional if functional else self.tester
+        stack.send(bytes(payload))
+        stack.process()
+        for _ in range(max_steps):
+            self.service()
+            resp = self.tester.recv()
+            if resp is not None:
+                resp = bytes(resp)
+                if len(resp) == 3 and resp[0] == 0x7F and resp[2] == 0x78:
+                    continue
+                return resp
+            if not self.step():
+                break
+        return None
+
+    def response(self, service, payload: bytes, **kw) -> Response:
+        """udsoncan's own interpretation of the response to a request made by its service class."""
+        raw = self.request(payload, **kw)
+        assert raw is not None, f"no response to {payload.hex()}"
+        resp = Response.from_payload(raw)
+        assert resp.valid, raw.hex()
+        return resp
