@@ -98,6 +98,12 @@ def add_run_arguments(p):
                    help="start a killed node again at SimTime T (realtime only)")
     p.add_argument("--after-kill", type=float, default=0.5,
                    help="a killed TCU not restarted: end the run this long after the kill (s)")
+    p.add_argument("--diag", type=Path, metavar="SCRIPT",
+                   help="run a tester script beside the run (tcu-hil diag commands, one per line, and "
+                        "'wait T'; docs/diagnostics.md); its results go into summary.json")
+    p.add_argument("--nvm", type=Path, metavar="FILE",
+                   help="the TCU's DTC memory (default: OUT/dtc_memory.json, kept from run to run as an "
+                        "ECU keeps it from one ignition cycle to the next)")
     p.add_argument("--inside-netns", action="store_true", help=argparse_suppress())
     add_bus_arguments(p)
 
@@ -136,6 +142,9 @@ def _self_argv(args) -> list[str]:
              "--after-shift", str(args.after_shift), "--inside-netns"]
     if args.calibration:
         argv += ["--calibration", str(Path(args.calibration).resolve())]
+    for opt in ("diag", "nvm"):
+        if getattr(args, opt, None):
+            argv += [f"--{opt}", str(Path(getattr(args, opt)).resolve())]
     for flag in ("no_plots", "no_rt"):
         if getattr(args, flag):
             argv.append("--" + flag.replace("_", "-"))
@@ -190,6 +199,13 @@ def _validate(args) -> None:
     args.kill_specs = [parse_kill(t, "kill") for t in getattr(args, "kill", None) or ()] + \
         [parse_kill(t, "restart") for t in getattr(args, "restart", None) or ()]
     check_kills(args.kill_specs, args.mode)
+    if getattr(args, "diag", None) is not None:
+        from .diag_commands import parse_script
+        try:
+            text = Path(args.diag).read_text(encoding="utf-8")
+        except OSError as exc:
+            raise ValueError(f"--diag {args.diag}: cannot read: {exc.strerror or exc}") from None
+        parse_script(text, str(args.diag))
 
 
 def _run_in_netns(args, env) -> int:
@@ -310,8 +326,8 @@ class HilRun:
             if name == "tcu" and name not in self.restarts:
                 self.end_at = time.monotonic() + max(self.args.after_kill, 0.0)
             return
-        if name == "tcu" and p.returncode == 0:
-            return  # the normal end of the run
+        if name in ("tcu", "tester") and p.returncode == 0:
+            return  # the normal end of the run; a tester whose script is done
         raise ProcessFailed(f"{name} exited early with code {p.returncode}: {self._tail(name)}")
 
     def _node(self, name: str, module: str, argv: list[str], fault_argv: list[str]) -> tuple[str, list[str]]:
@@ -371,6 +387,9 @@ class HilRun:
                              *(x for k in kill_specs for x in (f"--{k.action}", k.text)),
                              "--pid-dir", str(work), "--restart-dir", str(work),
                              "--events", str(nodes / "injector.json"), *([] if lock or a.no_rt else ["--rt"])])
+            if a.diag is not None:
+                self._spawn("tester", "hil_scripts.diag_script",
+                            [str(Path(a.diag).resolve()), "--out", str(nodes / "diag.jsonl"), *start_timeout])
             plant_max_s = plant_max_duration_s(a.max_duration, self.restarts.get("tcu"))
             self._spawn("plant", *self._node("plant", "plant_emulator.runner", [
                 "--scenario", str(a.scenario), "--mode", a.mode, "--log", str(nodes / "plant.npz"),
@@ -381,7 +400,8 @@ class HilRun:
             self._spawn("tcu", *self._node("tcu", "tcu.runner", [
                 "--controller", a.controller, "--mode", a.mode, "--log", str(nodes / "tcu.npz"),
                 "--stats", str(nodes / "tcu.json"), "--max-duration", str(a.max_duration),
-                "--after-shift", str(a.after_shift), "--go-file", str(go), *start_timeout, *cal, *rt], fault_argv))
+                "--after-shift", str(a.after_shift), "--go-file", str(go), *start_timeout, *cal, *rt,
+                "--nvm", str(Path(a.nvm) if a.nvm else out / "dtc_memory.json")], fault_argv))
             for name in list(self.procs):
                 self._wait_ready(name)
             go.touch()
@@ -394,7 +414,7 @@ class HilRun:
                         self._spawn(node, module, argv, log_name=f"{node}.restart")
                         self._wait_ready(node)
                         print(f"tcu-hil run: {node} restarted as planned ({self.restarts[node].text})", flush=True)
-                for name in ("tcu", "plant", "recorder", "injector"):
+                for name in ("tcu", "plant", "recorder", "injector", "tester"):
                     self._watch(name)
                 if self.procs["tcu"].poll() == 0:
                     break
@@ -409,7 +429,7 @@ class HilRun:
         finally:
             signal.signal(signal.SIGINT, signal.SIG_IGN)  # finish the clean-up even on a second Ctrl-C
             try:
-                for name in ("injector", "tcu", "plant"):
+                for name in ("tester", "injector", "tcu", "plant"):
                     rcs[name] = None if self._expected_dead(name) else self._stop(name)
                 time.sleep(0.2)
                 rcs["recorder"] = self._stop("recorder")
@@ -540,6 +560,10 @@ def build_summary(out: Path, a, bus_desc: str, wall_s: float, *, killed=(), rest
     summary["mode"] = a.mode
     summary["shift_completed"] = bool(summary["shift_completed"] and tstats.get("shift_completed"))
     summary["calibration"] = tstats.get("calibration")
+    if tstats.get("diagnostics") is not None:
+        summary["diagnostics"] = tstats["diagnostics"]
+    if (nodes / "diag.jsonl").exists():
+        summary["diag_script"] = [json.loads(ln) for ln in (nodes / "diag.jsonl").read_text().splitlines() if ln]
     summary["wall_time_s"] = round(wall_s, 3)
     summary["bus"] = bus_desc
     loop = dict(tstats.get("loop", {}))
@@ -634,6 +658,13 @@ def print_summary(s: dict, out: Path) -> None:
     print(f"  E2E rejected frames   {rej}")
     if s.get("metrics_unavailable"):
         print(f"  metrics               unavailable: {s['metrics_unavailable']}")
+    dg = s.get("diagnostics") or {}
+    if dg.get("requests") or dg.get("dtcs"):
+        print(f"  diagnostics           {dg.get('requests')} requests ({dg.get('negative_responses')} negative); "
+              f"DTCs {dg.get('dtcs') or 'none'}")
+    for r in s.get("diag_script") or []:
+        from .diag_commands import format_result
+        print(f"  diag line {r.get('line')}: " + format_result(r).replace("\n", "\n    "))
     for f in s.get("faults", [])[:20]:
         rec = "-" if f.get("recovered_s") is None else f"{f['recovered_s']:.3f}"
         first = "-" if f.get("first_detected_s") is None else f"{f['first_detected_s']:.3f}"

@@ -23,7 +23,7 @@ import sys
 import time
 from pathlib import Path
 
-from dbc.messages import SAMPLE_S
+from dbc.messages import DIAG_FUNCTIONAL, DIAG_PHYSICAL, SAMPLE_S
 from dbc.node.hardening import GcWatch, allowed_cpu, harden
 from dbc.node.io import Drain, IdleWork, recv_soon
 from dbc.node.loop import LoopStats, RtLoop, RunningClock
@@ -39,6 +39,14 @@ from .phases import ControllerKind
 PROG = "tcu"
 # lockstep: the plant answers within a step; poll this long before blocking (dbc.node.io.recv_soon)
 LOCKSTEP_SPIN_S = 0.002
+# lockstep: diagnostic work items after each step (a frame sent, a request answered, ...)
+DIAG_ITEMS_PER_STEP = 16
+
+
+def nvm_path(args) -> Path:
+    if args.nvm is not None:
+        return args.nvm
+    return (args.stats.parent if args.stats else Path.cwd()) / "dtc_memory.json"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -55,6 +63,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sample-wait-us", type=float, default=300.0,
                    help="realtime: when the tick finds no new PLANT_Speeds, wait this long for it (default "
                         "300 us; once per gap: a plant that stopped costs one waited tick)")
+    p.add_argument("--nvm", type=Path,
+                   help="the DTC memory's file (default: dtc_memory.json beside --stats, else in the current "
+                        "directory); it survives a restart of the TCU")
     add_node_arguments(p, max_duration_s=12.0, default_cpu="the last one",
                        start_help="give up if no PLANT_Speeds within this (s)")
     return p
@@ -64,12 +75,20 @@ class TcuProcess:
     def __init__(self, args, bus, cal) -> None:
         self.args, self.bus = args, bus
         self.node = TcuNode(cal, args.controller, mode=args.mode, timeout_periods=args.timeout_periods,
-                            max_duration_s=args.max_duration, after_shift_s=args.after_shift)
+                            max_duration_s=args.max_duration, after_shift_s=args.after_shift,
+                            diagnostics=True, nvm_path=nvm_path(args))
         self.stats = LoopStats(self.node.n_max + 1000)
         self.flag = StopFlag()
         self.gc = None  # GcWatch, from the power-on
         self.sample_waits = self.sample_waits_found = 0  # realtime: ticks that waited for a late sample
         self._tmax_ns = 0
+
+    def diag_work(self, budget: int = DIAG_ITEMS_PER_STEP) -> None:
+        """Lockstep: the diagnostic work after a step, bounded (as the idle time bounds it)."""
+        node, send = self.node, self.bus.send
+        for _ in range(budget):
+            if not node.diag_work(send, node.k_next * SAMPLE_S):
+                return
 
     def send(self, frames) -> None:
         for f in frames:
@@ -104,6 +123,7 @@ class TcuProcess:
                 node.note("cmd_wall_s", cmd_wall)
                 dt = time.perf_counter_ns() - t0
                 self.stats.compute.add(dt)
+                self.diag_work()
         self.node.end_reason = f"signal {self.flag.signal}"
 
     # --- realtime -----------------------------------------------------------------------
@@ -149,7 +169,10 @@ class TcuProcess:
         # The tick sends the command; this step's review frames (TCU_Debug, TCU_Status) go
         # out in the idle time right after it, so that they never delay the command or the
         # next tick.
-        idle = IdleWork(bus, drain, receive_now)
+        # ... and the diagnostics (ISO-TP, the UDS server) take what idle time is left after
+        # those and the received frames, one item at a time (tcu.diag.diagnostics)
+        send, k_now = bus.send, lambda: node.k_next * SAMPLE_S
+        idle = IdleWork(bus, drain, receive_now, extra=lambda: node.diag_work(send, k_now()))
         going = True
         while not self.flag.stop:
             k = loop.wait(idle, drain.fd)
@@ -187,6 +210,7 @@ class TcuProcess:
                 last_step = st
             if ts:  # sensor age at use: PLANT_Speeds' kernel receive time -> the logic step
                 self.stats.sensor_age.add(int((time.time() - ts) * 1e9))
+            node.loop_overruns = loop.stats.overruns
             going = node.compute(k, now)
             t2 = pc()
             if going:
@@ -237,7 +261,8 @@ def _main(args, wrap_bus) -> int:
     check_node_arguments(args)
     cal = load_calibration(args.calibration)
     core.warm_up()  # compiled (or loaded from the cache) before the bus opens: never in a tick
-    bus, desc = open_node_bus(args, "TCU", tcu_receives(ControllerKind.parse(args.controller)), wrap_bus)
+    receives = tcu_receives(ControllerKind.parse(args.controller)) + (DIAG_PHYSICAL, DIAG_FUNCTIONAL)
+    bus, desc = open_node_bus(args, "TCU", receives, wrap_bus)
     print(f"{PROG}: bus {desc}; controller {args.controller}; mode {args.mode}", file=sys.stderr, flush=True)
     tcu = TcuProcess(args, bus, cal)
     rt = {}
@@ -255,6 +280,8 @@ def _main(args, wrap_bus) -> int:
         else:
             tcu.node.end_reason = f"signal {tcu.flag.signal}"
     finally:
+        if tcu.node.diag is not None:
+            tcu.node.diag.close()  # the DTC memory's last state to its file
         write_outputs(PROG, args, tcu.node.log, tcu.report(rt))
         bus.shutdown()
     print(f"{PROG}: end: {tcu.node.end_reason}; shift completed: {tcu.node.shift_completed}",

@@ -229,11 +229,12 @@ class IdleWork:
     """A realtime node's work between its loop's sleep slices (``RtLoop.wait(idle)``), one item
     per call: a frame the tick left to send (``defer``: the step's review frames, which a
     control loop sends after its command, as an ECU's lower-priority task would), else one
-    received frame for ``handle``. ``flush()`` at the start of a tick sends what the idle time
-    had no room for."""
+    received frame for ``handle``, else one item of ``extra()`` (work of the lowest priority,
+    e.g. diagnostics; it returns whether it did something). ``flush()`` at the start of a tick
+    sends what the idle time had no room for."""
 
-    def __init__(self, bus: can.BusABC, drain_: Drain, handle) -> None:
-        self.bus, self.drain, self.handle = bus, drain_, handle
+    def __init__(self, bus: can.BusABC, drain_: Drain, handle, extra=None) -> None:
+        self.bus, self.drain, self.handle, self.extra = bus, drain_, handle, extra
         self.pending = iter(())
 
     def defer(self, frames) -> None:
@@ -248,4 +249,6 @@ class IdleWork:
         if f is not None:
             self.bus.send(f)
             return 1
-        return self.drain.one(self.handle)
+        if self.drain.one(self.handle):
+            return 1
+        return self.extra() if self.extra is not None else 0

@@ -1,0 +1,142 @@
+"""The tester's commands, as ``tcu-hil diag`` offers them and as a ``--diag`` script lists
+them (one per line): each runs on a udsoncan Client and returns its result as data."""
+from __future__ import annotations
+
+import argparse
+import shlex
+import time
+
+from udsoncan.services import DiagnosticSessionControl as DSC, ECUReset as ER
+
+from tcu.diag.routine import RESULT_NAMES, ROUTINE_ID
+
+from .tester import BY_NAME_BY_ID, NegativeResponse, did_of, nrc_or_none, read_dtcs
+
+SESSIONS = {"default": DSC.Session.defaultSession, "programming": DSC.Session.programmingSession,
+            "extended": DSC.Session.extendedDiagnosticSession}
+RESETS = {"hard": ER.ResetType.hardReset, "soft": ER.ResetType.softReset}
+
+
+def add_commands(sub) -> None:
+    p = sub.add_parser("dtc", help="read the DTCs with their freeze frames (0x19 0x02, 0x04)")
+    p.add_argument("--mask", type=lambda x: int(x, 0), default=0x2F,
+                   help="status mask (default 0x2F: failed now, this cycle, pending, confirmed or since the "
+                        "last clear; 0xFF also lists DTCs whose tests have not run)")
+    sub.add_parser("clear", help="clear all DTCs (0x14 0xFFFFFF)")
+    p = sub.add_parser("read", help="read DIDs by name or number (0x22)")
+    p.add_argument("dids", nargs="+", metavar="DID")
+    p = sub.add_parser("write", help="write a calibration DID (extended session, unlocked first) (0x2E)")
+    p.add_argument("did", metavar="DID")
+    p.add_argument("value", type=float)
+    p.add_argument("--no-unlock", action="store_true", help="enter the extended session but do not unlock (the TCU must refuse: 0x33)")
+    p = sub.add_parser("session", help="change the diagnostic session (0x10)")
+    p.add_argument("name", choices=sorted(SESSIONS))
+    p = sub.add_parser("reset", help="ECUReset (0x11)")
+    p.add_argument("kind", choices=sorted(RESETS))
+    sub.add_parser("unlock", help="SecurityAccess level 1 (0x27), in the extended session")
+    sub.add_parser("routine", help=f"run routine 0x{ROUTINE_ID:04X}, the neutral idle check (0x31)")
+    p = sub.add_parser("wait", help="script only: wait until the TCU's SimTime (DID 0x0100) reaches T s")
+    p.add_argument("t_s", type=float)
+
+
+def script_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="diag script", add_help=False, exit_on_error=False)
+    add_commands(p.add_subparsers(dest="cmd", required=True))
+    return p
+
+
+def parse_script(text: str, source: str) -> list[tuple[int, argparse.Namespace]]:
+    """The script's commands (line number, args); a bad line is one error naming it."""
+    p = script_parser()
+    out = []
+    for n, line in enumerate(text.splitlines(), 1):
+        words = shlex.split(line, comments=True)
+        if not words:
+            continue
+        try:
+            out.append((n, p.parse_args(words)))
+        except (argparse.ArgumentError, SystemExit) as exc:
+            raise ValueError(f"diag script {source} line {n}: expected a tcu-hil diag command "
+                             f"(dtc, clear, read, write, session, reset, unlock, routine, wait), got {line.strip()!r}"
+                             + (f": {exc}" if isinstance(exc, argparse.ArgumentError) else "")) from None
+    return out
+
+
+def execute(client, args) -> dict:
+    """Run one command; {'command', 'ok', 'nrc' or results, 'ms'}."""
+    t0 = time.perf_counter()
+    res = {"command": args.cmd}
+    try:
+        res.update(_run(client, args))
+        res.setdefault("ok", True)
+    except NegativeResponse as exc:
+        res.update(ok=False, nrc=exc.code, error=str(exc))
+    res["ms"] = round((time.perf_counter() - t0) * 1000, 1)
+    return res
+
+
+def _positive(resp, what):
+    if resp is None or not resp.positive:
+        raise NegativeResponse(what, resp)
+    return resp
+
+
+def unlock(client) -> None:
+    _positive(client.change_session(SESSIONS["extended"]), "DiagnosticSessionControl extended")
+    _positive(client.unlock_security_access(1), "SecurityAccess")
+
+
+def _run(client, a) -> dict:
+    if a.cmd == "dtc":
+        return {"dtcs": read_dtcs(client, a.mask)}
+    if a.cmd == "clear":
+        _positive(client.clear_dtc(0xFFFFFF), "ClearDiagnosticInformation")
+        return {}
+    if a.cmd == "read":
+        dids = [did_of(x) for x in a.dids]
+        resp = _positive(client.read_data_by_identifier([d.did for d in dids]), "ReadDataByIdentifier")
+        return {"values": {BY_NAME_BY_ID[k]: v for k, v in resp.service_data.values.items()}}
+    if a.cmd == "write":
+        d = did_of(a.did)
+        if a.no_unlock:
+            _positive(client.change_session(SESSIONS["extended"]), "DiagnosticSessionControl extended")
+        else:
+            unlock(client)
+        resp = client.write_data_by_identifier(d.did, a.value)
+        _positive(resp, f"WriteDataByIdentifier {d.name}")
+        return {"did": d.name, "value": a.value}
+    if a.cmd == "session":
+        resp = _positive(client.change_session(SESSIONS[a.name]), f"DiagnosticSessionControl {a.name}")
+        return {"session": a.name, "p2_ms": resp.service_data.p2_server_max * 1000
+                if resp.service_data.p2_server_max is not None else None}
+    if a.cmd == "reset":
+        _positive(client.ecu_reset(RESETS[a.kind]), f"ECUReset {a.kind}")
+        return {"reset": a.kind}
+    if a.cmd == "unlock":
+        unlock(client)
+        return {}
+    if a.cmd == "routine":
+        _positive(client.change_session(SESSIONS["extended"]), "DiagnosticSessionControl extended")
+        resp = _positive(client.start_routine(ROUTINE_ID), "RoutineControl start")
+        raw = bytes(resp.service_data.routine_status_record or b"")
+        status = RESULT_NAMES[raw[0]] if raw and raw[0] < len(RESULT_NAMES) else None
+        return {"routine": f"0x{ROUTINE_ID:04X}", "result": status, "raw": raw.hex()}
+    if a.cmd == "wait":
+        while True:
+            resp = _positive(client.read_data_by_identifier([0x0100]), "ReadDataByIdentifier sim_time")
+            if resp.service_data.values[0x0100] >= a.t_s:
+                return {"sim_time_s": resp.service_data.values[0x0100]}
+            time.sleep(0.005)
+    raise ValueError(f"diag command {a.cmd!r}: unknown")
+
+
+def format_result(r: dict) -> str:
+    if not r.get("ok"):
+        return f"{r['command']}: {r.get('error')}"
+    if "dtcs" in r:
+        if not r["dtcs"]:
+            return "dtc: none"
+        return "\n".join(f"dtc: {e['code']} ({e['dtc']}) status 0x{e['status']:02X} {','.join(e['status_bits'])}; "
+                         f"{e['text']}; snapshot {e['snapshot']}" for e in r["dtcs"])
+    body = {k: v for k, v in r.items() if k not in ("command", "ok", "ms", "line", "wall_s")}
+    return f"{r['command']}: ok {body if body else ''}".rstrip()

@@ -1,0 +1,127 @@
+"""A UDS tester on the run's bus: udsoncan's Client over can-isotp's CanStack, configured
+from the TCU's DID table (tcu.diag.dids) and its documented seed/key. ``tcu-hil diag`` and
+``tcu-hil run --diag SCRIPT`` use it; so can any script (``open_tester``)."""
+from __future__ import annotations
+
+import struct
+from contextlib import contextmanager
+
+import isotp
+import udsoncan
+from udsoncan import DidCodec
+from udsoncan.client import Client
+from udsoncan.connections import PythonIsoTpConnection
+
+from dbc.bus import open_bus
+from tcu.diag.dids import BY_NAME, DIDS, Did
+from tcu.diag.dtc_memory import DTCS, j2012
+from tcu.diag.security import key_for_seed
+from tcu.diag.transport import PHYSICAL_REQUEST_ID, RESPONSE_ID
+
+__all__ = ["open_tester", "client_config", "did_of", "describe_status", "read_dtcs"]
+
+STATUS_BITS = ("testFailed", "testFailedThisOperationCycle", "pendingDTC", "confirmedDTC",
+               "testNotCompletedSinceLastClear", "testFailedSinceLastClear", "testNotCompletedThisOperationCycle",
+               "warningIndicatorRequested")
+
+
+class TableCodec(DidCodec):
+    def __init__(self, d: Did) -> None:
+        self.d = d
+
+    def encode(self, value) -> bytes:  # type: ignore[override]
+        return self.d.encode(value)
+
+    def decode(self, payload: bytes):  # type: ignore[override]
+        return self.d.decode(bytes(payload))
+
+    def __len__(self) -> int:
+        return self.d.size
+
+
+def client_config(request_timeout_s: float = 5.0) -> dict:
+    cfg = dict(udsoncan.configs.default_client_config)
+    cfg.update({
+        "data_identifiers": {d.did: TableCodec(d) for d in DIDS},
+        "security_algo": lambda level, seed, params=None: key_for_seed(bytes(seed)),
+        "dtc_snapshot_did_size": 2, "standard_version": 2013, "ignore_all_zero_dtc": True,
+        "request_timeout": request_timeout_s, "p2_timeout": 1.0, "p2_star_timeout": 5.0,
+        "exception_on_negative_response": False,
+    })
+    return cfg
+
+
+@contextmanager
+def open_tester(bus_options=None, *, request_timeout_s: float = 5.0, padding: int | None = 0xCC):
+    """A connected udsoncan Client (and its bus), closed on exit."""
+    bus, desc = open_bus(bus_options)
+    params = {"tx_padding": padding, "tx_data_min_length": 8 if padding is not None else None,
+              "blocking_send": False, "rx_flowcontrol_timeout": 1000, "rx_consecutive_frame_timeout": 1000}
+    stack = isotp.CanStack(bus, address=isotp.Address(isotp.AddressingMode.Normal_11bits, txid=PHYSICAL_REQUEST_ID,
+                                                      rxid=RESPONSE_ID), params=params)
+    conn = PythonIsoTpConnection(stack)
+    try:
+        with Client(conn, config=client_config(request_timeout_s)) as client:
+            yield client
+    finally:
+        bus.shutdown()
+
+
+def did_of(text: str) -> Did:
+    """A DID by name (kappa1) or number (0x0200)."""
+    from tcu.diag.dids import BY_ID
+    if text in BY_NAME:
+        return BY_NAME[text]
+    try:
+        d = BY_ID.get(int(text, 0))
+    except ValueError:
+        d = None
+    if d is None:
+        raise ValueError(f"DID {text!r}: expected a name or number of the TCU's DID table "
+                         f"({', '.join(x.name for x in DIDS)})")
+    return d
+
+
+def describe_status(status: int) -> list[str]:
+    return [name for i, name in enumerate(STATUS_BITS) if status & (1 << i)]
+
+
+def read_dtcs(client: Client, mask: int = 0xFF) -> list[dict]:
+    """The DTCs matching ``mask``, each with its status and its freeze frame (0x19 0x02, 0x04)."""
+    resp = client.get_dtc_by_status_mask(mask)
+    _check(resp, "ReadDTCInformation 0x02")
+    out = []
+    texts = {d.number: d.text for d in DTCS}
+    for dtc in resp.service_data.dtcs:
+        entry = {"dtc": f"0x{dtc.id:06X}", "code": j2012(dtc.id), "text": texts.get(dtc.id, ""),
+                 "status": dtc.status.get_byte_as_int(), "status_bits": describe_status(dtc.status.get_byte_as_int())}
+        snap = client.get_dtc_snapshot_by_dtc_number(dtc.id, record_number=0x01)
+        _check(snap, "ReadDTCInformation 0x04")
+        snaps = snap.service_data.dtcs[0].snapshots if snap.service_data.dtcs else []
+        entry["snapshot"] = {BY_NAME_BY_ID[s.did]: s.data for s in snaps}
+        out.append(entry)
+    return out
+
+
+BY_NAME_BY_ID = {d.did: d.name for d in DIDS}
+
+
+def _check(resp, what: str) -> None:
+    if resp is None or not resp.positive:
+        raise NegativeResponse(what, resp)
+
+
+class NegativeResponse(Exception):
+    def __init__(self, what: str, resp) -> None:
+        code = getattr(resp, "code", None)
+        name = getattr(resp, "code_name", "no response")
+        super().__init__(f"{what}: negative response 0x{code:02X} {name}" if code is not None else f"{what}: {name}")
+        self.code = code
+
+
+def nrc_or_none(resp) -> int | None:
+    return None if resp is not None and resp.positive else getattr(resp, "code", None)
+
+
+def pack_float(value: float) -> bytes:
+    return struct.pack(">f", value)
