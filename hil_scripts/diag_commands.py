@@ -122,8 +122,12 @@ def _run(client, a) -> dict:
         status = RESULT_NAMES[raw[0]] if raw and raw[0] < len(RESULT_NAMES) else None
         return {"routine": f"0x{ROUTINE_ID:04X}", "result": status, "raw": raw.hex()}
     if a.cmd == "wait":
-        while True:
-            resp = _positive(client.read_data_by_identifier([0x0100]), "ReadDataByIdentifier sim_time")
+        from udsoncan.exceptions import TimeoutException
+        while True:  # a TCU that does not answer (killed, restarting) is waited for too
+            try:
+                resp = _positive(client.read_data_by_identifier([0x0100]), "ReadDataByIdentifier sim_time")
+            except TimeoutException:
+                continue
             if resp.service_data.values[0x0100] >= a.t_s:
                 return {"sim_time_s": resp.service_data.values[0x0100]}
             time.sleep(0.005)

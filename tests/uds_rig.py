@@ -42,6 +42,7 @@ class Rig:
             rxfn=lambda timeout: None, txfn=self._tester_tx,
             address=isotp.Address(isotp.AddressingMode.Normal_11bits, txid=0x7DF, rxid=0x7E9), params=tp)
         self.sent_by_tcu = []
+        self.drop = None  # drop(frame, k) -> True: a plant frame of step k kept off the wire
         self.k = 0
         self.running = True
         self.prev_cmd = None
@@ -65,6 +66,8 @@ class Rig:
         node, k = self.node, self.k
         steps = []
         for f in self._pending:
+            if self.drop is not None and self.drop(f, k):
+                continue
             steps += list(node.lockstep_steps(f))
         for s in steps:
             if not node.compute(s, s * T):

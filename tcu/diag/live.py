@@ -20,7 +20,8 @@ class LiveData:
         self.node = node  # tcu.node.TcuNode
         self._inp, self._out = node.logic.inp[0], node.logic.out[0]
         self._values = {
-            "sim_time": lambda: self.node.k_next * SAMPLE_S if self.node.k_next else 0.0,
+            # the plant's time (its last PLANT_Time): the same across a restart of the TCU
+            "sim_time": lambda: max(self.node.io.latest.sim_step, 0) * SAMPLE_S,
             "current_gear": lambda: self._out[_O.current_gear], "target_gear": lambda: self._out[_O.target_gear],
             "shift_phase": lambda: self._out[_O.shift_phase], "turbine_speed": lambda: self._inp[_I.turbine_speed_rad_s],
             "clutch_b_slip": lambda: self._inp[_I.clutch_b_slip_rad_s],
