@@ -389,7 +389,8 @@ class HilRun:
                              "--events", str(nodes / "injector.json"), *([] if lock or a.no_rt else ["--rt"])])
             if a.diag is not None:
                 self._spawn("tester", "hil_scripts.diag_script",
-                            [str(Path(a.diag).resolve()), "--out", str(nodes / "diag.jsonl"), *start_timeout])
+                            [str(Path(a.diag).resolve()), "--out", str(nodes / "diag.jsonl"), *start_timeout,
+                             *([] if lock or a.no_rt else ["--rt"])])
             plant_max_s = plant_max_duration_s(a.max_duration, self.restarts.get("tcu"))
             self._spawn("plant", *self._node("plant", "plant_emulator.runner", [
                 "--scenario", str(a.scenario), "--mode", a.mode, "--log", str(nodes / "plant.npz"),

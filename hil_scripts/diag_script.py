@@ -25,6 +25,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, required=True, help="results, one JSON line per command")
     p.add_argument("--ready-file", type=Path)
     p.add_argument("--start-timeout", type=float, default=60.0, help="give up if the TCU does not answer within (s)")
+    p.add_argument("--rt", action="store_true",
+                   help="SCHED_FIFO priority 40 where permitted (beside a realtime run: the 1 ms nodes run at 80)")
     p.add_argument("--debug", action="store_true")
     add_bus_arguments(p)
     args = p.parse_args(argv)
@@ -42,6 +44,9 @@ def _main(args) -> int:
 
     from .tester import open_tester
     commands = parse_script(args.script.read_text(encoding="utf-8"), str(args.script))
+    if args.rt:
+        from dbc.node.hardening import harden
+        harden("diag_script", fifo_priority=40, lock_memory=False, dma_latency=False)
 
     def _term(_s, _f):
         raise KeyboardInterrupt

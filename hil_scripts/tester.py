@@ -13,6 +13,8 @@ from udsoncan.client import Client
 from udsoncan.connections import PythonIsoTpConnection
 
 from dbc.bus import open_bus
+from dbc.messages import DIAG_RESPONSE
+from dbc.node.hardening import enlarge_receive_buffer
 from tcu.diag.dids import BY_NAME, DIDS, Did
 from tcu.diag.dtc_memory import DTCS, j2012
 from tcu.diag.security import key_for_seed
@@ -54,7 +56,10 @@ def client_config(request_timeout_s: float = 5.0) -> dict:
 @contextmanager
 def open_tester(bus_options=None, *, request_timeout_s: float = 5.0, padding: int | None = 0xCC):
     """A connected udsoncan Client (and its bus), closed on exit."""
-    bus, desc = open_bus(bus_options)
+    # only the TCU's responses reach the stack's thread, and a large socket buffer keeps them
+    # while a loaded machine leaves the tester no CPU (udp_multicast filters in software)
+    bus, desc = open_bus(bus_options, node="TESTER", receives=(DIAG_RESPONSE,))
+    enlarge_receive_buffer(bus)
     params = {"tx_padding": padding, "tx_data_min_length": 8 if padding is not None else None,
               "blocking_send": False, "rx_flowcontrol_timeout": 1000, "rx_consecutive_frame_timeout": 1000}
     stack = isotp.CanStack(bus, address=isotp.Address(isotp.AddressingMode.Normal_11bits, txid=PHYSICAL_REQUEST_ID,

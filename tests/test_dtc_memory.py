@@ -132,3 +132,4 @@ def test_a_kill_in_mid_write_never_corrupts_the_file(tmp_path):
         d = load_memory(path)
         assert d is not None and d["format"] == "tcu-hil dtc memory 1"
         DtcMemory().load_dict(d)
+        assert [x.name for x in tmp_path.iterdir()] == ["dtc.json"]  # an interrupted write's temporary: gone

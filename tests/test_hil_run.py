@@ -103,7 +103,8 @@ def test_run_folder_holds_outputs_only(lockstep_runs, tmp_path):
     records under nodes/; the launcher's internals (go, ready, pid files) are elsewhere and
     gone, and what an earlier run left is cleared first."""
     out, _ = lockstep_runs[0]
-    assert {p.name for p in out.iterdir()} == {"trace.log", "summary.json", "nodes"}
+    # dtc_memory.json: the TCU's fault memory, kept from run to run (docs/diagnostics.md)
+    assert {p.name for p in out.iterdir()} == {"trace.log", "summary.json", "nodes", "dtc_memory.json"}
     assert {p.name for p in (out / "nodes").iterdir()} == {
         "tcu.npz", "tcu.json", "tcu.log", "plant.npz", "plant.json", "plant.log", "recorder.json", "recorder.log"}
     stale = tmp_path / "stale"
@@ -111,7 +112,9 @@ def test_run_folder_holds_outputs_only(lockstep_runs, tmp_path):
     for name in ("shift.png", ".go", "tcu.pid", "plant.log", "summary.json"):
         (stale / name).write_text("from an earlier run\n")
     hil_run(stale, mode="lockstep", extra=("--after-shift", "0.05", "--max-duration", "4"))
-    assert {p.name for p in stale.iterdir()} == {"trace.log", "summary.json", "nodes"}
+    assert {p.name for p in stale.iterdir()} == {"trace.log", "summary.json", "nodes", "dtc_memory.json"}
+    s2 = hil_run(stale, mode="lockstep", extra=("--after-shift", "0.05", "--max-duration", "4"))
+    assert s2["diagnostics"]["operation_cycle"] == 2 and s2["diagnostics"]["loaded_from_nvm"]
 
 
 def test_two_lockstep_runs_identical_payloads(lockstep_runs):

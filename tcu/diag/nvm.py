@@ -16,7 +16,10 @@ __all__ = ["load_memory", "write_atomically", "NvmWriter"]
 
 def load_memory(path: Path, prog: str = "tcu") -> dict | None:
     """The stored record, or None (no file yet). An unreadable or corrupt file is reported in
-    one line and the memory starts empty, as an ECU whose NVM checksum fails does."""
+    one line and the memory starts empty, as an ECU whose NVM checksum fails does. A write a
+    kill interrupted leaves its temporary file: removed here."""
+    for tmp in path.parent.glob(f".{path.name}.tmp*"):
+        tmp.unlink(missing_ok=True)
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:

@@ -1,0 +1,114 @@
+"""Diagnostics beside a running HIL: udsoncan's own Client, over can-isotp on the run's bus,
+in a third process (`tcu-hil run --diag SCRIPT` starts hil_scripts.diag_script), against the
+TCU process in realtime, with a fault injected on the wire; and the DTC memory across a
+killed and restarted TCU. Realtime runs are tried three times (the machine is shared), as in
+test_hil_run; the last miss fails."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from hil_scripts.closed_loop import simulate
+from hil_scripts.metrics import summarize
+from plant_emulator import load_scenario
+from tcu.calibration import load_calibration
+
+from .test_hil_run import hil_run, netns_unavailable_reason
+
+pytestmark = pytest.mark.skipif(netns_unavailable_reason() is not None,
+                                reason=f"needs a private network namespace: {netns_unavailable_reason()}")
+
+SCRIPT = """\
+# the run injects stop:PLANT_Speeds@0.5s+50ms
+wait 0.7
+dtc
+clear
+dtc
+write --no-unlock kappa1 10
+write kappa1 10
+read kappa1
+"""
+
+
+def by_line(summary):
+    return {r["line"]: r for r in summary.get("diag_script", [])}
+
+
+def script_misses(s, ref_new, ref_default):
+    why = []
+    r = by_line(s)
+    if len(r) != 7:
+        why.append(f"script results {len(r)} of 7: {r}")
+        return why
+    if s["_returncode"] != 0 or not s["shift_completed"]:
+        why.append(f"shift not completed (exit {s['_returncode']})")
+    err = s.get("max_abs_slip_error_rad_s")
+    if err is None or abs(err - ref_new) > 0.5:
+        why.append(f"max slip error {err} not within 0.5 of the new gain's {ref_new:.2f} (default {ref_default:.2f})")
+    return why
+
+
+def test_tester_beside_a_realtime_run_reads_clears_and_writes(tmp_path):
+    script = tmp_path / "diag.txt"
+    script.write_text(SCRIPT)
+    cal_new = load_calibration().replace(slip_controller={"kappa1_per_s": 10.0})
+    ref_new = summarize(simulate(load_scenario("nominal"), cal_new, "ofb-int"))["max_abs_slip_error_rad_s"]
+    ref_default = summarize(simulate(load_scenario("nominal"), load_calibration(), "ofb-int"))[
+        "max_abs_slip_error_rad_s"]
+    assert ref_new - ref_default > 1.5  # the new gain is one the shift shows
+    misses = []
+    for attempt in (1, 2, 3):
+        out = tmp_path / f"try{attempt}"
+        s = hil_run(out, mode="realtime", extra=("--fault", "stop:PLANT_Speeds@0.5s+50ms", "--diag", str(script)),
+                    check=False)
+        why = script_misses(s, ref_new, ref_default)
+        if not why:
+            break
+        misses.append(f"try {attempt}: {'; '.join(why)}")
+    else:
+        pytest.fail("missed three times:\n" + "\n".join(misses))
+    r = by_line(s)
+    dtcs = {d["code"]: d for d in r[3]["dtcs"]}
+    p0717 = dtcs["P0717"]
+    assert "testFailedSinceLastClear" in p0717["status_bits"] and "confirmedDTC" in p0717["status_bits"]
+    assert 0.50 <= p0717["snapshot"]["sim_time"] <= 0.52 and p0717["snapshot"]["shift_phase"] == "fault"
+    assert r[4]["ok"] and r[5]["dtcs"] == []
+    assert not r[6]["ok"] and r[6]["nrc"] == 0x33
+    assert r[7]["ok"] and r[8]["values"]["kappa1"] == 10.0
+    w = s["diagnostics"]["calibration_writes"][0]
+    assert w["applied_s"] is not None and w["applied_s"] < s["shifts"][0]["shift_start_s"]
+    mem = json.loads((out / "dtc_memory.json").read_text())
+    assert mem["dtcs"]["P0717"]["status"] & 0x20 == 0  # cleared, and the fault did not come back
+
+
+KILL_SCRIPT = """\
+wait 0.7
+dtc
+wait 2.2
+dtc
+read sim_time
+"""
+
+
+def test_dtc_survives_a_killed_and_restarted_tcu(tmp_path):
+    script = tmp_path / "diag.txt"
+    script.write_text(KILL_SCRIPT)
+    misses = []
+    for attempt in (1, 2, 3):
+        out = tmp_path / f"try{attempt}"
+        s = hil_run(out, mode="realtime", extra=("--fault", "stop:PLANT_Speeds@0.5s+50ms", "--diag", str(script),
+                                                 "--kill", "tcu@1.6", "--restart", "tcu@1.8"), check=False)
+        r = by_line(s)
+        if len(r) == 5 and all(x["ok"] for x in r.values()):
+            break
+        misses.append(f"try {attempt}: script results {r}")
+    else:
+        pytest.fail("missed three times:\n" + "\n".join(misses))
+    before = {d["code"]: d for d in r[2]["dtcs"]}["P0717"]
+    after = {d["code"]: d for d in r[4]["dtcs"]}["P0717"]
+    assert "confirmedDTC" in before["status_bits"] and "confirmedDTC" in after["status_bits"]
+    assert after["snapshot"] == before["snapshot"]  # the freeze frame of the first failure
+    # a new operation cycle: this-cycle bits start over (the fault is not present now)
+    assert "testFailedThisOperationCycle" not in after["status_bits"]
+    assert s["diagnostics"]["operation_cycle"] == 2 and s["diagnostics"]["loaded_from_nvm"]
