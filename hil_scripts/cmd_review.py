@@ -81,6 +81,8 @@ def review(trace_path: Path, out: Path, *, dbc: Path | None = None, calibration=
     summary["e2e"] = e2e_stats(dec)
     summary["faults"] = fault_stats(dec)
     summary["bus_load"] = bus_load_stats(dec)
+    from .isotp_review import diagnostic_exchanges
+    summary["diagnostics"] = diagnostic_exchanges(trace.frames, dec.t0 or 0.0)
     summary["derived"] = {"clutch_b_energy": rec.meta["clutch_b_energy_from"], "phases": rec.meta["phase_notes"]}
     summary["calibration"] = cal.source
     summary["definitions"] = REVIEW_DEFINITIONS
@@ -216,7 +218,9 @@ def report_markdown(s: dict) -> str:
         L.append(f"Mean {bl['mean_load_500k'] * 100:.1f} % of 500 kbit/s over {bl['trace_span_s']:.2f} s.")
     else:
         L.append("Trace too short for a bus load figure.")
-    L += ["", "## Notes", "",
+    from .isotp_review import exchanges_markdown
+    L += [""] + exchanges_markdown(s.get("diagnostics") or [], "seconds from the trace's first frame")
+    L += ["## Notes", "",
           f"- Clutch-B friction energy: {s['derived']['clutch_b_energy']}.",
           *[f"- Phases: {n}." for n in s["derived"]["phases"]],
           "- Times are the plant's simulation time (PLANT_Time.SimTime) when the trace has it.",

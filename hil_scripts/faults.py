@@ -444,6 +444,7 @@ def faults_seen(record_or_frames, *, timeout_periods: int = 3, until_tcu_end: bo
     abort_return/abort_ramp/fault, ``plant-deenergized``). ``recovered_s``: first normal
     frame / flag cleared after the last occurrence (None: not recovered by the end)."""
     from dbc.e2e import E2EMonitor, E2EStatus
+    from dbc.messages import diagnostic_ids
     db = load_database()
     frames = _frames(record_or_frames)
     if until_tcu_end:
@@ -481,8 +482,11 @@ def faults_seen(record_or_frames, *, timeout_periods: int = 3, until_tcu_end: bo
                     "Fault_ShiftAborted", "ShiftInhibit")
     flags_on: dict[str, bool] = {}
     pending_clear: list[tuple[str, str]] = []
+    diag_ids = diagnostic_ids(db)
     for f in frames:
         aid = f.arbitration_id
+        if aid in diag_ids and not f.is_extended_id:
+            continue  # the diagnostic channel: event-driven ISO-TP, reviewed on its own (hil_scripts.isotp_review)
         data = bytes(f.data)
         msg = by_id.get(aid) if not f.is_extended_id else None
         if virtual:

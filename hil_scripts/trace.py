@@ -35,7 +35,7 @@ import numpy as np
 
 from dbc import load_database
 from dbc.busload import frame_bits
-from dbc.messages import SAMPLE_S
+from dbc.messages import SAMPLE_S, diagnostic_ids
 from dbc.codec import Codec
 from tcu.phases import ControllerKind, ShiftPhase
 
@@ -262,6 +262,7 @@ def decode_trace(trace: Trace, db=None, timeout_periods: int = 3) -> Decoded:
     row_t: dict[int, float] = {}
     restarts: list[float] = []
     known_ids = {m.frame_id for m in db.messages}
+    diag_ids = diagnostic_ids(db)  # ISO-TP, not signals: reviewed by hil_scripts.isotp_review
     first_time_row = None
     row, offset, last_step = 0, 0, None
     speeds_seen = -1
@@ -271,7 +272,7 @@ def decode_trace(trace: Trace, db=None, timeout_periods: int = 3) -> Decoded:
         d = None
         if kind is not None:
             other[kind] += 1
-        else:
+        elif msg.arbitration_id not in diag_ids:
             d = codec.decode(msg.arbitration_id, bytes(msg.data), t)
             if d is None and msg.arbitration_id not in known_ids:
                 unknown[f"0x{msg.arbitration_id:03X}"] += 1

@@ -99,6 +99,8 @@ class TcuProcess:
         node, a = self.node, self.args
         last = time.monotonic()
         t_first = None
+        if node.diag is not None:
+            node.diag.start()
         while not self.flag.stop:
             frame = recv_soon(self.bus, LOCKSTEP_SPIN_S, 0.2)
             if frame is None:
@@ -145,6 +147,8 @@ class TcuProcess:
             self.node.end_reason = f"signal {self.flag.signal}"
             return
         node, io, bus = self.node, self.node.io, self.bus
+        if node.diag is not None:
+            node.diag.start()
         loop = RtLoop(SAMPLE_S, stats=self.stats)
         # Phase: tick `--phase-us` after the plant publishes (its frames go out at its
         # deadlines). The command then reaches the plant before its next tick, which applies

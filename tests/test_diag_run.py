@@ -80,6 +80,23 @@ def test_tester_beside_a_realtime_run_reads_clears_and_writes(tmp_path):
     assert w["applied_s"] is not None and w["applied_s"] < s["shifts"][0]["shift_start_s"]
     mem = json.loads((out / "dtc_memory.json").read_text())
     assert mem["dtcs"]["P0717"]["status"] & 0x20 == 0  # cleared, and the fault did not come back
+    # the review reassembles the ISO-TP traffic of the trace and lists every exchange
+    from hil_scripts.cmd_review import review
+    rs, _ = review(out / "trace.log", tmp_path / "review", plots=False)
+    ex = rs["diagnostics"]
+    first = next(i for i, e in enumerate(ex) if e["response"] is not None)
+    assert all(e["detail"] == "0x0100 sim_time" for e in ex[:first])  # the tester's polls before power-on
+    ex = ex[first:]
+    assert all(e["response"] is not None for e in ex), [e for e in ex if e["response"] is None]
+    reads = [e for e in ex if e["service"].startswith("0x19") and "mask 0x2F" in e["detail"]]
+    assert "P0717 0x2" in reads[0]["outcome"] and reads[1]["outcome"] == "positive: no DTC"
+    assert any(e["service"].startswith("0x14") and e["detail"] == "all DTCs" for e in ex)
+    writes = [e for e in ex if e["service"].startswith("0x2E")]
+    assert [w["outcome"] for w in writes] == ["NRC 0x33 SecurityAccessDenied", "positive (3 bytes)"]
+    assert writes[0]["detail"] == "0x0200 kappa1 = 10"
+    assert all(0 <= e["response_ms"] < 1000 for e in ex)
+    md = (tmp_path / "review" / "report.md").read_text()
+    assert "## Diagnostic exchanges" in md and "| 0x2E WriteDataByIdentifier | 0x0200 kappa1 = 10 |" in md
 
 
 KILL_SCRIPT = """\

@@ -49,6 +49,11 @@ class Diagnostics:
         self.resets: list[dict] = []
         self.exchanges = 0
 
+    def start(self) -> None:
+        """The loop starts: requests that came while the TCU was not yet running are dropped
+        (an ECU that boots does not answer what it never saw)."""
+        self.transport.discard_input()
+
     # --- the tick -----------------------------------------------------------------------
     def feed(self, frame) -> bool:
         return self.transport.feed(frame)

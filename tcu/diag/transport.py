@@ -51,6 +51,10 @@ class ServerTransport:
                                   extended_id=False))
         return True
 
+    def discard_input(self) -> None:
+        for q in self._queues.values():
+            q.clear()
+
     @property
     def has_input(self) -> bool:
         return any(self._queues.values())
