@@ -238,3 +238,14 @@ def test_unpadded_and_padded_requests_and_padded_responses():
         assert rig.request(b"\x22\xF1\x8C").startswith(b"\x62\xF1\x8CTCUHIL-000001")  # 19 bytes: 3 frames
         assert all(len(f.data) == 8 and f.arbitration_id == 0x7E9 for f in rig.sent_by_tcu)
         assert rig.sent_by_tcu[-1].data[-1] == 0xCC  # the last consecutive frame, padded
+
+
+def test_docs_have_the_did_table_and_every_dtc():
+    from pathlib import Path
+
+    from tcu.diag.dids import did_table_markdown
+    from tcu.diag.dtc_memory import DTCS
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "diagnostics.md").read_text()
+    assert did_table_markdown() in doc
+    for d in DTCS:
+        assert f"| {d.code} | 0x{d.number:06X} |" in doc, d.code

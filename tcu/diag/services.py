@@ -64,7 +64,7 @@ class DiagnosticSessionControl(Service):
         _need(len(req.data) == 1, C.IncorrectMessageLengthOrInvalidFormat)
         _need(req.sub in (DEFAULT, PROGRAMMING, EXTENDED), C.SubFunctionNotSupported)
         if req.sub == PROGRAMMING:
-            _need(srv.live.phase_idle and abs(srv.live.output_speed) < 0.5, C.ConditionsNotCorrect)
+            _need(srv.live.not_shifting and abs(srv.live.output_speed) < 0.5, C.ConditionsNotCorrect)
         srv.set_session(req.sub)
         return bytes((req.sub,)) + struct.pack(">HH", srv.p2_ms, srv.p2_star_ms // 10)
 
@@ -189,7 +189,7 @@ class ECUReset(Service):
     def handle(self, srv, req, now_s):
         _need(len(req.data) == 1, C.IncorrectMessageLengthOrInvalidFormat)
         _need(req.sub in (0x01, 0x03), C.SubFunctionNotSupported)
-        _need(srv.live.phase_idle, C.ConditionsNotCorrect)  # never in the middle of a shift
+        _need(srv.live.not_shifting, C.ConditionsNotCorrect)  # never in the middle of a shift
         srv.reset_request = "hard" if req.sub == 0x01 else "soft"
         return bytes((req.sub,))
 
