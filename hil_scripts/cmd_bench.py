@@ -36,6 +36,9 @@ def add_parser(sub):
     lp.add_argument("--scenario", default="nominal")
     lp.add_argument("--controller", default="ofb-int", choices=("sf", "ofb", "ofb-int"))
     lp.add_argument("--no-cyclictest", action="store_true", help="do not run cyclictest")
+    lp.add_argument("--tester-hz", type=float, default=0.0,
+                    help="a UDS tester beside the run reading live-data DIDs at this rate (e.g. 100); its "
+                         "response times are printed")
     lp.add_argument("--no-netns", action="store_true")
     lp.add_argument("--no-rt", action="store_true")
     lp.add_argument("--inside-netns", action="store_true", help=argparse.SUPPRESS)
@@ -52,7 +55,8 @@ def run(args) -> int:
         argv = [sys.executable, "-m", "hil_scripts.cli", "bench", "loop", "--duration", str(args.duration),
                 "--out", str(args.out.resolve()), "--scenario", args.scenario, "--controller", args.controller,
                 "--inside-netns"] + (["--no-cyclictest"] if args.no_cyclictest else []) + \
-               (["--no-rt"] if args.no_rt else [])
+               (["--no-rt"] if args.no_rt else []) + \
+               (["--tester-hz", str(args.tester_hz)] if args.tester_hz else [])
         return subprocess.run(netns_command(argv), env={**os.environ, **env}).returncode
     os.environ.update(env)
     print(f"tcu-hil bench loop: bus: {desc}{', in a private network namespace' if args.inside_netns else ''}")
@@ -60,10 +64,24 @@ def run(args) -> int:
     cyc = _start_cyclictest(args) if not args.no_cyclictest else None
     ns = argparse.Namespace(**vars(args))
     ns.mode, ns.max_duration, ns.after_shift, ns.no_plots, ns.calibration = "realtime", args.duration, -1.0, True, None
+    ns.nvm = None
+    tmp = None
+    ns.diag = None
+    if args.tester_hz:
+        import tempfile
+        tmp = tempfile.TemporaryDirectory(prefix="tcu-hil-bench-")
+        ns.diag = Path(tmp.name) / "poll.txt"
+        # from 0.5 s on, for all but the last second: the tester's load over the steady part of
+        # the run. One DID, a single-frame response: a multi-frame one waits for the tester's
+        # flow control, and udsoncan over can-isotp's CanStack then manages ~60 Hz here
+        ns.diag.write_text(f"wait 0.5\npoll {args.tester_hz:g} {max(args.duration - 1.5, 0.5):g} "
+                           "turbine_speed\n")
     try:
         HilRun(ns, bus_argv, desc).execute()
     finally:
         cyc_stats = _finish_cyclictest(cyc)
+        if tmp is not None:
+            tmp.cleanup()
     summary = json.loads((args.out / "summary.json").read_text())
     result = report(summary["loop"], cyc_stats)
     timeouts = frame_timeouts(summary)
@@ -72,6 +90,14 @@ def run(args) -> int:
     print(f"  timeouts (receivers)     {timeouts or 'none'}")
     print(f"  timeouts (trace)         {gaps or 'none'}")
     result["timeouts"], result["trace_timeouts"] = timeouts, gaps
+    polls = [r for r in summary.get("diag_script") or [] if r.get("command") == "poll"]
+    if args.tester_hz:
+        p = polls[0] if polls else {}
+        rm = p.get("response_ms") or {}
+        print(f"  tester {args.tester_hz:g} Hz            {p.get('requests')} requests at {p.get('rate_hz')} Hz, "
+              f"{p.get('timeouts')} unanswered; response p50 {rm.get('p50')} p99 {rm.get('p99')} "
+              f"max {rm.get('max')} ms")
+        result["tester"] = p or None
     (args.out / "bench.json").write_text(json.dumps(result, indent=2) + "\n")
     print(f"  written to {args.out}/bench.json")
     return 0 if not timeouts and not gaps else 1

@@ -37,6 +37,11 @@ def add_commands(sub) -> None:
     sub.add_parser("routine", help=f"run routine 0x{ROUTINE_ID:04X}, the neutral idle check (0x31)")
     p = sub.add_parser("wait", help="script only: wait until the TCU's SimTime (DID 0x0100) reaches T s")
     p.add_argument("t_s", type=float)
+    p = sub.add_parser("poll", help="script only: read DIDs at HZ for SECONDS (a tester's steady load); "
+                                    "response times and misses in the result")
+    p.add_argument("hz", type=float)
+    p.add_argument("seconds", type=float)
+    p.add_argument("dids", nargs="+", metavar="DID")
 
 
 def script_parser() -> argparse.ArgumentParser:
@@ -57,7 +62,7 @@ def parse_script(text: str, source: str) -> list[tuple[int, argparse.Namespace]]
             out.append((n, p.parse_args(words)))
         except (argparse.ArgumentError, SystemExit) as exc:
             raise ValueError(f"diag script {source} line {n}: expected a tcu-hil diag command "
-                             f"(dtc, clear, read, write, session, reset, unlock, routine, wait), got {line.strip()!r}"
+                             f"(dtc, clear, read, write, session, reset, unlock, routine, wait, poll), got {line.strip()!r}"
                              + (f": {exc}" if isinstance(exc, argparse.ArgumentError) else "")) from None
     return out
 
@@ -131,7 +136,41 @@ def _run(client, a) -> dict:
             if resp.service_data.values[0x0100] >= a.t_s:
                 return {"sim_time_s": resp.service_data.values[0x0100]}
             time.sleep(0.005)
+    if a.cmd == "poll":
+        return _poll(client, a)
     raise ValueError(f"diag command {a.cmd!r}: unknown")
+
+
+def _poll(client, a) -> dict:
+    from udsoncan.exceptions import TimeoutException
+    if not (0 < a.hz <= 1000 and a.seconds > 0):
+        raise ValueError(f"diag poll: expected 0 < HZ <= 1000 and SECONDS > 0, got {a.hz:g} {a.seconds:g}")
+    dids = [did_of(x).did for x in a.dids]
+    period = 1.0 / a.hz
+    t_next = time.monotonic()
+    t_end = t_next + a.seconds
+    ms, timeouts, negative = [], 0, 0
+    while t_next < t_end:
+        t0 = time.monotonic()
+        try:
+            resp = client.read_data_by_identifier(dids)
+            ms.append((time.monotonic() - t0) * 1000)
+            negative += nrc_or_none(resp) is not None
+        except TimeoutException:
+            timeouts += 1
+        t_next += period
+        delay = t_next - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        else:
+            t_next = time.monotonic()  # behind: no burst to catch up
+    import numpy as np
+    q = np.percentile(ms, (50, 99)) if ms else (None, None)
+    return {"requests": len(ms) + timeouts, "answered": len(ms), "timeouts": timeouts, "negative": negative,
+            "rate_hz": round((len(ms) + timeouts) / a.seconds, 1),
+            "response_ms": {"p50": None if q[0] is None else round(float(q[0]), 2),
+                            "p99": None if q[1] is None else round(float(q[1]), 2),
+                            "max": round(max(ms), 2) if ms else None}}
 
 
 def format_result(r: dict) -> str:
