@@ -44,8 +44,15 @@ def add_commands(sub) -> None:
     p.add_argument("dids", nargs="+", metavar="DID")
 
 
+class _ScriptParser(argparse.ArgumentParser):
+    """Raises on a bad line instead of printing usage and exiting (subparsers use this class too)."""
+
+    def error(self, message):
+        raise ValueError(message)
+
+
 def script_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="diag script", add_help=False, exit_on_error=False)
+    p = _ScriptParser(prog="diag script", add_help=False)
     add_commands(p.add_subparsers(dest="cmd", required=True))
     return p
 
@@ -60,10 +67,10 @@ def parse_script(text: str, source: str) -> list[tuple[int, argparse.Namespace]]
             continue
         try:
             out.append((n, p.parse_args(words)))
-        except (argparse.ArgumentError, SystemExit) as exc:
+        except (ValueError, SystemExit) as exc:
             raise ValueError(f"diag script {source} line {n}: expected a tcu-hil diag command "
-                             f"(dtc, clear, read, write, session, reset, unlock, routine, wait, poll), got {line.strip()!r}"
-                             + (f": {exc}" if isinstance(exc, argparse.ArgumentError) else "")) from None
+                             f"(dtc, clear, read, write, session, reset, unlock, routine, wait, poll), got "
+                             f"{line.strip()!r}" + (f" ({exc})" if isinstance(exc, ValueError) else "")) from None
     return out
 
 

@@ -51,7 +51,6 @@ def _main(args) -> int:
     def _term(_s, _f):
         raise KeyboardInterrupt
     signal.signal(signal.SIGTERM, _term)
-    failed = 0
     with open(args.out, "w") as out, open_tester(args, request_timeout_s=2.0) as client:
         if args.ready_file:
             args.ready_file.touch()
@@ -75,7 +74,6 @@ def _main(args) -> int:
                 r["wall_s"] = round(time.time(), 6)
                 out.write(json.dumps(r) + "\n")
                 out.flush()
-                failed += not r["ok"]
         except KeyboardInterrupt:
             pass
     return 0

@@ -3,7 +3,7 @@ from the TCU's DID table (tcu.diag.dids) and its documented seed/key. ``tcu-hil 
 ``tcu-hil run --diag SCRIPT`` use it; so can any script (``open_tester``)."""
 from __future__ import annotations
 
-import struct
+import logging
 from contextlib import contextmanager
 
 import isotp
@@ -22,6 +22,7 @@ from tcu.diag.transport import PHYSICAL_REQUEST_ID, RESPONSE_ID
 
 __all__ = ["open_tester", "client_config", "did_of", "describe_status", "read_dtcs"]
 
+BY_NAME_BY_ID = {d.did: d.name for d in DIDS}
 STATUS_BITS = ("testFailed", "testFailedThisOperationCycle", "pendingDTC", "confirmedDTC",
                "testNotCompletedSinceLastClear", "testFailedSinceLastClear", "testNotCompletedThisOperationCycle",
                "warningIndicatorRequested")
@@ -55,7 +56,10 @@ def client_config(request_timeout_s: float = 5.0) -> dict:
 
 @contextmanager
 def open_tester(bus_options=None, *, request_timeout_s: float = 5.0, padding: int | None = 0xCC):
-    """A connected udsoncan Client (and its bus), closed on exit."""
+    """A connected udsoncan Client (and its bus), closed on exit. udsoncan's and can-isotp's
+    loggers are quiet: the caller reports what failed, in one line."""
+    for name in ("UdsClient", "Connection", "isotp"):
+        logging.getLogger(name).setLevel(logging.CRITICAL)
     # only the TCU's responses reach the stack's thread, and a large socket buffer keeps them
     # while a loaded machine leaves the tester no CPU (udp_multicast filters in software)
     bus, desc = open_bus(bus_options, node="TESTER", receives=(DIAG_RESPONSE,))
@@ -108,9 +112,6 @@ def read_dtcs(client: Client, mask: int = 0xFF) -> list[dict]:
     return out
 
 
-BY_NAME_BY_ID = {d.did: d.name for d in DIDS}
-
-
 def _check(resp, what: str) -> None:
     if resp is None or not resp.positive:
         raise NegativeResponse(what, resp)
@@ -126,7 +127,3 @@ class NegativeResponse(Exception):
 
 def nrc_or_none(resp) -> int | None:
     return None if resp is not None and resp.positive else getattr(resp, "code", None)
-
-
-def pack_float(value: float) -> bytes:
-    return struct.pack(">f", value)

@@ -111,6 +111,11 @@ class TcuCanIO:
             self._truth_timed_out = False
         return d.name
 
+    @property
+    def truth_timed_out(self) -> bool:
+        """``sf``: PLANT_Truth was missing at the last judgement (fill_inputs)."""
+        return self._truth_timed_out
+
     def _truth_missing(self, now_s: float) -> bool:
         base = self.latest.truth_s if self.latest.truth_s is not None else self.start_s
         missing = base is None or now_s - base > self.truth_timeout_s + SAMPLING_TOLERANCE_PERIODS * SAMPLE_S

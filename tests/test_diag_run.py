@@ -129,3 +129,30 @@ def test_dtc_survives_a_killed_and_restarted_tcu(tmp_path):
     # a new operation cycle: this-cycle bits start over (the fault is not present now)
     assert "testFailedThisOperationCycle" not in after["status_bits"]
     assert s["diagnostics"]["operation_cycle"] == 2 and s["diagnostics"]["loaded_from_nvm"]
+
+
+def test_diag_cli_without_a_tcu_says_so_in_one_line():
+    import subprocess
+    import sys
+
+    from dbc.netns import netns_command
+    argv = [sys.executable, "-m", "hil_scripts.cli", "diag", "--timeout", "0.3", "--interface", "udp_multicast",
+            "read", "vin"]
+    done = subprocess.run(netns_command(argv), capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2
+    assert done.stderr.strip() == ("tcu-hil diag: error: diag read: expected a response on 0x7E9 within 0.3 s, "
+                                   "got none (is the TCU running on this bus?)")
+
+
+def test_bad_diag_script_is_one_error_before_the_run(tmp_path):
+    import subprocess
+    import sys
+    bad = tmp_path / "bad.txt"
+    bad.write_text("wait 0.5\nwrite kappa1\n")
+    done = subprocess.run([sys.executable, "-m", "hil_scripts.cli", "run", "--diag", str(bad), "--out",
+                           str(tmp_path / "out")], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"tcu-hil run: error: diag script {bad} line 2: expected a "
+                                                   "tcu-hil diag command"), done.stderr
+    assert not (tmp_path / "out").exists()

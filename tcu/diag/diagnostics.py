@@ -11,7 +11,10 @@ thread (tcu.diag.nvm).
 from __future__ import annotations
 
 import random
+import sys
 from pathlib import Path
+
+from .. import core
 
 from .dtc_memory import DtcMemory
 from .live import LiveData, Monitors
@@ -21,6 +24,7 @@ from .transport import ServerTransport
 
 __all__ = ["Diagnostics"]
 
+_O = core.O
 EVALUATION_PERIOD_STEPS = 10  # the monitors' rate: that of TCU_Status, where the flags show
 
 
@@ -38,7 +42,8 @@ class Diagnostics:
                     self.memory.load_dict(data)
                     self.loaded_from_nvm = True
                 except (ValueError, KeyError, TypeError) as exc:
-                    print(f"{prog}: warning: DTC memory {self.nvm_path}: {exc}; starting empty", flush=True)
+                    print(f"{prog}: warning: DTC memory {self.nvm_path}: {exc}; starting empty",
+                          file=sys.stderr, flush=True)
         self.memory.start_cycle()  # this power-on is a new operation cycle
         self.writer = NvmWriter(self.nvm_path, prog) if self.nvm_path is not None else None
         self.live = LiveData(node)
@@ -71,7 +76,7 @@ class Diagnostics:
         if resp is not None:
             self.transport.send(resp)
         if ov is not None and srv.routine.running:
-            out[0], out[1] = ov
+            out[_O.valve_a_current_a], out[_O.valve_b_current_a] = ov
         if srv.cal_pending and self.live.phase_idle:
             self.node.set_calibration(apply_cal_values(self.base_cal, srv.take_calibration(t_s)))
 

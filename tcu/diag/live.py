@@ -8,6 +8,7 @@ from dbc.messages import POWERTRAIN, SAMPLE_S, SPEEDS
 
 from .. import core
 from ..phases import ControllerKind, ShiftPhase
+from .dids import SNAPSHOT_DIDS
 
 _I, _O = core.I, core.O
 _IDLE, _FAULT = int(ShiftPhase.IDLE), int(ShiftPhase.FAULT)
@@ -36,7 +37,6 @@ class LiveData:
         return self._values[name]()
 
     def freeze_frame(self) -> dict:
-        from .dids import SNAPSHOT_DIDS
         return {d.name: float(self.value(d.name)) for d in SNAPSHOT_DIDS}
 
     # conditions
@@ -101,7 +101,7 @@ class Monitors:
         mem.report("powertrain_timeout", nio.timed_out(POWERTRAIN, now_s), ff)
         mem.report("powertrain_invalid", self._rejected_since(POWERTRAIN), ff)
         if self.node.kind is ControllerKind.SF:
-            mem.report("truth_timeout", io._truth_timed_out, ff)
+            mem.report("truth_timeout", io.truth_timed_out, ff)
         out = self.live._out
         phase = int(out[_O.shift_phase])
         if phase in _ABORTS or out[_O.shift_aborted]:
