@@ -297,6 +297,20 @@ TABLE_BOUNDS = {"mu_slip_rad_s": (0.0, 2000.0), "mu": (0.001, 1.0), "speed_ratio
                 "upshift_speed_kmh": (0.0, 300.0)}
 
 
+def envelope(key: str) -> tuple[float, float] | None:
+    """The accepted range of the numeric calibration key 'section.field' (None: any finite value)."""
+    if key in BOUNDS:
+        return BOUNDS[key]
+    sec, name = key.split(".")
+    d = getattr(getattr(Calibration(), sec), name)  # the built-in default
+    if d is None or isinstance(d, bool) or not isinstance(d, (int, float)) or d == 0:
+        return None
+    lo, hi = sorted((d / ENVELOPE_FACTOR, d * ENVELOPE_FACTOR))
+    if isinstance(d, int):
+        lo, hi = max(1, math.ceil(lo)), math.floor(hi)
+    return lo, hi
+
+
 def _envelope(obj, source: str, sec: str) -> None:
     for f in dataclasses.fields(obj):
         v, key = getattr(obj, f.name), f"{sec}.{f.name}"
@@ -310,17 +324,12 @@ def _envelope(obj, source: str, sec: str) -> None:
             continue
         if not isinstance(v, (int, float)):
             continue
-        if key in BOUNDS:
-            lo, hi = BOUNDS[key]
-        else:
-            d = getattr(getattr(Calibration(), sec), f.name)  # the built-in default
-            if d is None or isinstance(d, bool) or not isinstance(d, (int, float)) or d == 0:
-                if not math.isfinite(v):
-                    raise CalibrationError(f"calibration {source}: '{key}' must be finite, got {v!r}")
-                continue
-            lo, hi = sorted((d / ENVELOPE_FACTOR, d * ENVELOPE_FACTOR))
-            if isinstance(d, int):
-                lo, hi = max(1, math.ceil(lo)), math.floor(hi)
+        rng = envelope(key)
+        if rng is None:
+            if not math.isfinite(v):
+                raise CalibrationError(f"calibration {source}: '{key}' must be finite, got {v!r}")
+            continue
+        lo, hi = rng
         if not lo <= v <= hi:
             raise CalibrationError(f"calibration {source}: '{key}' must be in [{lo:g}, {hi:g}], got {v!r}")
 

@@ -55,3 +55,29 @@ def test_any_frames_on_the_request_ids_never_crash_the_node(fs):
     assert all(f.arbitration_id == 0x7E9 and len(f.data) == 8 for f in sent)
     assert node.diag.server.cal_values == BASE
     RIG.step()  # the node still steps
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(st.tuples(st.sampled_from([0x0200, 0x0201, 0x0202, 0x0203, 0x0204, 0x0205, 0x0206, 0x0100, 0x1234]),
+                          st.one_of(st.floats(width=32), st.binary(max_size=6))), min_size=1, max_size=10))
+def test_unlocked_writes_only_ever_leave_a_calibration_the_logic_accepts(writes):
+    import struct
+
+    from tcu.diag.security import key_for_seed
+    from tcu.diag.server import apply_cal_values
+    srv = RIG.node.diag.server
+    srv.reset(hard=True)
+    srv.security.locked_until_s = -1.0
+    srv.handle(b"\x10\x03", 0.1)
+    seed = srv.handle(b"\x27\x01", 0.1)[2:]
+    assert srv.handle(b"\x27\x02" + key_for_seed(seed), 0.1) == b"\x67\x02"
+    for did, value in writes:
+        data = struct.pack(">f", value) if isinstance(value, float) else value
+        req = b"\x2E" + did.to_bytes(2, "big") + data
+        resp = srv.handle(req, 0.1)
+        assert valid_response(req, resp)
+    cal = apply_cal_values(RIG.node.diag.base_cal, srv.cal_values)  # never raises
+    RIG.node.set_calibration(cal)
+    RIG.step()
+    RIG.node.set_calibration(RIG.node.diag.base_cal)
+    srv.reset(hard=True)

@@ -313,12 +313,13 @@ def test_diagnostics_on_vcan0_in_guest(vm_ready, tmp_path):
     w = s["diagnostics"]["calibration_writes"][0]
     assert w["applied_s"] < s["shifts"][0]["shift_start_s"], (w, s["shifts"][0]["shift_start_s"])
     base = load_calibration(cal)
+    # the RMS tracking error shows the gain on this short shift (the max error hardly moves)
     ref = summarize(simulate(load_scenario(scen), base.replace(slip_controller={"kappa1_per_s": 10.0}),
-                             "ofb-int"))["max_abs_slip_error_rad_s"]
-    ref_default = summarize(simulate(load_scenario(scen), base, "ofb-int"))["max_abs_slip_error_rad_s"]
-    print(f"max slip error {s['max_abs_slip_error_rad_s']:.3f} rad/s; offline kappa1 10: {ref:.3f}, "
+                             "ofb-int"))["rms_slip_error_rad_s"]
+    ref_default = summarize(simulate(load_scenario(scen), base, "ofb-int"))["rms_slip_error_rad_s"]
+    print(f"RMS slip error {s['rms_slip_error_rad_s']:.3f} rad/s; offline kappa1 10: {ref:.3f}, "
           f"default: {ref_default:.3f}")
-    assert s["max_abs_slip_error_rad_s"] == pytest.approx(ref, abs=0.1)
+    assert s["rms_slip_error_rad_s"] == pytest.approx(ref, abs=0.1)
     assert abs(ref - ref_default) > 0.5
     # candump saw the same diagnostic frames, and its capture reviews to the same exchanges
     diag_ids = {0x7DF, 0x7E1, 0x7E9}

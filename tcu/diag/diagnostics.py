@@ -48,7 +48,8 @@ class Diagnostics:
         self.writer = NvmWriter(self.nvm_path, prog) if self.nvm_path is not None else None
         self.live = LiveData(node)
         self.base_cal = node.cal
-        self.server = DiagServer(self.memory, self.live, cal_values_of(node.cal), rng=rng or random.Random())
+        self.server = DiagServer(self.memory, self.live, cal_values_of(node.cal), rng=rng or random.Random(),
+                                 validate=lambda values: apply_cal_values(self.base_cal, values))
         self.transport = ServerTransport()
         self.monitors = Monitors(node, self.memory, self.live)
         self.resets: list[dict] = []

@@ -8,6 +8,7 @@ import struct
 from dataclasses import dataclass
 from importlib import metadata
 
+from ..calibration import envelope
 from ..phases import ControllerKind, ShiftPhase
 
 __all__ = ["Did", "DIDS", "BY_ID", "CAL_DIDS", "SNAPSHOT_DIDS", "IDENTIFICATION", "did_table_markdown"]
@@ -96,14 +97,15 @@ DIDS: tuple[Did, ...] = (
     Did(0x010B, "engine_speed", ">h", 0.1, "rad/s"),
     Did(0x0110, "calibration_pending", ">B"),
     Did(0x0111, "calibration_applied_at", ">I", 0.001, "s"),
-    Did(0x0200, "kappa1", ">f", 1.0, "1/s", "cal", "slip_controller.kappa1_per_s", 1.0, 500.0),
-    Did(0x0201, "kappa2", ">f", 1.0, "1/s", "cal", "slip_controller.kappa2_per_s", 1.0, 2000.0),
-    Did(0x0202, "h", ">f", 1.0, "1/s^2", "cal", "slip_controller.h_per_s2", 0.0, 20000.0),
-    Did(0x0203, "kappa1_without_integral", ">f", 1.0, "1/s", "cal",
-        "slip_controller.kappa1_without_integral_per_s", 1.0, 500.0),
-    Did(0x0204, "tau2", ">f", 1.0, "s", "cal", "slip_controller.tau2_s", 0.0005, 0.1),
-    Did(0x0205, "observer_l1", ">f", 1.0, "", "cal", "observer.l1", -100000.0, -1.0),
-    Did(0x0206, "observer_l2", ">f", 1.0, "", "cal", "observer.l2", -100000.0, -1.0),
+    # the write ranges are the calibration's own envelope (tcu.calibration.envelope)
+    *(Did(did, name, ">f", 1.0, unit, "cal", key, *envelope(key)) for did, name, unit, key in (
+        (0x0200, "kappa1", "1/s", "slip_controller.kappa1_per_s"),
+        (0x0201, "kappa2", "1/s", "slip_controller.kappa2_per_s"),
+        (0x0202, "h", "1/s^2", "slip_controller.h_per_s2"),
+        (0x0203, "kappa1_without_integral", "1/s", "slip_controller.kappa1_without_integral_per_s"),
+        (0x0204, "tau2", "s", "slip_controller.tau2_s"),
+        (0x0205, "observer_l1", "", "observer.l1"),
+        (0x0206, "observer_l2", "", "observer.l2"))),
 )
 BY_ID = {d.did: d for d in DIDS}
 BY_NAME = {d.name: d for d in DIDS}

@@ -27,8 +27,11 @@ _SILENT_FUNCTIONAL = frozenset((0x11, 0x12, 0x31, 0x7E, 0x7F))
 class DiagServer:
     def __init__(self, memory: DtcMemory, live, cal_values: dict[str, float], *, rng: random.Random | None = None,
                  ident: Identification = IDENTIFICATION, p2_ms: int = 50, p2_star_ms: int = 5000,
-                 s3_s: float = 5.0) -> None:
+                 s3_s: float = 5.0, validate=None) -> None:
         self.memory, self.live, self.ident = memory, live, ident
+        # validate(values) -> None or raises ValueError: the calibration's own checks of a
+        # set of written values (the node's; a write it refuses is NRC 0x31)
+        self.validate = validate
         self.p2_ms, self.p2_star_ms, self.s3_s = p2_ms, p2_star_ms, s3_s
         self.security = SecurityAccess(rng or random.Random())
         self.routine = NeutralIdleCheck()
@@ -93,6 +96,16 @@ class DiagServer:
         if session == DEFAULT:
             self.memory.setting_on = True
         self.session = session
+
+    def acceptable(self, d: Did, value: float) -> bool:
+        """The calibration as it would be after this write passes the calibration's checks."""
+        if self.validate is None:
+            return True
+        try:
+            self.validate({**self.cal_values, d.name: value})
+            return True
+        except ValueError:
+            return False
 
     def write_calibration(self, d: Did, value: float, now_s: float) -> None:
         self.cal_values[d.name] = value

@@ -110,6 +110,7 @@ class WriteDataByIdentifier(Service):
         _need(srv.security.unlocked, C.SecurityAccessDenied)
         value = d.decode(req.data[2:])
         _need(math.isfinite(value) and d.lo <= value <= d.hi, C.RequestOutOfRange)
+        _need(srv.acceptable(d, value), C.RequestOutOfRange)  # the calibration's own envelope
         srv.write_calibration(d, value, now_s)
         return req.data[:2]
 
