@@ -72,10 +72,10 @@ def run(args) -> int:
         tmp = tempfile.TemporaryDirectory(prefix="tcu-hil-bench-")
         ns.diag = Path(tmp.name) / "poll.txt"
         # from 0.5 s on, for all but the last second: the tester's load over the steady part of
-        # the run. One DID, a single-frame response: a multi-frame one waits for the tester's
-        # flow control, and udsoncan over can-isotp's CanStack then manages ~60 Hz here
+        # the run; five live-data DIDs, a 19-byte response: first frame, the tester's flow
+        # control, two consecutive frames
         ns.diag.write_text(f"wait 0.5\npoll {args.tester_hz:g} {max(args.duration - 1.5, 0.5):g} "
-                           "turbine_speed\n")
+                           "turbine_speed clutch_b_slip shift_phase pressure_b_est current_gear\n")
     try:
         HilRun(ns, bus_argv, desc).execute()
     finally:

@@ -12,7 +12,7 @@ from udsoncan import DidCodec
 from udsoncan.client import Client
 from udsoncan.connections import PythonIsoTpConnection
 
-from dbc.bus import open_bus
+from dbc.bus import open_bus, receive_filters
 from dbc.messages import DIAG_RESPONSE
 from dbc.node.hardening import enlarge_receive_buffer
 from tcu.diag.dids import BY_NAME, DIDS, Did
@@ -60,9 +60,12 @@ def open_tester(bus_options=None, *, request_timeout_s: float = 5.0, padding: in
     loggers are quiet: the caller reports what failed, in one line."""
     for name in ("UdsClient", "Connection", "isotp"):
         logging.getLogger(name).setLevel(logging.CRITICAL)
-    # only the TCU's responses reach the stack's thread, and a large socket buffer keeps them
-    # while a loaded machine leaves the tester no CPU (udp_multicast filters in software)
-    bus, desc = open_bus(bus_options, node="TESTER", receives=(DIAG_RESPONSE,))
+    # Only the TCU's responses reach can-isotp's threads: python-can filters in the bus's recv
+    # (software, on udp_multicast; in the kernel or the controller elsewhere), so the 1 ms
+    # traffic never crosses the stack's thread hand-over. A large socket buffer keeps the
+    # frames while a loaded machine leaves the tester no CPU.
+    bus, desc = open_bus(bus_options)
+    bus.set_filters(receive_filters("TESTER", receives=(DIAG_RESPONSE,)))
     enlarge_receive_buffer(bus)
     params = {"tx_padding": padding, "tx_data_min_length": 8 if padding is not None else None,
               "blocking_send": False, "rx_flowcontrol_timeout": 1000, "rx_consecutive_frame_timeout": 1000}
