@@ -14,24 +14,52 @@ timeouts, logic, frames); this module only feeds it the trace:
   received at that tick, now = the command's timestamp, k from its time since the first
   tick. An approximation (the recorder's receive order is not the TCU's).
 
+Diagnostic requests in the trace go to the node's UDS server as in the process, after each
+step, so a calibration written over UDS takes effect in the replay where it did in the run.
+The server's SecurityAccess seeds are taken from the trace's own seed responses (the tester's
+keys were computed from those), its DTC memory starts empty, and its responses are counted,
+not compared (they carry the DTC memory the run had on file).
+
 The replay is open loop: the plant frames are the recorded ones, whatever the replayed
 commands are. With a changed calibration the result shows how the commands would have
 differed at the first moments, not how the shift would have gone.
 """
 from __future__ import annotations
 
+import random
+from collections import deque
 from dataclasses import dataclass, field
 
 import can
 import numpy as np
 
 from dbc.bus import own_ids
-from dbc.messages import SAMPLE_S, SPEEDS, TIME, VALVE_CMD
+from dbc.messages import SAMPLE_S, SPEEDS, TIME, VALVE_CMD, diagnostic_ids
 from tcu.calibration import Calibration
+from tcu.diag.transport import RESPONSE_ID
 from tcu.node import TcuNode
 from tcu.phases import ControllerKind
 
+from .isotp_review import reassemble
 from .trace import Trace
+
+DIAG_ITEMS_PER_STEP = 16  # as tcu.runner does after each lockstep step
+
+
+class RecordedSeeds(random.Random):
+    """The SecurityAccess seeds the recorded TCU sent, in order, then random ones."""
+
+    def __init__(self, seeds) -> None:
+        super().__init__(0)
+        self._seeds = deque(seeds)
+
+    def getrandbits(self, k: int) -> int:
+        return self._seeds.popleft() if self._seeds else super().getrandbits(k)
+
+
+def recorded_seeds(frames) -> list[int]:
+    return [int.from_bytes(p[2:6], "big") for _, kind, p in reassemble(frames)
+            if kind == "response" and len(p) == 6 and p[:2] == b"\x67\x01" and p[2:6] != b"\x00" * 4]
 
 COMMAND_SIGNALS = ("ValveA_Current", "ValveB_Current")
 DEBUG_SIGNALS = ("SlipRef", "SlipError", "PressureB_Est", "PressureB_Des", "IntegralState")
@@ -99,6 +127,7 @@ class ReplayResult:
     recorded: Steps
     replayed: Steps
     steps: int
+    diagnostics: dict | None = None  # the UDS requests replayed (tcu.diag), when the trace has some
 
     def report(self) -> dict:
         names = COMMAND_SIGNALS + DEBUG_SIGNALS + STATUS_SIGNALS
@@ -124,6 +153,8 @@ class ReplayResult:
         out["valve_cmd_frames_identical"] = sum(x == y for x, y in pairs)
         out["recorded_steps_without_replay"] = int(sum(x is not None and y is None for x, y in zip(pr, pp)))
         out["replayed_steps_without_record"] = int(sum(x is None and y is not None for x, y in zip(pr, pp)))
+        if self.diagnostics is not None:
+            out["diagnostics"] = self.diagnostics
         out["identical"] = bool(first is None and all(
             v in (None, 0.0) for v in out["max_abs_diff"].values()))
         out["definitions"] = {
@@ -148,8 +179,12 @@ def replay(trace: Trace, cal: Calibration, controller: ControllerKind, db, *, mo
     time_id = db.get_message_by_name(TIME).frame_id
     n_steps = max(n_speeds, sum(1 for m in frames if m.arbitration_id == time_id and not m.is_extended_id))
     # a node that runs as long as the trace: no end of its own before it
+    diag_ids = diagnostic_ids(db)
+    has_diag = any(m.arbitration_id in diag_ids for m in frames)
     node = TcuNode(cal, controller, mode=mode, timeout_periods=timeout_periods,
-                   max_duration_s=(max(n_steps, len(frames)) + 10) * SAMPLE_S, after_shift_s=-1.0)
+                   max_duration_s=(max(n_steps, len(frames)) + 10) * SAMPLE_S, after_shift_s=-1.0,
+                   diagnostics=has_diag, diag_rng=RecordedSeeds(recorded_seeds(frames)) if has_diag else None)
+    replies: list[can.Message] = []
     if mode == "lockstep":
         n = n_steps + 1  # slot 0: power-on command; slot k+1: step k
         rec, rep = Steps.empty(n), Steps.empty(n)
@@ -165,6 +200,8 @@ def replay(trace: Trace, cal: Calibration, controller: ControllerKind, db, *, mo
                 slot = k - 1 if k - 1 in on_time and not rec.has(by_id, k - 1, msg) else k
                 rec.put(by_id, slot, msg)
                 continue
+            if msg.arbitration_id in diag_ids and k == 0:
+                continue  # a request before the TCU's first step: the process dropped it too
             steps = node.lockstep_steps(msg)
             late = msg.arbitration_id != speeds_id  # steps taken on PLANT_Time
             for j in steps:
@@ -173,12 +210,32 @@ def replay(trace: Trace, cal: Calibration, controller: ControllerKind, db, *, mo
                     rep.put(by_id, j + 1, f)
                 if late:
                     on_time.add(j + 1)
+                _diag_work(node, replies)
         t = (np.arange(n) - 1) * SAMPLE_S
-        return ReplayResult(mode, controller.label, cal.source, t, rec, rep, node.k_next)
-    return _replay_realtime(frames, node, own, by_id)
+        return ReplayResult(mode, controller.label, cal.source, t, rec, rep, node.k_next,
+                            _diag_report(node, frames, diag_ids, replies))
+    res = _replay_realtime(frames, node, own, by_id, diag_ids, replies)
+    res.diagnostics = _diag_report(node, frames, diag_ids, replies)
+    return res
 
 
-def _replay_realtime(frames, node: TcuNode, own, by_id) -> ReplayResult:
+def _diag_work(node: TcuNode, replies: list) -> None:
+    for _ in range(DIAG_ITEMS_PER_STEP):
+        if not node.diag_work(replies.append, node.k_next * SAMPLE_S):
+            return
+
+
+def _diag_report(node: TcuNode, frames, diag_ids, replies) -> dict | None:
+    if node.diag is None:
+        return None
+    resp_id = RESPONSE_ID
+    rep = node.diag.report()
+    return {"requests": rep["requests"], "calibration_writes": rep["calibration_writes"],
+            "response_frames_recorded": sum(1 for m in frames if m.arbitration_id == resp_id),
+            "response_frames_replayed": len(replies)}
+
+
+def _replay_realtime(frames, node: TcuNode, own, by_id, diag_ids=frozenset(), replies=None) -> ReplayResult:
     valve_id = next(i for i, m in by_id.items() if m.name == VALVE_CMD)
     t0 = float(frames[0].timestamp or 0.0)
     n = sum(1 for m in frames if m.arbitration_id == valve_id and not m.is_extended_id)
@@ -208,12 +265,14 @@ def _replay_realtime(frames, node: TcuNode, own, by_id) -> ReplayResult:
             node.compute(k, ts)
             for f in node.frames(k, ts):
                 rep.put(by_id, slot, f)
+            _diag_work(node, replies if replies is not None else [])
             continue
         if not msg.is_extended_id and msg.arbitration_id in own:
             rec.put(by_id, slot, msg)  # TCU_Debug/TCU_Status follow their tick's command
             continue
-        if not started:  # TcuProcess.wait_first_speeds
-            started = node.receive(msg, ts) == SPEEDS
+        if not started:  # TcuProcess.wait_first_speeds (requests before it are dropped, as there)
+            if msg.arbitration_id not in diag_ids:
+                started = node.receive(msg, ts) == SPEEDS
         else:
             pending.append(msg)
     return ReplayResult("realtime", node.kind.label, node.cal.source, times, rec, rep, max(slot, 0))

@@ -156,3 +156,34 @@ def test_bad_diag_script_is_one_error_before_the_run(tmp_path):
     assert len(lines) == 1 and lines[0].startswith(f"tcu-hil run: error: diag script {bad} line 2: expected a "
                                                    "tcu-hil diag command"), done.stderr
     assert not (tmp_path / "out").exists()
+
+
+LOCKSTEP_SCRIPT = """\
+wait 0.3
+write kappa1 10
+read kappa1
+"""
+
+
+def test_lockstep_run_with_a_written_gain_replays_identically(tmp_path):
+    """A lockstep run in which a tester writes a gain before the shift: the shift is the offline
+    one with that gain, and `tcu-hil replay` of its trace (the UDS requests go to the replayed
+    TCU's server, the seeds taken from the trace) gives the very commands, bit for bit."""
+    script = tmp_path / "diag.txt"
+    script.write_text(LOCKSTEP_SCRIPT)
+    out = tmp_path / "run"
+    s = hil_run(out, mode="lockstep", extra=("--diag", str(script)))
+    r = by_line(s)
+    assert r[2]["ok"] and r[3]["values"]["kappa1"] == 10.0, r
+    cal_new = load_calibration().replace(slip_controller={"kappa1_per_s": 10.0})
+    ref = summarize(simulate(load_scenario("nominal"), cal_new, "ofb-int"))
+    assert s["max_abs_slip_error_rad_s"] == pytest.approx(ref["max_abs_slip_error_rad_s"], abs=0.05)
+    from hil_scripts.replay import replay
+    from hil_scripts.trace import read_trace
+    from dbc import load_database
+    from tcu.phases import ControllerKind
+    res = replay(read_trace(out / "trace.log"), load_calibration(), ControllerKind.OFB_INT, load_database()).report()
+    assert res["identical"], res["first_divergence_by_signal_s"]
+    assert res["valve_cmd_frames_identical"] == res["valve_cmd_frames_compared"] > 3000
+    d = res["diagnostics"]
+    assert [w["name"] for w in d["calibration_writes"]] == ["kappa1"] and d["calibration_writes"][0]["applied_s"]
