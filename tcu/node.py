@@ -136,12 +136,18 @@ class TcuNode:
         if self.mode == "lockstep":
             yield io.debug_frame(o)
 
-    def set_calibration(self, cal: Calibration) -> None:
-        """Use ``cal`` from the next step (the diagnostics call this between shifts only)."""
+    def prepare_calibration(self, cal: Calibration) -> np.ndarray:
+        """The compiled logic's constants for ``cal`` (one record): computed outside the tick."""
+        row = np.zeros(1, self.logic.arrays.c.dtype)
         consts = core.constants(cal, self.kind)
-        c = self.logic.arrays.c
-        for name in c.dtype.names:
-            c[name][0] = consts[name]
+        for name in row.dtype.names:
+            row[name][0] = consts[name]
+        return row
+
+    def set_calibration(self, cal: Calibration, row: np.ndarray | None = None) -> None:
+        """Use ``cal`` from the next step (its constants ``row`` from prepare_calibration, or
+        computed here). The diagnostics call this between shifts only."""
+        self.logic.arrays.c[0] = (row if row is not None else self.prepare_calibration(cal))[0]
         self.cal = cal
         self.calibration_changes.append({"at_step": self.k_next, "source": "diagnostics"})
 

@@ -15,7 +15,6 @@ import sys
 from pathlib import Path
 
 from .. import core
-
 from .dtc_memory import DtcMemory
 from .live import LiveData, Monitors
 from .nvm import NvmWriter, load_memory
@@ -54,6 +53,8 @@ class Diagnostics:
         self.monitors = Monitors(node, self.memory, self.live)
         self.resets: list[dict] = []
         self.exchanges = 0
+        self._prepared = None  # (calibration, constants record) of the written values, made in idle time
+        self._prepared_for: dict | None = None  # the written values it was made from
 
     def start(self) -> None:
         """The loop starts: requests that came while the TCU was not yet running are dropped
@@ -78,8 +79,11 @@ class Diagnostics:
             self.transport.send(resp)
         if ov is not None and srv.routine.running:
             out[_O.valve_a_current_a], out[_O.valve_b_current_a] = ov
-        if srv.cal_pending and self.live.phase_idle:
-            self.node.set_calibration(apply_cal_values(self.base_cal, srv.take_calibration(t_s)))
+        if self._prepared is not None and self.live.phase_idle and self._prepared_for == srv.cal_values:
+            srv.take_calibration(t_s)
+            cal, row = self._prepared
+            self._prepared = None
+            self.node.set_calibration(cal, row)  # a record copy: the calibration was built in idle time
 
     # --- idle time ----------------------------------------------------------------------
     def work(self, send, now_s: float) -> int:
@@ -98,6 +102,10 @@ class Diagnostics:
             if resp is not None:
                 tr.send(resp)
             return 1
+        if srv.cal_pending and (self._prepared is None or self._prepared_for != srv.cal_values):
+            cal = apply_cal_values(self.base_cal, srv.cal_values)  # checked at the write: never raises
+            self._prepared, self._prepared_for = (cal, self.node.prepare_calibration(cal)), dict(srv.cal_values)
+            return 1
         if srv.reset_request and not tr.busy:
             self._reset(srv.reset_request == "hard", now_s)
             return 1
@@ -107,6 +115,7 @@ class Diagnostics:
         self.resets.append({"kind": "hard" if hard else "soft", "at_s": round(now_s, 6)})
         self.server.reset(hard)
         if hard:
+            self._prepared = None
             self.node.power_on_logic(self.base_cal)
             self.memory.start_cycle()
 
