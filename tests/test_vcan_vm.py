@@ -183,11 +183,16 @@ def test_tcu_hil_run_on_vcan0_in_guest_candump_equals_trace(vm_ready, tmp_path):
     timestamps do not matter for the shift figures): in the guest, `tcu-hil run --interface socketcan --channel vcan0
     --mode lockstep` completes while can-utils' candump -L records the same run beside the
     project's recorder; candump's frames == trace.log's frames, and (with `tcu-hil review`)
-    both traces review to the same figures."""
+    both traces review to the same figures. The same run carries the diagnostic exchange
+    (one boot for both: TCG minutes): see check_diagnostics."""
     _need_candump()
     res = tmp_path / "res"
-    scen = _fast_scenario(tmp_path / "fast.toml")
+    scen = tmp_path / "fast.toml"
+    scen.write_text(re.sub(r"(?m)^launch_delay_s = .*$", "launch_delay_s = 1.0",
+                           _fast_scenario(tmp_path / "fast0.toml").read_text()))
     cal = _fast_calibration(tmp_path / "fast_cal.toml")
+    diag = tmp_path / "diag.txt"
+    diag.write_text(DIAG_SCRIPT)
     tcu_hil = PY.parent / "tcu-hil"
     script = tmp_path / "guest.sh"
     script.write_text(
@@ -206,7 +211,8 @@ def test_tcu_hil_run_on_vcan0_in_guest_candump_equals_trace(vm_ready, tmp_path):
             CD=$!
             sleep 0.5
             {tcu_hil} run --interface socketcan --channel vcan0 --mode lockstep --no-plots \\
-                --scenario {scen} --calibration {cal} --after-shift 0.05 --out "$R/run"
+                --scenario {scen} --calibration {cal} --after-shift 0.05 --out "$R/run" \\
+                --fault stop:PLANT_Speeds@0.1s+30ms --diag {diag}
             rc=$?
             t2=$(up)
             sleep 0.5
@@ -246,11 +252,12 @@ def test_tcu_hil_run_on_vcan0_in_guest_candump_equals_trace(vm_ready, tmp_path):
                 assert sb[key] == pytest.approx(va, abs=max(tol, 1e-9)), key
             else:
                 assert sb[key] == va, key
+    check_diagnostics(summary, res, scen, cal, figures)
 
 
-# The diagnostic exchange in the guest: a stop of PLANT_Speeds early on, then the tester reads
-# the DTC, clears, is refused a write before unlocking, writes kappa1 and reads it back, all
-# before the shift, which a launch 1 s later puts at ~1.3 s of simulated time.
+# The diagnostic exchange of the guest's run: a stop of PLANT_Speeds early on, then the tester
+# reads the DTC, clears, is refused a write before unlocking, writes kappa1 and reads it back,
+# all before the shift, which a launch 1 s later puts at ~1.3 s of simulated time.
 DIAG_SCRIPT = """\
 wait 0.3
 dtc
@@ -262,46 +269,17 @@ read kappa1
 """
 
 
-def test_diagnostics_on_vcan0_in_guest(vm_ready, tmp_path):
-    """`tcu-hil run --diag` on the guest's vcan0 in lockstep (udsoncan's Client over can-isotp
-    on SocketCAN, as on a bench), candump -L beside it: the tester finds the DTC of the stopped
-    PLANT_Speeds with its freeze frame, clears it, is refused a locked write, writes a gain,
-    and the shift runs on it (lockstep: the offline figure with that gain, within 0.1 rad/s).
+def check_diagnostics(s, res, scen, cal, reviews):
+    """The diagnostic exchange of the guest's run (udsoncan's Client over can-isotp on the
+    guest's SocketCAN vcan0, as on a bench): the tester found the DTC of the stopped
+    PLANT_Speeds with its freeze frame, cleared it, was refused a locked write, wrote a gain,
+    and the shift ran on it (lockstep: the offline figure with that gain, within 0.1 rad/s).
     candump's capture holds the same diagnostic frames and reviews to the same exchanges."""
-    _need_candump()
     from hil_scripts.closed_loop import simulate
     from hil_scripts.metrics import summarize
     from plant_emulator import load_scenario
     from tcu.calibration import load_calibration
 
-    res = tmp_path / "res"
-    scen_text = _fast_scenario(tmp_path / "fast0.toml").read_text()
-    scen = tmp_path / "fast.toml"
-    scen.write_text(re.sub(r"(?m)^launch_delay_s = .*$", "launch_delay_s = 1.0", scen_text))
-    cal = _fast_calibration(tmp_path / "fast_cal.toml")
-    script = tmp_path / "diag.txt"
-    script.write_text(DIAG_SCRIPT)
-    tcu_hil = PY.parent / "tcu-hil"
-    guest = tmp_path / "guest.sh"
-    guest.write_text(textwrap.dedent(f"""\
-        R="$VCAN_VM_RESULTS"
-        export TCU_HIL_READY_TIMEOUT=600
-        {PY} -m hil_scripts.warm
-        candump -L -r 8388608 vcan0 > "$R/candump.log" &
-        CD=$!
-        sleep 0.5
-        {tcu_hil} run --interface socketcan --channel vcan0 --mode lockstep --no-plots \\
-            --scenario {scen} --calibration {cal} --after-shift 0.05 --out "$R/run" \\
-            --fault stop:PLANT_Speeds@0.1s+30ms --diag {script}
-        rc=$?
-        sleep 0.5
-        kill $CD
-        exit $rc
-        """))
-    proc, times = _run_vm(["--results", str(res), "--", "bash", str(guest)], cwd=ROOT, timeout=900)
-    print(f"\nvcan-vm diagnostics run: {times}")
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    s = json.loads((res / "run" / "summary.json").read_text())
     r = {x["line"]: x for x in s["diag_script"]}
     assert sorted(r) == [1, 2, 3, 4, 5, 6, 7], r
     p0717 = {d["code"]: d for d in r[2]["dtcs"]}["P0717"]
@@ -326,9 +304,7 @@ def test_diagnostics_on_vcan0_in_guest(vm_ready, tmp_path):
     ours = [f for f in _frames(res / "run" / "trace.log") if f[0] in diag_ids]
     theirs = [f for f in _frames(res / "candump.log") if f[0] in diag_ids]
     assert ours and theirs == ours
-    from hil_scripts.cmd_review import review
-    ra, _ = review(res / "run" / "trace.log", tmp_path / "rv-trace", plots=False)
-    rb, _ = review(res / "candump.log", tmp_path / "rv-candump", plots=False)
+    ra, rb = reviews["trace"], reviews["candump"]
     key = lambda e: (e["service"], e["detail"], e["outcome"])  # noqa: E731
     assert [key(e) for e in ra["diagnostics"]] == [key(e) for e in rb["diagnostics"]]
     assert any(e["outcome"] == "NRC 0x33 SecurityAccessDenied" for e in rb["diagnostics"])
