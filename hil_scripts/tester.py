@@ -15,7 +15,7 @@ from udsoncan.connections import PythonIsoTpConnection
 from dbc.bus import open_bus, receive_filters
 from dbc.messages import DIAG_RESPONSE
 from dbc.node.hardening import enlarge_receive_buffer
-from tcu.diag.dids import BY_NAME, DIDS, Did
+from tcu.diag.dids import BY_ID, BY_NAME, DIDS, Did
 from tcu.diag.dtc_memory import DTCS, j2012
 from tcu.diag.security import key_for_seed
 from tcu.diag.transport import PHYSICAL_REQUEST_ID, RESPONSE_ID
@@ -81,7 +81,6 @@ def open_tester(bus_options=None, *, request_timeout_s: float = 5.0, padding: in
 
 def did_of(text: str) -> Did:
     """A DID by name (kappa1) or number (0x0200)."""
-    from tcu.diag.dids import BY_ID
     if text in BY_NAME:
         return BY_NAME[text]
     try:

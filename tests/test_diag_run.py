@@ -19,16 +19,15 @@ from .test_hil_run import hil_run, netns_unavailable_reason
 pytestmark = pytest.mark.skipif(netns_unavailable_reason() is not None,
                                 reason=f"needs a private network namespace: {netns_unavailable_reason()}")
 
-SCRIPT = """\
+def exchange_script(wait_s: float) -> str:
+    """The exchange of the issue: after the fault, read the DTCs, clear, read again, a write
+    refused without unlock, a write, a read back (7 lines: results on lines 1-7)."""
+    return (f"wait {wait_s:g}\ndtc\nclear\ndtc\nwrite --no-unlock kappa1 10\nwrite kappa1 10\n"
+            "read kappa1\n")
+
+
 # the run injects stop:PLANT_Speeds@0.5s+50ms
-wait 0.7
-dtc
-clear
-dtc
-write --no-unlock kappa1 10
-write kappa1 10
-read kappa1
-"""
+SCRIPT = exchange_script(0.7)
 
 
 def by_line(summary):
@@ -69,13 +68,13 @@ def test_tester_beside_a_realtime_run_reads_clears_and_writes(tmp_path):
     else:
         pytest.fail("missed three times:\n" + "\n".join(misses))
     r = by_line(s)
-    dtcs = {d["code"]: d for d in r[3]["dtcs"]}
+    dtcs = {d["code"]: d for d in r[2]["dtcs"]}
     p0717 = dtcs["P0717"]
     assert "testFailedSinceLastClear" in p0717["status_bits"] and "confirmedDTC" in p0717["status_bits"]
     assert 0.50 <= p0717["snapshot"]["sim_time"] <= 0.52 and p0717["snapshot"]["shift_phase"] == "fault"
-    assert r[4]["ok"] and r[5]["dtcs"] == []
-    assert not r[6]["ok"] and r[6]["nrc"] == 0x33
-    assert r[7]["ok"] and r[8]["values"]["kappa1"] == 10.0
+    assert r[3]["ok"] and r[4]["dtcs"] == []
+    assert not r[5]["ok"] and r[5]["nrc"] == 0x33
+    assert r[6]["ok"] and r[7]["values"]["kappa1"] == 10.0
     w = s["diagnostics"]["calibration_writes"][0]
     assert w["applied_s"] is not None and w["applied_s"] < s["shifts"][0]["shift_start_s"]
     mem = json.loads((out / "dtc_memory.json").read_text())

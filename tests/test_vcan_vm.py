@@ -23,6 +23,8 @@ from pathlib import Path
 
 import pytest
 
+from .test_diag_run import exchange_script
+
 ROOT = Path(__file__).resolve().parents[1]
 VCAN_VM = ROOT / "hil_scripts" / "vcan-vm"
 PY = Path(sys.executable)
@@ -258,15 +260,7 @@ def test_tcu_hil_run_on_vcan0_in_guest_candump_equals_trace(vm_ready, tmp_path):
 # The diagnostic exchange of the guest's run: a stop of PLANT_Speeds early on, then the tester
 # reads the DTC, clears, is refused a write before unlocking, writes kappa1 and reads it back,
 # all before the shift, which a launch 1 s later puts at ~1.3 s of simulated time.
-DIAG_SCRIPT = """\
-wait 0.3
-dtc
-clear
-dtc
-write --no-unlock kappa1 10
-write kappa1 10
-read kappa1
-"""
+DIAG_SCRIPT = exchange_script(0.3)
 
 
 def check_diagnostics(s, res, scen, cal, reviews):
