@@ -235,7 +235,13 @@ def test_tcu_hil_run_on_vcan0_in_guest_candump_equals_trace(vm_ready, tmp_path):
     theirs = _frames(res / "candump.log")
     print(f"frames: trace.log {len(ours)}, candump {len(theirs)}")
     assert len(ours) > 1000
-    assert theirs == ours
+    # The lockstep nodes take turns, so their frames reach every socket in one order; the
+    # tester sends whenever it likes, and where one of its frames meets a node's frame, two
+    # receiving sockets may see the pair either way round. So: the nodes' frames, in order,
+    # and (check_diagnostics) the diagnostic channel's, in order; nothing more, nothing less.
+    diag_ids = {0x7DF, 0x7E1, 0x7E9}
+    assert len(theirs) == len(ours)
+    assert [f for f in theirs if f[0] not in diag_ids] == [f for f in ours if f[0] not in diag_ids]
 
     figures = {}
     for name, trace in (("trace", res / "run" / "trace.log"), ("candump", res / "candump.log")):
