@@ -73,3 +73,14 @@ def test_results_do_not_depend_on_threads_or_chunks():
     assert [s["scenario"] for s in two.summaries] == [f"c{i}" for i in (0, 1, 2)] * 2
     for other in (two, single):
         assert json.dumps(other.summaries, sort_keys=True) == json.dumps(one.summaries, sort_keys=True)
+
+
+def test_pass_rate_on_a_seed_the_gains_were_not_tuned_on(tmp_path):
+    """The envelope pass rate itself, on 200 cases of seed 11 (the shipped gains were chosen on
+    seed 1): ofb-int passes at least 98 % (3 of 200 fail today: 98.5 %), and beats ofb and sf."""
+    from hil_scripts.sweep import run_sweep
+    from tcu.calibration import load_calibration
+    rep = run_sweep(load_scenario("nominal"), load_calibration(), 200, 11, tmp_path)
+    rates = {ctl: c["pass_rate"] for ctl, c in rep["controllers"].items()}
+    assert rates["ofb-int"] >= 0.98, rep["controllers"]["ofb-int"]["failing_cases"]
+    assert rates["ofb-int"] > rates["ofb"] > rates["sf"]
