@@ -43,8 +43,6 @@ from tcu.phases import ControllerKind
 from .isotp_review import reassemble
 from .trace import Trace
 
-DIAG_ITEMS_PER_STEP = 16  # as tcu.runner does after each lockstep step
-
 
 class RecordedSeeds(random.Random):
     """The SecurityAccess seeds the recorded TCU sent, in order, then random ones."""
@@ -210,19 +208,13 @@ def replay(trace: Trace, cal: Calibration, controller: ControllerKind, db, *, mo
                     rep.put(by_id, j + 1, f)
                 if late:
                     on_time.add(j + 1)
-                _diag_work(node, replies)
+                node.diag_work_after_step(replies.append)
         t = (np.arange(n) - 1) * SAMPLE_S
         return ReplayResult(mode, controller.label, cal.source, t, rec, rep, node.k_next,
                             _diag_report(node, frames, diag_ids, replies))
     res = _replay_realtime(frames, node, own, by_id, diag_ids, replies)
     res.diagnostics = _diag_report(node, frames, diag_ids, replies)
     return res
-
-
-def _diag_work(node: TcuNode, replies: list) -> None:
-    for _ in range(DIAG_ITEMS_PER_STEP):
-        if not node.diag_work(replies.append, node.k_next * SAMPLE_S):
-            return
 
 
 def _diag_report(node: TcuNode, frames, diag_ids, replies) -> dict | None:
@@ -265,7 +257,7 @@ def _replay_realtime(frames, node: TcuNode, own, by_id, diag_ids=frozenset(), re
             node.compute(k, ts)
             for f in node.frames(k, ts):
                 rep.put(by_id, slot, f)
-            _diag_work(node, replies if replies is not None else [])
+            node.diag_work_after_step((replies if replies is not None else []).append)
             continue
         if not msg.is_extended_id and msg.arbitration_id in own:
             rec.put(by_id, slot, msg)  # TCU_Debug/TCU_Status follow their tick's command

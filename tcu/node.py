@@ -44,6 +44,8 @@ _OUT_TO_LOG = np.array([(LOG_COLUMNS.index(c), getattr(_O, f)) for c, f in (
     ("integral_state", "integral_state"))])
 _LOG_J, _OUT_J = _OUT_TO_LOG[:, 0], _OUT_TO_LOG[:, 1]
 COL = {c: j for j, c in enumerate(LOG_COLUMNS)}
+# lockstep: diagnostic work items after each step (a frame sent, a request answered, ...)
+DIAG_ITEMS_PER_STEP = 16
 _IDLE = int(ShiftPhase.IDLE)
 
 
@@ -160,6 +162,13 @@ class TcuNode:
     def diag_work(self, send, now_s: float) -> int:
         """One item of diagnostic work (idle time); 0 when there is none or no diagnostics."""
         return 0 if self.diag is None else self.diag.work(send, now_s)
+
+    def diag_work_after_step(self, send, budget: int = DIAG_ITEMS_PER_STEP) -> None:
+        """Lockstep (the process and replay): the diagnostic work after a step, bounded as the
+        idle time bounds it in realtime."""
+        for _ in range(budget):
+            if not self.diag_work(send, self.k_next * SAMPLE_S):
+                return
 
     def note(self, column: str, value: float) -> None:
         """Put a figure of this step into its log row (timings, the command's send time)."""

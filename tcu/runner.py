@@ -9,6 +9,10 @@ Modes:
 * ``lockstep``: virtual time, one step per PLANT_Speeds frame (tcu.node has the rules). The
   plant does the rest of the handshake: it waits for our TCU_Debug before advancing.
 
+Diagnostics (UDS on ISO-TP, tcu.diag, docs/diagnostics.md): requests on 0x7E1/0x7DF are
+answered in the idle time after the tick (lockstep: after each step), the DTC memory is kept
+in ``--nvm``.
+
 At start the TCU compiles (or loads from its cache) the logic, then, once the ``--go-file``
 exists, sends one power-on TCU_ValveCmd (brake A held, clutch B empty); the plant starts
 stepping when it arrives. The run ends after the shift (``--after-shift`` s in 2nd gear),
@@ -39,8 +43,6 @@ from .phases import ControllerKind
 PROG = "tcu"
 # lockstep: the plant answers within a step; poll this long before blocking (dbc.node.io.recv_soon)
 LOCKSTEP_SPIN_S = 0.002
-# lockstep: diagnostic work items after each step (a frame sent, a request answered, ...)
-DIAG_ITEMS_PER_STEP = 16
 
 
 def nvm_path(args) -> Path:
@@ -83,13 +85,6 @@ class TcuProcess:
         self.sample_waits = self.sample_waits_found = 0  # realtime: ticks that waited for a late sample
         self._tmax_ns = 0
 
-    def diag_work(self, budget: int = DIAG_ITEMS_PER_STEP) -> None:
-        """Lockstep: the diagnostic work after a step, bounded (as the idle time bounds it)."""
-        node, send = self.node, self.bus.send
-        for _ in range(budget):
-            if not node.diag_work(send, node.k_next * SAMPLE_S):
-                return
-
     def send(self, frames) -> None:
         for f in frames:
             self.bus.send(f)
@@ -125,7 +120,7 @@ class TcuProcess:
                 node.note("cmd_wall_s", cmd_wall)
                 dt = time.perf_counter_ns() - t0
                 self.stats.compute.add(dt)
-                self.diag_work()
+                node.diag_work_after_step(self.bus.send)
         self.node.end_reason = f"signal {self.flag.signal}"
 
     # --- realtime -----------------------------------------------------------------------

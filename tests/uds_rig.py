@@ -86,9 +86,7 @@ class Rig:
 
     def service(self):
         """The TCU's diagnostic work (bounded, as its idle time would do) and the tester's stack."""
-        for _ in range(64):
-            if not self.node.diag_work(self._tcu_sent, self.k * T):
-                break
+        self.node.diag_work_after_step(self._tcu_sent, budget=64)
         self.tester.process()
         self.functional.process()
 
