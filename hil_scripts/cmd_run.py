@@ -50,6 +50,7 @@ from plant_emulator import load_scenario
 from tcu.calibration import load_calibration
 from tcu.phases import ControllerKind
 
+from .diag_commands import format_result
 from .metrics import summarize
 from .record import COLUMNS, RunRecord
 
@@ -664,11 +665,11 @@ def print_summary(s: dict, out: Path) -> None:
         print(f"  diagnostics           {dg.get('requests')} requests ({dg.get('negative_responses')} negative); "
               f"DTCs {dg.get('dtcs') or 'none'}")
     for r in s.get("diag_script") or []:
-        from .diag_commands import format_result
         print(f"  diag line {r.get('line')}: " + format_result(r).replace("\n", "\n    "))
     for f in s.get("faults", [])[:20]:
         rec = "-" if f.get("recovered_s") is None else f"{f['recovered_s']:.3f}"
         first = "-" if f.get("first_detected_s") is None else f"{f['first_detected_s']:.3f}"
         print(f"  fault seen            {f['kind']:<18} {f['message']:<24} first {first} s  recovered {rec} s  "
               f"x{f.get('count', 1)}  [{f['flag']}]")
-    print(f"  written to {out}/trace.log, summary.json, shift.png")
+    nvm = dg.get("nvm")
+    print(f"  written to {out}/trace.log, summary.json, shift.png" + (f"; DTC memory {nvm}" if nvm else ""))
