@@ -110,8 +110,9 @@ class DiagServer:
     def write_calibration(self, d: Did, value: float, now_s: float) -> None:
         self.cal_values[d.name] = value
         self.cal_pending = True
+        # stamped in SimTime (the plant's, as the trace and the fault specs), not the node's clock
         self.writes.append({"did": f"0x{d.did:04X}", "name": d.name, "key": d.cal_key, "value": value,
-                            "written_s": round(now_s, 6), "applied_s": None})
+                            "written_s": self._sim_time(), "applied_s": None})
 
     def take_calibration(self, now_s: float) -> dict[str, float] | None:
         """The written values, once, when they are to be applied (the node calls this between
@@ -119,11 +120,14 @@ class DiagServer:
         if not self.cal_pending:
             return None
         self.cal_pending = False
-        self.cal_applied_at_s = now_s
+        self.cal_applied_at_s = self._sim_time()
         for w in self.writes:
             if w["applied_s"] is None:
-                w["applied_s"] = round(now_s, 6)
+                w["applied_s"] = self.cal_applied_at_s
         return dict(self.cal_values)
+
+    def _sim_time(self) -> float:
+        return round(float(self.live.value("sim_time")), 6)
 
     def reset(self, hard: bool) -> None:
         """After ECUReset: soft restarts the application's diagnostics (default session, locked,
