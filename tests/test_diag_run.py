@@ -26,7 +26,8 @@ def exchange_script(wait_s: float) -> str:
             "read kappa1\n")
 
 
-# the run injects stop:PLANT_Speeds@0.5s+50ms
+# the run injects stop:PLANT_Speeds@0.5s+100ms: some 9 failed evaluations (10 ms apart), so
+# the DTC is confirmed (3 needed) even when a VM pause costs the TCU a few ticks
 SCRIPT = exchange_script(0.7)
 
 
@@ -59,7 +60,7 @@ def test_tester_beside_a_realtime_run_reads_clears_and_writes(tmp_path):
     misses = []
     for attempt in (1, 2, 3):
         out = tmp_path / f"try{attempt}"
-        s = hil_run(out, mode="realtime", extra=("--fault", "stop:PLANT_Speeds@0.5s+50ms", "--diag", str(script)),
+        s = hil_run(out, mode="realtime", extra=("--fault", "stop:PLANT_Speeds@0.5s+100ms", "--diag", str(script)),
                     check=False)
         why = script_misses(s, ref_new, ref_default)
         if not why:
@@ -113,7 +114,7 @@ def test_dtc_survives_a_killed_and_restarted_tcu(tmp_path):
     misses = []
     for attempt in (1, 2, 3):
         out = tmp_path / f"try{attempt}"
-        s = hil_run(out, mode="realtime", extra=("--fault", "stop:PLANT_Speeds@0.5s+50ms", "--diag", str(script),
+        s = hil_run(out, mode="realtime", extra=("--fault", "stop:PLANT_Speeds@0.5s+100ms", "--diag", str(script),
                                                  "--kill", "tcu@1.6", "--restart", "tcu@1.8"), check=False)
         r = by_line(s)
         if len(r) == 5 and all(x["ok"] for x in r.values()):
@@ -125,9 +126,13 @@ def test_dtc_survives_a_killed_and_restarted_tcu(tmp_path):
     after = {d["code"]: d for d in r[4]["dtcs"]}["P0717"]
     assert "confirmedDTC" in before["status_bits"] and "confirmedDTC" in after["status_bits"]
     assert after["snapshot"] == before["snapshot"]  # the freeze frame of the first failure
-    # a new operation cycle: this-cycle bits start over (the fault is not present now)
-    assert "testFailedThisOperationCycle" not in after["status_bits"]
     assert s["diagnostics"]["operation_cycle"] == 2 and s["diagnostics"]["loaded_from_nvm"]
+    # a new operation cycle: the this-cycle bits start over, unless the speeds timed out again
+    # after the restart (a pause of the plant's vCPU does that; the trace says so)
+    again = [f for f in s.get("faults", []) if f["kind"] == "timeout" and f["message"] == "PLANT_Speeds"
+             and (f.get("last_s") or 0) > 1.8]
+    if not again:
+        assert "testFailedThisOperationCycle" not in after["status_bits"], (after, s.get("faults"))
 
 
 def test_diag_cli_without_a_tcu_says_so_in_one_line():
