@@ -173,14 +173,21 @@ def test_lockstep_run_with_a_written_gain_replays_identically(tmp_path):
     """A lockstep run in which a tester writes a gain before the shift: the shift is the offline
     one with that gain, and `tcu-hil replay` of its trace (the UDS requests go to the replayed
     TCU's server, the seeds taken from the trace) gives the very commands, bit for bit."""
+    import re
+    from pathlib import Path
     script = tmp_path / "diag.txt"
     script.write_text(LOCKSTEP_SCRIPT)
+    # a launch 2 s later than nominal: the shift at ~4.4 s of SimTime, ~1.6 s of wall time after
+    # the start, leaves the tester ample time to write before it however slow the machine is
+    scen = tmp_path / "late_launch.toml"
+    nominal = (Path(__file__).resolve().parents[1] / "plant_emulator" / "scenarios" / "nominal.toml").read_text()
+    scen.write_text(re.sub(r"(?m)^launch_delay_s = .*$", "launch_delay_s = 2.2", nominal))
     out = tmp_path / "run"
-    s = hil_run(out, mode="lockstep", extra=("--diag", str(script)))
+    s = hil_run(out, mode="lockstep", scenario=str(scen), extra=("--diag", str(script)))
     r = by_line(s)
     assert r[2]["ok"] and r[3]["values"]["kappa1"] == 10.0, r
     cal_new = load_calibration().replace(slip_controller={"kappa1_per_s": 10.0})
-    ref = summarize(simulate(load_scenario("nominal"), cal_new, "ofb-int"))
+    ref = summarize(simulate(load_scenario(scen), cal_new, "ofb-int"))
     assert s["max_abs_slip_error_rad_s"] == pytest.approx(ref["max_abs_slip_error_rad_s"], abs=0.05)
     from hil_scripts.replay import replay
     from hil_scripts.trace import read_trace
