@@ -10,7 +10,7 @@ from udsoncan.services import DiagnosticSessionControl as DSC, ECUReset as ER
 
 from tcu.diag.routine import RESULT_NAMES, ROUTINE_ID
 
-from .tester import BY_NAME_BY_ID, NegativeResponse, did_of, nrc_or_none, read_dtcs
+from .tester import BY_NAME_BY_ID, NegativeResponse, did_of, nrc_or_none, positive, read_dtcs
 
 SESSIONS = {"default": DSC.Session.defaultSession, "programming": DSC.Session.programmingSession,
             "extended": DSC.Session.extendedDiagnosticSession}
@@ -87,49 +87,43 @@ def execute(client, args) -> dict:
     return res
 
 
-def _positive(resp, what):
-    if resp is None or not resp.positive:
-        raise NegativeResponse(what, resp)
-    return resp
-
-
 def unlock(client) -> None:
-    _positive(client.change_session(SESSIONS["extended"]), "DiagnosticSessionControl extended")
-    _positive(client.unlock_security_access(1), "SecurityAccess")
+    positive(client.change_session(SESSIONS["extended"]), "DiagnosticSessionControl extended")
+    positive(client.unlock_security_access(1), "SecurityAccess")
 
 
 def _run(client, a) -> dict:
     if a.cmd == "dtc":
         return {"dtcs": read_dtcs(client, a.mask)}
     if a.cmd == "clear":
-        _positive(client.clear_dtc(0xFFFFFF), "ClearDiagnosticInformation")
+        positive(client.clear_dtc(0xFFFFFF), "ClearDiagnosticInformation")
         return {}
     if a.cmd == "read":
         dids = [did_of(x) for x in a.dids]
-        resp = _positive(client.read_data_by_identifier([d.did for d in dids]), "ReadDataByIdentifier")
+        resp = positive(client.read_data_by_identifier([d.did for d in dids]), "ReadDataByIdentifier")
         return {"values": {BY_NAME_BY_ID[k]: v for k, v in resp.service_data.values.items()}}
     if a.cmd == "write":
         d = did_of(a.did)
         if a.no_unlock:
-            _positive(client.change_session(SESSIONS["extended"]), "DiagnosticSessionControl extended")
+            positive(client.change_session(SESSIONS["extended"]), "DiagnosticSessionControl extended")
         else:
             unlock(client)
         resp = client.write_data_by_identifier(d.did, a.value)
-        _positive(resp, f"WriteDataByIdentifier {d.name}")
+        positive(resp, f"WriteDataByIdentifier {d.name}")
         return {"did": d.name, "value": a.value}
     if a.cmd == "session":
-        resp = _positive(client.change_session(SESSIONS[a.name]), f"DiagnosticSessionControl {a.name}")
+        resp = positive(client.change_session(SESSIONS[a.name]), f"DiagnosticSessionControl {a.name}")
         return {"session": a.name, "p2_ms": resp.service_data.p2_server_max * 1000
                 if resp.service_data.p2_server_max is not None else None}
     if a.cmd == "reset":
-        _positive(client.ecu_reset(RESETS[a.kind]), f"ECUReset {a.kind}")
+        positive(client.ecu_reset(RESETS[a.kind]), f"ECUReset {a.kind}")
         return {"reset": a.kind}
     if a.cmd == "unlock":
         unlock(client)
         return {}
     if a.cmd == "routine":
-        _positive(client.change_session(SESSIONS["extended"]), "DiagnosticSessionControl extended")
-        resp = _positive(client.start_routine(ROUTINE_ID), "RoutineControl start")
+        positive(client.change_session(SESSIONS["extended"]), "DiagnosticSessionControl extended")
+        resp = positive(client.start_routine(ROUTINE_ID), "RoutineControl start")
         raw = bytes(resp.service_data.routine_status_record or b"")
         status = RESULT_NAMES[raw[0]] if raw and raw[0] < len(RESULT_NAMES) else None
         return {"routine": f"0x{ROUTINE_ID:04X}", "result": status, "raw": raw.hex()}
@@ -137,7 +131,7 @@ def _run(client, a) -> dict:
         from udsoncan.exceptions import TimeoutException
         while True:  # a TCU that does not answer (killed, restarting) is waited for too
             try:
-                resp = _positive(client.read_data_by_identifier([0x0100]), "ReadDataByIdentifier sim_time")
+                resp = positive(client.read_data_by_identifier([0x0100]), "ReadDataByIdentifier sim_time")
             except TimeoutException:
                 continue
             if resp.service_data.values[0x0100] >= a.t_s:

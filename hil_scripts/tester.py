@@ -20,7 +20,7 @@ from tcu.diag.dtc_memory import DTCS, j2012
 from tcu.diag.security import key_for_seed
 from tcu.diag.transport import PHYSICAL_REQUEST_ID, RESPONSE_ID
 
-__all__ = ["open_tester", "client_config", "did_of", "describe_status", "read_dtcs"]
+__all__ = ["open_tester", "client_config", "did_of", "describe_status", "read_dtcs", "positive"]
 
 BY_NAME_BY_ID = {d.did: d.name for d in DIDS}
 STATUS_BITS = ("testFailed", "testFailedThisOperationCycle", "pendingDTC", "confirmedDTC",
@@ -99,24 +99,24 @@ def describe_status(status: int) -> list[str]:
 
 def read_dtcs(client: Client, mask: int = 0xFF) -> list[dict]:
     """The DTCs matching ``mask``, each with its status and its freeze frame (0x19 0x02, 0x04)."""
-    resp = client.get_dtc_by_status_mask(mask)
-    _check(resp, "ReadDTCInformation 0x02")
+    resp = positive(client.get_dtc_by_status_mask(mask), "ReadDTCInformation 0x02")
     out = []
     texts = {d.number: d.text for d in DTCS}
     for dtc in resp.service_data.dtcs:
         entry = {"dtc": f"0x{dtc.id:06X}", "code": j2012(dtc.id), "text": texts.get(dtc.id, ""),
                  "status": dtc.status.get_byte_as_int(), "status_bits": describe_status(dtc.status.get_byte_as_int())}
-        snap = client.get_dtc_snapshot_by_dtc_number(dtc.id, record_number=0x01)
-        _check(snap, "ReadDTCInformation 0x04")
+        snap = positive(client.get_dtc_snapshot_by_dtc_number(dtc.id, record_number=0x01), "ReadDTCInformation 0x04")
         snaps = snap.service_data.dtcs[0].snapshots if snap.service_data.dtcs else []
         entry["snapshot"] = {BY_NAME_BY_ID[s.did]: s.data for s in snaps}
         out.append(entry)
     return out
 
 
-def _check(resp, what: str) -> None:
+def positive(resp, what: str):
+    """``resp`` if it is a positive response; else NegativeResponse naming ``what`` and the NRC."""
     if resp is None or not resp.positive:
         raise NegativeResponse(what, resp)
+    return resp
 
 
 class NegativeResponse(Exception):
