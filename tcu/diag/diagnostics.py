@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 
 from .. import core
+from ..can_io import STATUS_PERIOD_TICKS
 from .dtc_memory import DtcMemory
 from .live import LiveData, Monitors
 from .nvm import NvmWriter, load_memory
@@ -24,7 +25,8 @@ from .transport import ServerTransport
 __all__ = ["Diagnostics"]
 
 _O = core.O
-EVALUATION_PERIOD_STEPS = 10  # the monitors' rate: that of TCU_Status, where the flags show
+# the monitors' rate: that of TCU_Status (its DBC period), where the same faults show as flags
+EVALUATION_PERIOD_STEPS = STATUS_PERIOD_TICKS
 
 
 class Diagnostics:
@@ -52,7 +54,6 @@ class Diagnostics:
         self.transport = ServerTransport()
         self.monitors = Monitors(node, self.memory, self.live)
         self.resets: list[dict] = []
-        self.exchanges = 0
         self._prepared = None  # (calibration, constants record) of the written values, made in idle time
         self._prepared_for: dict | None = None  # the written values it was made from
 
@@ -97,7 +98,6 @@ class Diagnostics:
             return 1
         req = tr.request()
         if req is not None:
-            self.exchanges += 1
             resp = srv.handle(req[0], now_s, functional=req[1])
             if resp is not None:
                 tr.send(resp)
