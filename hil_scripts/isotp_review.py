@@ -3,25 +3,19 @@ never sends), requests paired with their responses, each described as UDS sees i
 DIDs or DTCs, positive response or NRC, response time (and 0x78 response-pending)."""
 from __future__ import annotations
 
-from collections import deque
-
 import isotp
 from udsoncan import Response
 from udsoncan.BaseService import BaseService
 
 from tcu.diag.dids import BY_ID
 from tcu.diag.dtc_memory import j2012
-from tcu.diag.transport import FUNCTIONAL_REQUEST_ID, PHYSICAL_REQUEST_ID, RESPONSE_ID
+from tcu.diag.transport import FUNCTIONAL_REQUEST_ID, PHYSICAL_REQUEST_ID, RESPONSE_ID, queued_layer
 
 __all__ = ["diagnostic_exchanges", "exchanges_markdown"]
 
 
 def _listener(rxid: int, txid: int):
-    q: deque = deque()
-    layer = isotp.TransportLayerLogic(rxfn=lambda timeout: q.popleft() if q else None, txfn=lambda m: None,
-                                      address=isotp.Address(isotp.AddressingMode.Normal_11bits, txid=txid, rxid=rxid),
-                                      params={"listen_mode": True, "blocking_send": False})
-    return q, layer
+    return queued_layer(rxid, txid, lambda m: None, {"listen_mode": True, "blocking_send": False})
 
 
 def reassemble(frames) -> list[tuple[float, str, bytes]]:

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import dataclasses
 import random
-from collections import deque
 
 import isotp
 from udsoncan import Response
@@ -17,6 +16,7 @@ from plant_emulator.can_io import PlantCanIO
 from plant_emulator.plant import Plant
 from plant_emulator.scenario import load_scenario
 from tcu.calibration import load_calibration
+from tcu.diag.transport import queued_layer
 from tcu.node import TcuNode
 
 T = SAMPLE_S
@@ -33,14 +33,9 @@ class Rig:
         self.pio = PlantCanIO(start_s=0.0)
         self.node = TcuNode(cal or load_calibration(), controller, mode="lockstep", max_duration_s=12.0,
                             after_shift_s=0.3, diagnostics=diagnostics, nvm_path=nvm, diag_rng=random.Random(seed))
-        self.to_tester: deque = deque()
         tp = {"tx_padding": padding, "tx_data_min_length": 8 if padding is not None else None, "blocking_send": False}
-        self.tester = isotp.TransportLayerLogic(
-            rxfn=lambda timeout: self.to_tester.popleft() if self.to_tester else None, txfn=self._tester_tx,
-            address=isotp.Address(isotp.AddressingMode.Normal_11bits, txid=0x7E1, rxid=0x7E9), params=tp)
-        self.functional = isotp.TransportLayerLogic(
-            rxfn=lambda timeout: None, txfn=self._tester_tx,
-            address=isotp.Address(isotp.AddressingMode.Normal_11bits, txid=0x7DF, rxid=0x7E9), params=tp)
+        self.to_tester, self.tester = queued_layer(0x7E9, 0x7E1, self._tester_tx, tp)
+        _, self.functional = queued_layer(0x7E9, 0x7DF, self._tester_tx, tp)  # sends only
         self.sent_by_tcu = []
         self.drop = None  # drop(frame, k) -> True: a plant frame of step k kept off the wire
         self.k = 0

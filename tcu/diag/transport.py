@@ -11,7 +11,7 @@ from collections import deque
 import can
 import isotp
 
-__all__ = ["ServerTransport", "PHYSICAL_REQUEST_ID", "FUNCTIONAL_REQUEST_ID", "RESPONSE_ID", "PADDING"]
+__all__ = ["ServerTransport", "queued_layer", "PHYSICAL_REQUEST_ID", "FUNCTIONAL_REQUEST_ID", "RESPONSE_ID", "PADDING"]
 
 PHYSICAL_REQUEST_ID, FUNCTIONAL_REQUEST_ID, RESPONSE_ID = 0x7E1, 0x7DF, 0x7E9
 PADDING = 0xCC
@@ -25,19 +25,25 @@ def isotp_params(padding: int | None = PADDING) -> dict:
             "rx_flowcontrol_timeout": 1000, "rx_consecutive_frame_timeout": 1000}
 
 
+def queued_layer(rxid: int, txid: int, txfn, params: dict) -> tuple[deque, isotp.TransportLayerLogic]:
+    """can-isotp's state machine (normal 11-bit addressing) fed from a deque: append the
+    received frames (isotp.CanMessage) to the deque, then call ``process()``; it never blocks."""
+    q: deque = deque()
+    layer = isotp.TransportLayerLogic(rxfn=lambda timeout: q.popleft() if q else None, txfn=txfn,
+                                      address=isotp.Address(isotp.AddressingMode.Normal_11bits, txid=txid, rxid=rxid),
+                                      params=params)
+    return q, layer
+
+
 class ServerTransport:
     def __init__(self, physical_id: int = PHYSICAL_REQUEST_ID, functional_id: int = FUNCTIONAL_REQUEST_ID,
                  response_id: int = RESPONSE_ID) -> None:
         self.ids = (physical_id, functional_id)
-        self._queues = {i: deque() for i in self.ids}
         self.outbox: deque[can.Message] = deque()
         self.dropped = 0
-        mode = isotp.AddressingMode.Normal_11bits
-        self._layers = {
-            i: isotp.TransportLayerLogic(
-                rxfn=(lambda timeout, q=self._queues[i]: q.popleft() if q else None), txfn=self._tx,
-                address=isotp.Address(mode, txid=response_id, rxid=i), params=isotp_params())
-            for i in self.ids}
+        self._queues, self._layers = {}, {}
+        for i in self.ids:
+            self._queues[i], self._layers[i] = queued_layer(i, response_id, self._tx, isotp_params())
 
     def feed(self, frame: can.Message) -> bool:
         """Take a received frame if it is a diagnostic request frame (True)."""
