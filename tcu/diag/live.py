@@ -16,25 +16,51 @@ _NOT_SHIFTING = (_IDLE, _FAULT)
 _ABORTS = (int(ShiftPhase.ABORT_RAMP), int(ShiftPhase.ABORT_RETURN))
 
 
+def _inp(field: str) -> property:
+    j = getattr(_I, field)
+    return property(lambda self: float(self._inp[j]))
+
+
+def _out(field: str, kind=float) -> property:
+    j = getattr(_O, field)
+    return property(lambda self: kind(self._out[j]))
+
+
 class LiveData:
+    """One property per live DID (named as the DID) and per condition; ``value(name)`` reads
+    a DID's."""
+
     def __init__(self, node) -> None:
         self.node = node  # tcu.node.TcuNode
         self._inp, self._out = node.logic.inp[0], node.logic.out[0]
-        self._values = {
-            # the plant's time (its last PLANT_Time): the same across a restart of the TCU
-            "sim_time": lambda: max(self.node.io.latest.sim_step, 0) * SAMPLE_S,
-            "current_gear": lambda: self._out[_O.current_gear], "target_gear": lambda: self._out[_O.target_gear],
-            "shift_phase": lambda: self._out[_O.shift_phase], "turbine_speed": lambda: self._inp[_I.turbine_speed_rad_s],
-            "clutch_b_slip": lambda: self._inp[_I.clutch_b_slip_rad_s],
-            "pressure_b_est": lambda: self._out[_O.pressure_b_est_kpa],
-            "integral_state": lambda: self._out[_O.integral_state],
-            "loop_overruns": lambda: self.node.loop_overruns, "controller_kind": lambda: int(self.node.kind),
-            "output_speed": lambda: self._inp[_I.output_speed_rad_s],
-            "engine_speed": lambda: self._inp[_I.engine_speed_rad_s],
-        }
+
+    turbine_speed = _inp("turbine_speed_rad_s")
+    clutch_b_slip = _inp("clutch_b_slip_rad_s")
+    output_speed = _inp("output_speed_rad_s")
+    engine_speed = _inp("engine_speed_rad_s")
+    throttle = _inp("throttle_pct")
+    speeds_valid = property(lambda self: bool(self._inp[_I.speeds_valid]))
+    current_gear = _out("current_gear", int)
+    target_gear = _out("target_gear", int)
+    shift_phase = _out("shift_phase", int)
+    pressure_b_est = _out("pressure_b_est_kpa")
+    integral_state = _out("integral_state")
+
+    @property
+    def sim_time(self) -> float:
+        """The plant's time (its last PLANT_Time): the same across a restart of the TCU."""
+        return max(self.node.io.latest.sim_step, 0) * SAMPLE_S
+
+    @property
+    def loop_overruns(self) -> int:
+        return self.node.loop_overruns
+
+    @property
+    def controller_kind(self) -> int:
+        return int(self.node.kind)
 
     def value(self, name: str):
-        return self._values[name]()
+        return getattr(self, name)
 
     def freeze_frame(self) -> dict:
         return {d.name: float(self.value(d.name)) for d in SNAPSHOT_DIDS}
@@ -42,35 +68,11 @@ class LiveData:
     # conditions
     @property
     def phase_idle(self) -> bool:
-        return int(self._out[_O.shift_phase]) == _IDLE
+        return self.shift_phase == _IDLE
 
     @property
     def not_shifting(self) -> bool:
-        return int(self._out[_O.shift_phase]) in _NOT_SHIFTING
-
-    @property
-    def gear(self) -> int:
-        return int(self._out[_O.current_gear])
-
-    @property
-    def output_speed(self) -> float:
-        return float(self._inp[_I.output_speed_rad_s])
-
-    @property
-    def turbine_speed(self) -> float:
-        return float(self._inp[_I.turbine_speed_rad_s])
-
-    @property
-    def engine_speed(self) -> float:
-        return float(self._inp[_I.engine_speed_rad_s])
-
-    @property
-    def throttle(self) -> float:
-        return float(self._inp[_I.throttle_pct])
-
-    @property
-    def speeds_valid(self) -> bool:
-        return bool(self._inp[_I.speeds_valid])
+        return self.shift_phase in _NOT_SHIFTING
 
 
 class Monitors:
@@ -102,13 +104,13 @@ class Monitors:
         mem.report("powertrain_invalid", self._rejected_since(POWERTRAIN), ff)
         if self.node.kind is ControllerKind.SF:
             mem.report("truth_timeout", io.truth_timed_out, ff)
-        out = self.live._out
-        phase = int(out[_O.shift_phase])
-        if phase in _ABORTS or out[_O.shift_aborted]:
+        live = self.live
+        phase = live.shift_phase
+        if phase in _ABORTS or live._out[_O.shift_aborted]:
             if not self._shift_judged:
                 mem.report("shift_aborted", True, ff)
                 self._shift_judged = True
-        elif phase == _IDLE and int(out[_O.current_gear]) == 2:
+        elif phase == _IDLE and live.current_gear == 2:
             if not self._shift_judged:
                 mem.report("shift_aborted", False, ff)
                 self._shift_judged = True

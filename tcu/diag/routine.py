@@ -45,7 +45,7 @@ class NeutralIdleCheck:
 
     def conditions_ok(self, live) -> bool:
         c = self.cond
-        return (live.phase_idle and live.gear == 1 and abs(live.output_speed) < c.creep_max_rad_s
+        return (live.phase_idle and live.current_gear == 1 and abs(live.output_speed) < c.creep_max_rad_s
                 and live.throttle < c.throttle_max_pct and live.speeds_valid)
 
     def start(self, now_s: float) -> None:
