@@ -6,6 +6,8 @@ import argparse
 import shlex
 import time
 
+import numpy as np
+from udsoncan.exceptions import TimeoutException
 from udsoncan.services import DiagnosticSessionControl as DSC, ECUReset as ER
 
 from tcu.diag.routine import RESULT_NAMES, ROUTINE_ID
@@ -128,7 +130,6 @@ def _run(client, a) -> dict:
         status = RESULT_NAMES[raw[0]] if raw and raw[0] < len(RESULT_NAMES) else None
         return {"routine": f"0x{ROUTINE_ID:04X}", "result": status, "raw": raw.hex()}
     if a.cmd == "wait":
-        from udsoncan.exceptions import TimeoutException
         while True:  # a TCU that does not answer (killed, restarting) is waited for too
             try:
                 resp = positive(client.read_data_by_identifier([0x0100]), "ReadDataByIdentifier sim_time")
@@ -143,7 +144,6 @@ def _run(client, a) -> dict:
 
 
 def _poll(client, a) -> dict:
-    from udsoncan.exceptions import TimeoutException
     if not (0 < a.hz <= 1000 and a.seconds > 0):
         raise ValueError(f"diag poll: expected 0 < HZ <= 1000 and SECONDS > 0, got {a.hz:g} {a.seconds:g}")
     dids = [did_of(x).did for x in a.dids]
@@ -165,7 +165,6 @@ def _poll(client, a) -> dict:
             time.sleep(delay)
         else:
             t_next = time.monotonic()  # behind: no burst to catch up
-    import numpy as np
     q = np.percentile(ms, (50, 99)) if ms else (None, None)
     return {"requests": len(ms) + timeouts, "answered": len(ms), "timeouts": timeouts, "negative": negative,
             "rate_hz": round((len(ms) + timeouts) / a.seconds, 1),
