@@ -26,8 +26,8 @@ def main(argv=None) -> int:
     p.add_argument("--ready-file", type=Path)
     p.add_argument("--start-timeout", type=float, default=60.0, help="give up if the TCU does not answer within (s)")
     p.add_argument("--rt", action="store_true",
-                   help="SCHED_FIFO priority 40 where permitted, on the plant's CPU, not the TCU's (beside a "
-                        "realtime run: the 1 ms nodes run at 70 and 80)")
+                   help="beside a realtime run: pinned to the plant's CPU, not the TCU's (the tester stays "
+                        "at normal priority: the 1 ms nodes preempt it)")
     p.add_argument("--debug", action="store_true")
     add_bus_arguments(p)
     args = p.parse_args(argv)
@@ -47,9 +47,11 @@ def _main(args) -> int:
     commands = parse_script(args.script.read_text(encoding="utf-8"), str(args.script))
     if args.rt:
         from dbc.node.hardening import allowed_cpu, harden
-        # not on the TCU's CPU (its default, the last one): a Python tester that runs there
-        # between the TCU's ticks leaves it cold caches (bench loop: +45..+316 us compute p99)
-        harden("diag_script", fifo_priority=40, cpu=allowed_cpu(0), lock_memory=False, dma_latency=False)
+        # Not on the TCU's CPU (its default, the last one): a Python tester that runs there
+        # between the TCU's ticks leaves it cold caches (bench loop: +45..+316 us compute p99).
+        # Not SCHED_FIFO: its threads (udsoncan's, can-isotp's two) pinned to one CPU at one
+        # FIFO priority do not time-slice, and one holding the GIL stalled the rest for 0.75 s.
+        harden("diag_script", fifo_priority=None, cpu=allowed_cpu(0), lock_memory=False, dma_latency=False)
 
     def _term(_s, _f):
         raise KeyboardInterrupt
