@@ -26,8 +26,8 @@ def main(argv=None) -> int:
     p.add_argument("--ready-file", type=Path)
     p.add_argument("--start-timeout", type=float, default=60.0, help="give up if the TCU does not answer within (s)")
     p.add_argument("--rt", action="store_true",
-                   help="beside a realtime run: pinned to the plant's CPU, not the TCU's (the tester stays "
-                        "at normal priority: the 1 ms nodes preempt it)")
+                   help="beside a realtime run: SCHED_RR priority 40 where permitted, pinned to the plant's CPU, "
+                        "not the TCU's (the 1 ms nodes run at SCHED_FIFO 70 and 80 and preempt it)")
     p.add_argument("--debug", action="store_true")
     add_bus_arguments(p)
     args = p.parse_args(argv)
@@ -46,12 +46,19 @@ def _main(args) -> int:
     from .tester import open_tester
     commands = parse_script(args.script.read_text(encoding="utf-8"), str(args.script))
     if args.rt:
+        import os
+
         from dbc.node.hardening import allowed_cpu, harden
         # Not on the TCU's CPU (its default, the last one): a Python tester that runs there
         # between the TCU's ticks leaves it cold caches (bench loop: +45..+316 us compute p99).
-        # Not SCHED_FIFO: its threads (udsoncan's, can-isotp's two) pinned to one CPU at one
-        # FIFO priority do not time-slice, and one holding the GIL stalled the rest for 0.75 s.
+        # SCHED_RR, not FIFO: its threads (udsoncan's, can-isotp's two) share one CPU at one
+        # priority, and under FIFO one holding the GIL stalled the others for 0.75 s.
         harden("diag_script", fifo_priority=None, cpu=allowed_cpu(0), lock_memory=False, dma_latency=False)
+        try:
+            os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(40))
+        except (OSError, AttributeError) as exc:
+            print(f"diag_script: warning: SCHED_RR priority 40 not permitted ({exc}); normal priority",
+                  file=sys.stderr, flush=True)
 
     def _term(_s, _f):
         raise KeyboardInterrupt
