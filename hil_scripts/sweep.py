@@ -1,13 +1,21 @@
 """Monte Carlo robustness sweep over the operating and mismatch envelope, on the closed-loop
 driver (compiled plant and TCU logic; each case launches once and forks per controller).
 
+The cases go out in chunks (CHUNK_CASES, each seeded on its own) as tasks on a Dask
+cluster (hil_scripts.cluster); each finished chunk goes into the results store
+(hil_scripts.sweep_store) at once, and the report is built from the store.
+
 A case passes when the shift completes, the inertia phase lasts 0.40 +- 0.05 s, the max
 slip tracking error is <= 15 rad/s and the lock-up jerk stays under LOCKUP_JERK_LIMIT.
 """
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import json
+import shutil
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -15,8 +23,11 @@ import numpy as np
 from plant_emulator import PlantParams
 from tcu.calibration import Calibration
 
+from . import cluster
 from .batch import set_threads, simulate_batch, with_overrides
 from .closed_loop import SimOptions
+from .sweep_report import plot_sweep, sweep_markdown, write_case
+from .sweep_store import FIELDS, ResultsStore, StoreError
 
 # The sweep envelope: dotted scenario key -> (low, high), uniform.
 ENVELOPE = {
@@ -38,6 +49,10 @@ MAX_ERROR_LIMIT_RAD_S = 15.0
 # scenarios land at 15-45 m/s^3 with the filter of metrics.py.
 LOCKUP_JERK_LIMIT_M_S3 = 60.0
 WORST_CASES = 5
+# Cases per task on the cluster: one vectorized batch of the compiled core, 1-3 s on one
+# CPU (the three controllers), so progress moves and a lost worker costs little. Part of
+# the draw (see draw_chunk): the results store records it, and --resume insists on it.
+CHUNK_CASES = 50
 # The slowest launch (2200 kg, +8 deg, engine x0.8) shifts at ~8 s. The verdict reads up to
 # 0.3 s past lock-up (the jerk window, metrics.JERK_WINDOW_S): 0.25 s after the 0.1 s
 # lock-up ramp covers it, and each case ends then. The records keep 0.3 s before the shift
@@ -49,10 +64,22 @@ SWEEP_OPTIONS = SimOptions(max_duration_s=9.0, after_shift_s=0.25, record_pre_s=
 RECORD_DTYPE = np.float32
 
 
+def draw_chunk(seed: int, chunk: int, size: int) -> list[dict[str, float]]:
+    """The cases of one chunk: its own stream, SeedSequence(seed, spawn_key=(chunk,)), so a
+    case depends only on (seed, its index), not on N, the workers or the order chunks run in."""
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(chunk,)))
+    lo, hi = np.array(list(ENVELOPE.values())).T
+    u = rng.uniform(lo, hi, (size, len(ENVELOPE)))  # case by case: a shorter chunk is a prefix
+    return [dict(zip(ENVELOPE, map(float, row))) for row in u]
+
+
+def chunk_sizes(n: int, chunk_cases: int = CHUNK_CASES) -> list[int]:
+    return [min(chunk_cases, n - a) for a in range(0, n, chunk_cases)]
+
+
 def draw_cases(n: int, seed: int) -> list[dict[str, float]]:
-    rng = np.random.default_rng(seed)
-    cols = {k: rng.uniform(lo, hi, n) for k, (lo, hi) in ENVELOPE.items()}
-    return [{k: float(v[i]) for k, v in cols.items()} for i in range(n)]
+    """Cases 0 .. n-1 of the seed, chunk after chunk."""
+    return [c for k, size in enumerate(chunk_sizes(n)) for c in draw_chunk(seed, k, size)]
 
 
 def verdict(summary: dict) -> list[str]:
@@ -126,76 +153,169 @@ def run_sweep(base: PlantParams, cal: Calibration, n: int, seed: int, out: Path,
     return report
 
 
-def write_case(folder: Path, controller: str, i: int, values: dict, base: PlantParams, seed: int) -> Path:
-    """A scenario file that re-runs one case alone with `tcu-hil sim --scenario FILE`."""
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"{controller}_case{i:04d}.toml"
-    lines = [f"# sweep seed {seed}, case {i} (controller {controller}); base scenario {base.name}",
-             "# the base scenario's other values (incl. the mismatch not swept here) are PlantParams defaults",
-             "# overridden by the base scenario file; every swept key is written out.",
-             f'name = "sweep-{seed}-case{i}"']
-    sections: dict[str, list[str]] = {}
-    for sec in ("valve_b", "clutch_b"):  # keep the base scenario's mismatch keys that the sweep does not draw
-        obj = getattr(base, sec)
-        for key in ("gain_scale", "tau_s", "dead_time_s", "mu_scale", "spring_force_scale"):
-            if hasattr(obj, key) and f"{sec}.{key}" not in values:
-                sections.setdefault(sec, []).append(f"{key} = {float(getattr(obj, key))!r}")
-    for key, v in values.items():
-        sec, field = key.split(".")
-        sections.setdefault(sec, []).append(f"{field} = {v!r}")
-    for sec, body in sections.items():
-        lines += ["", f"[{sec}]", *body]
-    path.write_text("\n".join(lines) + "\n")
-    return path
 
 
-def sweep_markdown(r: dict) -> str:
-    lines = [f"# Robustness sweep: N = {r['n']}, seed {r['seed']}", "",
-             f"Base scenario `{r['base_scenario']}`, envelope uniform over:", ""]
-    lines += [f"- `{k}`: {lo:g} … {hi:g}" for k, (lo, hi) in r["envelope"].items()]
-    lim = r["limits"]
-    lines += ["", f"Pass: shift completes, inertia phase {lim['inertia_phase_s'][0]}–{lim['inertia_phase_s'][1]} s, "
-              f"max slip error ≤ {lim['max_abs_slip_error_rad_s']} rad/s, lock-up jerk ≤ {lim['lockup_jerk_max_m_s3']} m/s³.",
-              f"Wall time {r['wall_s']:.1f} s for {len(r['controllers']) * r['n']} shifts "
-              f"({r.get('jobs', 1)} threads).", "",
-              "| controller | pass rate | p50 max err [rad/s] | p95 | max | worst case (params) |", "|---|---|---|---|---|---|"]
-    for ctl, c in r["controllers"].items():
-        w = c["worst"][0] if c["worst"] else None
-        wdesc = ", ".join(f"{k.split('.')[-1]}={v:.3g}" for k, v in w["parameters"].items()) if w else "—"
-        f = lambda v: "—" if v is None else f"{v:.2f}"  # noqa: E731
-        lines.append(f"| {ctl} | {100 * c['pass_rate']:.1f} % ({c['passed']}/{r['n']}) | {f(c['max_error_p50_rad_s'])} "
-                     f"| {f(c['max_error_p95_rad_s'])} | {f(c['max_error_max_rad_s'])} | case {w['case'] if w else '—'}: {wdesc} |")
-    lines += ["", "Worst cases re-run alone with the `rerun` command in sweep.json (scenario files under `cases/`)."]
-    return "\n".join(lines) + "\n"
+@dataclass(frozen=True)
+class ChunkTask:
+    """One chunk of a sweep, as a worker runs it."""
+    base: PlantParams
+    cal: Calibration
+    seed: int
+    chunk: int
+    size: int
+    controllers: tuple[str, ...] = CONTROLLERS
+    options: SimOptions = SWEEP_OPTIONS
+    chunk_cases: int = CHUNK_CASES
 
 
-def plot_sweep(cases, errors: dict[str, np.ndarray], out: Path):
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(8, 4.5))
-    finite_all = np.concatenate([e[np.isfinite(e)] for e in errors.values()])
-    bins = np.linspace(0, max(float(finite_all.max()) if len(finite_all) else 1.0, MAX_ERROR_LIMIT_RAD_S * 1.1), 40)
-    for ctl, e in errors.items():
-        ax.hist(e[np.isfinite(e)], bins=bins, alpha=0.5, label=ctl)
-    ax.axvline(MAX_ERROR_LIMIT_RAD_S, color="k", ls="--", lw=1, label="limit")
-    ax.set_xlabel("max slip tracking error over the inertia phase [rad/s]")
-    ax.set_ylabel("cases")
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(out / "sweep_hist.png", dpi=90)
-    plt.close(fig)
-    keys = list(ENVELOPE)
-    fig, axs = plt.subplots(2, 5, figsize=(18, 7), sharey=True)
-    for ax, key in zip(axs.flat, keys):
-        x = np.array([c[key] for c in cases])
-        for ctl, e in errors.items():
-            ax.scatter(x, np.where(np.isfinite(e), e, np.nan), s=4, alpha=0.5, label=ctl)
-        ax.axhline(MAX_ERROR_LIMIT_RAD_S, color="k", ls="--", lw=0.8)
-        ax.set_xlabel(key)
-    axs[0, 0].set_ylabel("max slip error [rad/s]")
-    axs[1, 0].set_ylabel("max slip error [rad/s]")
-    axs[0, 0].legend(markerscale=3)
-    fig.tight_layout()
-    fig.savefig(out / "sweep_params.png", dpi=80)
-    plt.close(fig)
+def run_chunk(task: ChunkTask) -> dict:
+    """Runs on a worker: the chunk's cases under every controller, one row per case and
+    controller (in case order, controller after controller), with the worker and its time."""
+    t0 = time.perf_counter()
+    first = task.chunk * task.chunk_cases
+    cases = draw_chunk(task.seed, task.chunk, task.size)
+    params = [with_overrides(task.base, c, name=f"sweep-{task.seed}-{first + i}") for i, c in enumerate(cases)]
+    with cluster.core_lock():
+        set_threads(1)
+        res = simulate_batch(params, task.cal, list(task.controllers), task.options, dtype=RECORD_DTYPE, jobs=1)
+    rows = []
+    for j, ctl in enumerate(task.controllers):
+        for i, s in enumerate(res.summaries[j * task.size:(j + 1) * task.size]):
+            rows.append({"case_index": first + i, "controller": ctl, "parameters": cases[i],
+                         **{k: s.get(k) for k in FIELDS}, "fails": verdict(s)})
+    return {"rows": rows, "seconds": time.perf_counter() - t0, "worker": _worker_name()}
+
+
+def _worker_name() -> str | None:
+    try:
+        from dask.distributed import get_worker
+        return get_worker().address
+    except (ImportError, ValueError):
+        return None
+
+
+def fingerprint(obj) -> str:
+    """What a scenario or calibration loaded to (its file name left out)."""
+    if dataclasses.is_dataclass(obj) and hasattr(obj, "source"):
+        obj = dataclasses.replace(obj, source="")
+    return hashlib.sha256(repr(obj).encode()).hexdigest()[:16]
+
+
+def sweep_meta(base: PlantParams, cal: Calibration, n: int, seed: int, controllers, sources: dict) -> dict:
+    return {"n": n, "seed": seed, "chunk_cases": CHUNK_CASES, "controllers": list(controllers),
+            "envelope": ENVELOPE, "scenario": sources.get("scenario", base.name), "calibration": sources.get("calibration"),
+            "scenario_fingerprint": fingerprint(base), "calibration_fingerprint": fingerprint(cal)}
+
+
+def check_resumable(stored: dict, now: dict, folder: Path) -> None:
+    for key in ("n", "seed", "chunk_cases", "controllers", "envelope", "scenario_fingerprint", "calibration_fingerprint"):
+        a, b = stored.get(key), json.loads(json.dumps(now[key]))
+        if a != b:
+            what = {"scenario_fingerprint": "the scenario now loads to other values",
+                    "calibration_fingerprint": "the calibration now loads to other values"}.get(key, f"{key} {b!r}")
+            raise StoreError(f"--resume {folder}: the sweep there was started with {key} {a!r}, but {what}")
+
+
+def run_sweep(base: PlantParams, cal: Calibration, n: int, seed: int, out: Path,
+              controllers=CONTROLLERS, options: SimOptions = SWEEP_OPTIONS, *, scheduler: str | None = None,
+              workers: int | None = None, resume: bool = False, progress: bool = True,
+              sources: dict | None = None, on_chunk=None) -> dict:
+    """The sweep on a Dask cluster (a LocalCluster unless ``scheduler``), chunk by chunk into
+    OUT/results.sqlite, then the report. ``resume``: keep the chunks already in the store
+    (it must be the same sweep). ``on_chunk(done, total)`` after each stored chunk."""
+    controllers = tuple(controllers)
+    meta = sweep_meta(base, cal, n, seed, controllers, sources or {})
+    out = Path(out)
+    if resume:
+        store = ResultsStore.open_existing(out)
+        check_resumable(store.meta(), meta, out)
+    else:
+        shutil.rmtree(out / "cases", ignore_errors=True)  # a previous sweep's case files
+        store = ResultsStore.create(out, meta)
+    try:
+        sizes = chunk_sizes(n)
+        done = store.done_chunks()
+        todo = [k for k in range(len(sizes)) if k not in done]
+        t0 = time.perf_counter()
+        with cluster.open_client(scheduler, workers) as client:
+            where = cluster.describe(client)
+            link = cluster.dashboard_link(client)
+            if progress:
+                print(where + (f"; dashboard {link}" if link else ""), flush=True)
+            tasks = [ChunkTask(base, cal, seed, k, sizes[k], controllers, options) for k in todo]
+            token = fingerprint((meta, time.time_ns()))
+            bar = _progress_bar(n, sum(sizes[k] for k in done), progress)
+            stored = [len(done)]
+
+            def keep(task: ChunkTask, result: dict) -> None:
+                store.add_chunk(task.chunk, result["rows"], result["worker"], result["seconds"])
+                stored[0] += 1
+                bar.update(task.size)
+                if on_chunk is not None:
+                    on_chunk(stored[0], len(sizes))
+
+            try:
+                cluster.run_tasks(client, run_chunk, tasks, [f"sweep-{token}-chunk-{t.chunk}" for t in tasks], keep)
+            finally:
+                bar.close()
+        wall = time.perf_counter() - t0
+        report = build_report(store, base, cal, out, wall, where, len(done))
+    finally:
+        store.close()
+    return report
+
+
+def _progress_bar(total: int, initial: int, enabled: bool):
+    from tqdm import tqdm
+    return tqdm(total=total, initial=initial, unit="case", desc="sweep", disable=not enabled,
+                mininterval=0.5, dynamic_ncols=True)
+
+
+def build_report(store: ResultsStore, base: PlantParams, cal: Calibration, out: Path, wall: float,
+                 where: str, resumed: int) -> dict:
+    meta = store.meta()
+    n, seed, controllers = meta["n"], meta["seed"], meta["controllers"]
+    report = {"n": n, "seed": seed, "base_scenario": base.name, "calibration": cal.source, "envelope": ENVELOPE,
+              "limits": {"inertia_phase_s": INERTIA_WINDOW_S, "max_abs_slip_error_rad_s": MAX_ERROR_LIMIT_RAD_S,
+                         "lockup_jerk_max_m_s3": LOCKUP_JERK_LIMIT_M_S3},
+              "wall_s": wall, "compute_s": store.chunk_seconds(), "cluster": where,
+              "chunks": len(chunk_sizes(n)), "chunk_cases": meta["chunk_cases"], "resumed_chunks": resumed,
+              "results_store": str(store.path), "controllers": {}}
+    errors, cases = {}, None
+    for ctl in controllers:
+        rows = store.rows(ctl)
+        if len(rows) != n:
+            raise StoreError(f"results store {store.path}: {len(rows)} of {n} cases for {ctl}")
+        if cases is None:
+            cases = [r["parameters"] for r in rows]
+        why = [r["fails"] for r in rows]
+        err = np.array([np.inf if r["max_abs_slip_error_rad_s"] is None else r["max_abs_slip_error_rad_s"] for r in rows])
+        errors[ctl] = err
+        worst = []
+        for i in np.argsort(-err, kind="stable")[:WORST_CASES]:
+            path = write_case(out / "cases", ctl, int(i), cases[i], base, seed)
+            worst.append({"case": int(i), "max_abs_slip_error_rad_s": float(err[i]), "fails": why[i],
+                          "inertia_phase_s": rows[i]["inertia_phase_s"],
+                          "lockup_jerk_max_m_s3": rows[i]["lockup_jerk_max_m_s3"], "parameters": cases[i],
+                          "scenario_file": str(path), "rerun": f"tcu-hil sim --scenario {path} --controller {ctl}"})
+        failing = [i for i in range(n) if why[i]]
+        for i in failing:
+            write_case(out / "cases", ctl, i, cases[i], base, seed)
+        finite = err[np.isfinite(err)]
+        report["controllers"][ctl] = {
+            "pass_rate": 1.0 - len(failing) / n,
+            "passed": n - len(failing),
+            "max_error_p50_rad_s": float(np.percentile(finite, 50)) if len(finite) else None,
+            "max_error_p95_rad_s": float(np.percentile(finite, 95)) if len(finite) else None,
+            "max_error_mean_rad_s": float(finite.mean()) if len(finite) else None,
+            "max_error_max_rad_s": float(finite.max()) if len(finite) else None,
+            "failing_cases": failing,
+            "worst": worst,
+            # per case, in draw order: for error-vs-parameter studies without re-running
+            "results": [{k: r[k] for k in (*FIELDS, "fails")} for r in rows],
+        }
+    report["cases"] = cases
+    (out / "sweep.json").write_text(json.dumps(report, indent=2) + "\n")
+    (out / "sweep.md").write_text(sweep_markdown(report))
+    plot_sweep(cases, errors, out, ENVELOPE, MAX_ERROR_LIMIT_RAD_S)
+    return report

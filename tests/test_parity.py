@@ -24,7 +24,7 @@ from dbc.netns import netns_command, netns_unavailable_reason
 from hil_scripts.batch import simulate_batch, with_overrides
 from hil_scripts.closed_loop import simulate
 from hil_scripts.metrics import summarize
-from hil_scripts.sweep import RECORD_DTYPE, SWEEP_OPTIONS, draw_cases, verdict
+from hil_scripts.sweep import RECORD_DTYPE, SWEEP_OPTIONS, verdict
 from plant_emulator import load_scenario
 from tcu.calibration import load_calibration
 
@@ -71,7 +71,9 @@ def test_sweep_verdicts_as_before():
     ref = json.loads(gzip.decompress((DATA / "parity_sweep_n1000_seed1.json.gz").read_bytes()))
     n, seed = ref["n"], ref["seed"]
     base = load_scenario(ref["base_scenario"])
-    cases = draw_cases(n, seed)
+    # the cases that sweep drew (one numpy stream for all; the sweep now seeds each chunk)
+    cases = json.loads(gzip.decompress((DATA / "parity_sweep_cases_n1000_seed1.json.gz").read_bytes()))["cases"]
+    assert len(cases) == n
     params = [with_overrides(base, c, name=f"sweep-{seed}-{i}") for i, c in enumerate(cases)]
     controllers = list(ref["controllers"])
     res = simulate_batch(params, load_calibration(), controllers, SWEEP_OPTIONS, dtype=RECORD_DTYPE)

@@ -6,7 +6,7 @@ import json
 import subprocess
 import sys
 
-from hil_scripts.sweep import ENVELOPE, draw_cases, verdict
+from hil_scripts.sweep import CHUNK_CASES, ENVELOPE, draw_cases, draw_chunk, verdict
 from plant_emulator import load_scenario
 
 
@@ -19,6 +19,15 @@ def test_cases_cover_the_envelope_and_are_seeded():
         assert max(vals) - min(vals) > 0.5 * (hi - lo)  # spread over the range
 
 
+def test_a_case_depends_only_on_the_seed_and_its_index():
+    """Each chunk draws from its own SeedSequence child: the first cases of a longer sweep are
+    the cases of a shorter one, and a chunk drawn alone equals its slice of the sweep."""
+    long = draw_cases(3 * CHUNK_CASES + 7, 5)
+    assert draw_cases(CHUNK_CASES + 3, 5) == long[:CHUNK_CASES + 3]
+    assert draw_chunk(5, 2, CHUNK_CASES) == long[2 * CHUNK_CASES:3 * CHUNK_CASES]
+    assert draw_chunk(5, 1, 10) != draw_chunk(5, 2, 10)  # chunks do not repeat each other
+
+
 def test_verdict_rules():
     ok = {"shift_completed": True, "inertia_phase_s": 0.40, "max_abs_slip_error_rad_s": 9.0, "lockup_jerk_max_m_s3": 20.0}
     assert verdict(ok) == []
@@ -29,15 +38,17 @@ def test_verdict_rules():
 
 
 def test_sweep_command_writes_report_and_rerunnable_cases(tmp_path):
-    # seed 25: two light cases (1277 kg and 1100 kg, downhill) that shift early; any seed
+    # seed 170: two light cases (1194 kg and 1151 kg, downhill) that shift early; any seed
     # exercises the same code, the launch of a heavy case only costs simulated seconds
-    proc = subprocess.run([sys.executable, "-m", "hil_scripts.cli", "sweep", "--n", "2", "--seed", "25",
+    proc = subprocess.run([sys.executable, "-m", "hil_scripts.cli", "sweep", "--n", "2", "--seed", "170",
                            "--out", str(tmp_path)], capture_output=True, text=True)
     assert "shifts/s" in proc.stdout
+    assert "Dask scheduler tcp://127.0.0.1:" in proc.stdout and "dashboard http://127.0.0.1:" in proc.stdout
+    assert "2/2" in proc.stderr and "case/s" in proc.stderr  # the progress bar: cases done, rate
     rep = json.loads((tmp_path / "sweep.json").read_text())
     # the exit code says whether every case of the gate controller (ofb-int) passed
     assert proc.returncode == (1 if rep["controllers"]["ofb-int"]["failing_cases"] else 0), proc.stderr
-    gate = subprocess.run([sys.executable, "-m", "hil_scripts.cli", "sweep", "--n", "2", "--seed", "25", "--gate", "sf",
+    gate = subprocess.run([sys.executable, "-m", "hil_scripts.cli", "sweep", "--n", "2", "--seed", "170", "--gate", "sf",
                            "--out", str(tmp_path / "sf")], capture_output=True, text=True)
     assert gate.returncode == (1 if rep["controllers"]["sf"]["failing_cases"] else 0)
     assert set(rep["controllers"]) == {"sf", "ofb", "ofb-int"} and rep["n"] == 2
