@@ -240,8 +240,7 @@ def run_sweep(base: PlantParams, cal: Calibration, n: int, seed: int, out: Path,
         with cluster.open_client(scheduler, workers) as client:
             where = cluster.describe(client)
             link = cluster.dashboard_link(client)
-            if progress:
-                print(where + (f"; dashboard {link}" if link else ""), flush=True)
+            print(where + (f"; dashboard {link}" if link else ""), flush=True)
             tasks = [ChunkTask(base, cal, seed, k, sizes[k], controllers, options) for k in todo]
             token = fingerprint((meta, time.time_ns()))
             bar = _progress_bar(n, sum(sizes[k] for k in done), progress)
