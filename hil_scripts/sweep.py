@@ -82,6 +82,14 @@ def draw_cases(n: int, seed: int) -> list[dict[str, float]]:
     return [c for k, size in enumerate(chunk_sizes(n)) for c in draw_chunk(seed, k, size)]
 
 
+REASONS = ("shift not completed", "inertia phase", "max slip error", "lock-up jerk")
+
+
+def reason_class(why: str) -> str:
+    """Which of REASONS a verdict's line is."""
+    return next((r for r in REASONS if why.startswith(r)), why)
+
+
 def verdict(summary: dict) -> list[str]:
     """Reasons a case fails (empty: it passes)."""
     why = []
@@ -97,62 +105,6 @@ def verdict(summary: dict) -> list[str]:
     if j is None or j > LOCKUP_JERK_LIMIT_M_S3:
         why.append(f"lock-up jerk {j} > {LOCKUP_JERK_LIMIT_M_S3} m/s^3")
     return why
-
-
-def run_sweep(base: PlantParams, cal: Calibration, n: int, seed: int, out: Path,
-              controllers=CONTROLLERS, options: SimOptions = SWEEP_OPTIONS,
-              jobs: int | None = None) -> dict:
-    cases = draw_cases(n, seed)
-    params = [with_overrides(base, c, name=f"sweep-{seed}-{i}") for i, c in enumerate(cases)]
-    t0 = time.perf_counter()
-    jobs = set_threads(jobs)
-    res = simulate_batch(params, cal, list(controllers), options, dtype=RECORD_DTYPE, jobs=jobs)
-    wall = time.perf_counter() - t0
-    report = {"n": n, "seed": seed, "base_scenario": base.name, "calibration": cal.source, "envelope": ENVELOPE,
-              "limits": {"inertia_phase_s": INERTIA_WINDOW_S, "max_abs_slip_error_rad_s": MAX_ERROR_LIMIT_RAD_S,
-                         "lockup_jerk_max_m_s3": LOCKUP_JERK_LIMIT_M_S3},
-              "wall_s": wall, "jobs": jobs, "simulated_s": res.simulated_s, "controllers": {}}
-    errors = {}
-    out.mkdir(parents=True, exist_ok=True)
-    for j, ctl in enumerate(controllers):
-        summ = res.summaries[j * n:(j + 1) * n]
-        why = [verdict(s) for s in summ]
-        err = np.array([s.get("max_abs_slip_error_rad_s") if s.get("max_abs_slip_error_rad_s") is not None else np.inf
-                        for s in summ])
-        errors[ctl] = err
-        order = np.argsort(-err)
-        worst = []
-        for i in order[:WORST_CASES]:
-            path = write_case(out / "cases", ctl, int(i), cases[i], base, seed)
-            worst.append({"case": int(i), "max_abs_slip_error_rad_s": float(err[i]), "fails": why[i],
-                          "inertia_phase_s": summ[i].get("inertia_phase_s"),
-                          "lockup_jerk_max_m_s3": summ[i].get("lockup_jerk_max_m_s3"), "parameters": cases[i],
-                          "scenario_file": str(path), "rerun": f"tcu-hil sim --scenario {path} --controller {ctl}"})
-        failing = [int(i) for i in range(n) if why[i]]
-        for i in failing:
-            write_case(out / "cases", ctl, i, cases[i], base, seed)
-        finite = err[np.isfinite(err)]
-        report["controllers"][ctl] = {
-            "pass_rate": 1.0 - len(failing) / n,
-            "passed": n - len(failing),
-            "max_error_p50_rad_s": float(np.percentile(finite, 50)) if len(finite) else None,
-            "max_error_p95_rad_s": float(np.percentile(finite, 95)) if len(finite) else None,
-            "max_error_max_rad_s": float(finite.max()) if len(finite) else None,
-            "failing_cases": failing,
-            "worst": worst,
-            # per case, in draw order: for error-vs-parameter studies without re-running
-            "results": [{"max_abs_slip_error_rad_s": x.get("max_abs_slip_error_rad_s"),
-                         "inertia_phase_s": x.get("inertia_phase_s"),
-                         "lockup_jerk_max_m_s3": x.get("lockup_jerk_max_m_s3"),
-                         "shift_completed": x.get("shift_completed"), "fails": w} for x, w in zip(summ, why)],
-        }
-    report["cases"] = cases
-    (out / "sweep.json").write_text(json.dumps(report, indent=2) + "\n")
-    (out / "sweep.md").write_text(sweep_markdown(report))
-    plot_sweep(cases, errors, out)
-    return report
-
-
 
 
 @dataclass(frozen=True)
@@ -287,8 +239,9 @@ def build_report(store: ResultsStore, base: PlantParams, cal: Calibration, out: 
             raise StoreError(f"results store {store.path}: {len(rows)} of {n} cases for {ctl}")
         if cases is None:
             cases = [r["parameters"] for r in rows]
+        figures = controller_figures(rows)
         why = [r["fails"] for r in rows]
-        err = np.array([np.inf if r["max_abs_slip_error_rad_s"] is None else r["max_abs_slip_error_rad_s"] for r in rows])
+        err = max_errors(rows)
         errors[ctl] = err
         worst = []
         for i in np.argsort(-err, kind="stable")[:WORST_CASES]:
@@ -297,18 +250,10 @@ def build_report(store: ResultsStore, base: PlantParams, cal: Calibration, out: 
                           "inertia_phase_s": rows[i]["inertia_phase_s"],
                           "lockup_jerk_max_m_s3": rows[i]["lockup_jerk_max_m_s3"], "parameters": cases[i],
                           "scenario_file": str(path), "rerun": f"tcu-hil sim --scenario {path} --controller {ctl}"})
-        failing = [i for i in range(n) if why[i]]
-        for i in failing:
+        for i in figures["failing_cases"]:
             write_case(out / "cases", ctl, i, cases[i], base, seed)
-        finite = err[np.isfinite(err)]
         report["controllers"][ctl] = {
-            "pass_rate": 1.0 - len(failing) / n,
-            "passed": n - len(failing),
-            "max_error_p50_rad_s": float(np.percentile(finite, 50)) if len(finite) else None,
-            "max_error_p95_rad_s": float(np.percentile(finite, 95)) if len(finite) else None,
-            "max_error_mean_rad_s": float(finite.mean()) if len(finite) else None,
-            "max_error_max_rad_s": float(finite.max()) if len(finite) else None,
-            "failing_cases": failing,
+            **figures,
             "worst": worst,
             # per case, in draw order: for error-vs-parameter studies without re-running
             "results": [{k: r[k] for k in (*FIELDS, "fails")} for r in rows],
@@ -318,3 +263,36 @@ def build_report(store: ResultsStore, base: PlantParams, cal: Calibration, out: 
     (out / "sweep.md").write_text(sweep_markdown(report))
     plot_sweep(cases, errors, out, ENVELOPE, MAX_ERROR_LIMIT_RAD_S)
     return report
+
+
+def max_errors(rows: list[dict]) -> np.ndarray:
+    """Each case's max slip error (inf where there is none: the shift never got there)."""
+    return np.array([np.inf if r["max_abs_slip_error_rad_s"] is None else r["max_abs_slip_error_rad_s"] for r in rows])
+
+
+def controller_figures(rows: list[dict]) -> dict:
+    """Pass rate and max-error statistics of one controller's rows."""
+    n = len(rows)
+    failing = [i for i, r in enumerate(rows) if r["fails"]]
+    err = max_errors(rows)
+    finite = err[np.isfinite(err)]
+    stat = lambda f: float(f(finite)) if len(finite) else None  # noqa: E731
+    return {"pass_rate": 1.0 - len(failing) / n, "passed": n - len(failing),
+            "max_error_p50_rad_s": stat(lambda e: np.percentile(e, 50)),
+            "max_error_p95_rad_s": stat(lambda e: np.percentile(e, 95)),
+            "max_error_mean_rad_s": stat(np.mean), "max_error_max_rad_s": stat(np.max),
+            "failing_cases": failing}
+
+
+def evaluate(client, base: PlantParams, cal: Calibration, n: int, seed: int,
+             controllers=CONTROLLERS, options: SimOptions = SWEEP_OPTIONS) -> dict[str, list[dict]]:
+    """A sweep's cases on the cluster, kept in memory (no store, no report): rows per
+    controller in case order. The tuner scores its trials with it."""
+    sizes = chunk_sizes(n)
+    tasks = [ChunkTask(base, cal, seed, k, size, tuple(controllers), options) for k, size in enumerate(sizes)]
+    token = fingerprint((cal, seed, n, time.time_ns()))
+    rows: list[dict] = []
+    cluster.run_tasks(client, run_chunk, tasks, [f"eval-{token}-chunk-{t.chunk}" for t in tasks],
+                      lambda _task, result: rows.extend(result["rows"]))
+    rows.sort(key=lambda r: r["case_index"])
+    return {ctl: [r for r in rows if r["controller"] == ctl] for ctl in controllers}

@@ -1,0 +1,194 @@
+"""`tcu-hil tune`'s search: named calibration keys with bounds, an optuna study kept in SQLite
+(so a killed search resumes), trials scored on a training set of envelope cases that the
+Dask cluster runs, and a validation of the best calibration on held-out seeds.
+
+The score of a trial (minimized) puts the pass rate first: the number of failing training
+cases, plus (mean + p95 of the max slip error) / (2 x the 15 rad/s limit), capped below 1,
+which only orders trials that fail equally many cases. The held-out seeds are fixed when
+the study is created, stored in it, and never run before the search has ended.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import tomllib
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+
+from plant_emulator import PlantParams
+from tcu.calibration import Calibration, CalibrationError, envelope
+
+from .sweep import MAX_ERROR_LIMIT_RAD_S, controller_figures, evaluate, fingerprint, reason_class
+
+DEFAULT_SPACE_PATH = Path(__file__).with_name("tune_space.toml")
+STUDY_NAME = "tune"
+STUDY_FILE = "study.sqlite"
+TUNED_CONTROLLER = "ofb-int"  # the controller the TCU runs
+SIGNIFICANT_DIGITS = 3  # a trial's values are rounded before they are run: the TOML holds what was scored
+
+
+class TuneError(ValueError):
+    pass
+
+
+@dataclass(frozen=True)
+class SearchKey:
+    key: str  # "section.field" of the calibration
+    low: float
+    high: float
+    log: bool = False
+
+
+@dataclass(frozen=True)
+class TuneSettings:
+    trials: int
+    train_n: int
+    train_seed: int
+    holdout_seeds: tuple[int, ...]
+    holdout_n: int
+    sampler_seed: int
+
+
+def load_space(path: str | Path | None = None) -> list[SearchKey]:
+    """The search space file: [keys."section.field"] tables with low, high and optional log."""
+    path = Path(path) if path is not None else DEFAULT_SPACE_PATH
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise TuneError(f"search space {path}: cannot read: {exc.strerror or exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise TuneError(f"search space {path}: not valid TOML: {exc}") from None
+    keys = data.get("keys")
+    if not isinstance(keys, dict) or not keys or set(data) != {"keys"}:
+        raise TuneError(f"search space {path}: expected only [keys.\"section.field\"] tables, got {sorted(data)}")
+    space = []
+    default = Calibration()
+    for key, spec in keys.items():
+        where = f"search space {path}: '{key}'"
+        sec, _, name = key.partition(".")
+        current = getattr(getattr(default, sec, None), name, None) if name else None
+        if isinstance(current, bool) or not isinstance(current, float):
+            raise TuneError(f"{where}: expected a numeric calibration key 'section.field', got no such number")
+        if not isinstance(spec, dict) or not {"low", "high"} <= set(spec) <= {"low", "high", "log"}:
+            raise TuneError(f"{where}: expected low, high and optionally log, got {spec!r}")
+        low, high, log = spec["low"], spec["high"], spec.get("log", False)
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in (low, high)) \
+                or not low < high or not isinstance(log, bool) or (log and low <= 0):
+            raise TuneError(f"{where}: expected finite low < high (low > 0 with log), got low {low!r}, high {high!r}")
+        ok = envelope(key)
+        if ok is not None and not (ok[0] <= low and high <= ok[1]):
+            raise TuneError(f"{where}: bounds [{low:g}, {high:g}] leave the accepted range [{ok[0]:g}, {ok[1]:g}]")
+        space.append(SearchKey(key, float(low), float(high), log))
+    return space
+
+
+def rounded(v: float) -> float:
+    return float(f"{v:.{SIGNIFICANT_DIGITS}g}")
+
+
+def with_values(cal: Calibration, values: dict[str, float]) -> Calibration:
+    """cal with the dotted keys set (validated as a calibration file's would be)."""
+    sections: dict[str, dict] = {}
+    for key, v in values.items():
+        sec, name = key.split(".")
+        sections.setdefault(sec, {})[name] = v
+    try:
+        return dataclasses.replace(cal.replace(**sections), source=cal.source)
+    except CalibrationError as exc:
+        raise TuneError(f"trial calibration: {exc}") from None
+
+
+def score(figures: dict) -> float:
+    n_fail = len(figures["failing_cases"])
+    mean, p95 = figures["max_error_mean_rad_s"], figures["max_error_p95_rad_s"]
+    spread = 0.999 if mean is None else min(0.999, (mean + p95) / (2.0 * MAX_ERROR_LIMIT_RAD_S))
+    return n_fail + spread
+
+
+def study_attrs(settings: TuneSettings, space: list[SearchKey], base: PlantParams, cal: Calibration) -> dict:
+    """What defines a study; stored in it at creation and checked on --resume."""
+    return {"train_n": settings.train_n, "train_seed": settings.train_seed,
+            "holdout_seeds": list(settings.holdout_seeds), "holdout_n": settings.holdout_n,
+            "sampler_seed": settings.sampler_seed, "space": [dataclasses.asdict(k) for k in space],
+            "scenario_fingerprint": fingerprint(base), "calibration_fingerprint": fingerprint(cal)}
+
+
+def open_study(out: Path, attrs: dict, resume: bool):
+    import optuna
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    path = out / STUDY_FILE
+    if resume and not path.is_file():
+        raise TuneError(f"--resume {out}: no {STUDY_FILE} there (expected the output folder of a tune)")
+    if not resume:
+        out.mkdir(parents=True, exist_ok=True)
+        path.unlink(missing_ok=True)
+    sampler = optuna.samplers.TPESampler(seed=attrs["sampler_seed"], n_startup_trials=10)
+    study = optuna.create_study(study_name=STUDY_NAME, storage=f"sqlite:///{path}", direction="minimize",
+                                sampler=sampler, load_if_exists=resume)
+    if resume:
+        stored = {k: study.user_attrs.get(k) for k in attrs}
+        for key, v in attrs.items():
+            if json.loads(json.dumps(v)) != stored[key]:
+                raise TuneError(f"--resume {out}: the study there was started with {key} {stored[key]!r}, now {v!r}")
+        for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
+            study.tell(t.number, state=optuna.trial.TrialState.FAIL)  # cut off by the kill: run again
+    else:
+        for k, v in attrs.items():
+            study.set_user_attr(k, v)
+    return study
+
+
+def run_search(client, study, space: list[SearchKey], base: PlantParams, cal: Calibration,
+               settings: TuneSettings, on_trial=None) -> None:
+    """Trials until the study holds settings.trials finished ones. The first trial of a new
+    study is the base calibration itself, so every later one is measured against it."""
+    import optuna
+    done = lambda: len(study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,)))  # noqa: E731
+    if not study.trials:
+        study.enqueue_trial({k.key: _get(cal, k.key) for k in space}, user_attrs={"baseline": True},
+                            skip_if_exists=True)
+    while done() < settings.trials:
+        trial = study.ask()
+        values = {k.key: rounded(trial.suggest_float(k.key, k.low, k.high, log=k.log)) for k in space}
+        figures = controller_figures(evaluate(client, base, with_values(cal, values), settings.train_n,
+                                              settings.train_seed, (TUNED_CONTROLLER,))[TUNED_CONTROLLER])
+        for name in ("pass_rate", "max_error_mean_rad_s", "max_error_p95_rad_s", "max_error_max_rad_s"):
+            trial.set_user_attr(name, figures[name])
+        trial.set_user_attr("values", values)
+        study.tell(trial, score(figures))
+        if on_trial is not None:
+            on_trial(trial.number, done(), settings.trials, figures)
+
+
+def _get(cal: Calibration, key: str) -> float:
+    sec, name = key.split(".")
+    return getattr(getattr(cal, sec), name)
+
+
+def best_values(study) -> dict[str, float]:
+    return dict(study.best_trial.user_attrs["values"])
+
+
+def validate(client, base: PlantParams, cals: dict[str, Calibration], settings: TuneSettings) -> dict:
+    """Each calibration on every held-out seed, with every controller: figures per seed and pooled."""
+    from .sweep import CONTROLLERS
+    out = {}
+    for label, cal in cals.items():
+        per_seed, pooled = {}, {c: [] for c in CONTROLLERS}
+        for seed in settings.holdout_seeds:
+            rows = evaluate(client, base, cal, settings.holdout_n, seed, CONTROLLERS)
+            per_seed[seed] = {c: _short(r) for c, r in rows.items()}
+            for c, r in rows.items():
+                pooled[c] += r
+        out[label] = {"per_seed": per_seed, "pooled": {c: _short(r) for c, r in pooled.items()}}
+    return out
+
+
+def _short(rows: list[dict]) -> dict:
+    """Figures without the case list, with the failures counted by reason ("max slip error", ...)."""
+    figures = controller_figures(rows)
+    reasons = Counter(reason_class(why) for r in rows for why in r["fails"])
+    return {**{k: v for k, v in figures.items() if k != "failing_cases"}, "failing": len(figures["failing_cases"]),
+            "n": len(rows), "failures_by_reason": dict(sorted(reasons.items()))}
