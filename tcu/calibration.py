@@ -135,6 +135,18 @@ class SlipControllerCal:
     # sf and ofb (kappa1 100, no integral) keep the deeper floor: with 0.55 they passed
     # fewer sweep cases (seed 1: sf 41.4 -> 36.5 %, ofb 59.1 -> 52.6 %)
     detune_min_without_integral: float = 0.4
+    # Input-gain adaptation (ofb-int only; false: the paper's law). The valve gain and the
+    # clutch's mu, both unknown to the design model, scale the torque per ampere; the
+    # observer's pressure is torque-equivalent, so its ratio to the nominal valve model
+    # driven by the same current estimates that scale (least squares with a forgetting
+    # time, a prior of theta = 1 worth gain_adaptation_prior_s of samples, clamped), and
+    # the pressure law divides the current by it.
+    gain_adaptation: bool = False
+    gain_adaptation_time_s: float = 0.05
+    gain_adaptation_blank_s: float = 0.02
+    gain_adaptation_prior_s: float = 0.02
+    gain_adaptation_min: float = 0.6
+    gain_adaptation_max: float = 1.6
 
 
 @dataclass(frozen=True)
@@ -290,6 +302,7 @@ BOUNDS = {"valve.current_min_a": (0.0, 10.0), "timing.actuation_delay_samples": 
           # the guard and the flare adder: 0 switches them off
           "slip_controller.oscillation_threshold_a": (0.0, 1.0), "slip_controller.detune_min": (0.05, 1.0),
           "slip_controller.detune_min_without_integral": (0.05, 1.0),
+          "slip_controller.gain_adaptation_min": (0.1, 1.0), "slip_controller.gain_adaptation_max": (1.0, 10.0),
           "shift.flare_integral_kpa_per_rad": (0.0, 1e4), "shift.flare_proportional_kpa_s_per_rad": (0.0, 1e3)}
 TABLE_BOUNDS = {"mu_slip_rad_s": (0.0, 2000.0), "mu": (0.001, 1.0), "speed_ratio": (0.0, 1.0),
                 "k_factor_rad_s_per_sqrt_nm": (1.0, 1e4), "torque_ratio_sr": (0.0, 2.0),

@@ -59,14 +59,16 @@ _CONST_FLOATS = (
     "a_release_margin", "flare_threshold", "flare_integral", "flare_proportional", "lockup_slip", "lockup_ramp_s",
     "inertia_overrun_s", "valve_gain", "valve_phi", "kiss_b", "r_b", "n_b", "a_b", "kiss_a", "r_a", "n_a", "a_a",
     "mu_a_static", "osc_threshold", "osc_blank", "osc_a_hp", "osc_a_env", "detune_rate", "detune_floor",
+    "adapt_forget", "adapt_min", "adapt_max", "adapt_blank", "adapt_prior",
 )
-_CONST_INTS = ("kind", "integral", "delay", "window", "predict", "without_flare", "handover_engine")
+_CONST_INTS = ("adapt", "kind", "integral", "delay", "window", "predict", "without_flare", "handover_engine")
 CONST_DTYPE = np.dtype([(n, np.float64) for n in _CONST_FLOATS] + [(n, np.int64) for n in _CONST_INTS])
 
 _STATE_FLOATS = (
     "phase_t0", "u_a", "u_b", "ramp_from", "flare_int", "osc_lp", "osc_lp2", "osc_env", "gain_scale",
     "z_hat", "p_wt", "p_x1", "p_f1", "p_f2", "p_g1", "p_g2",
     "x0", "v0", "c2", "c3",
+    "theta", "zm", "sxx", "sxy",
     "chi", "x2d", "e1", "e2", "x2_bar", "x2d_t", "x2d_dot", "chi_t", "u_raw", "u_t",
 )
 _STATE_INTS = ("gear", "target_gear", "phase", "shift_aborted", "lock_count", "engaged", "has_prev",
@@ -121,6 +123,10 @@ def constants(cal: Calibration, kind: ControllerKind) -> dict:
         osc_a_hp=1.0 - math.exp(-sc.oscillation_highpass_rad_s * T),
         osc_a_env=1.0 - math.exp(-sc.oscillation_envelope_rad_s * T),
         detune_rate=sc.detune_rate_per_s, detune_floor=sc.detune_min if integral else sc.detune_min_without_integral,
+        adapt=int(sc.gain_adaptation and integral),
+        adapt_forget=math.exp(-T / sc.gain_adaptation_time_s), adapt_min=sc.gain_adaptation_min,
+        adapt_max=sc.gain_adaptation_max, adapt_blank=sc.gain_adaptation_blank_s,
+        adapt_prior=sc.gain_adaptation_prior_s / T,
         kind=int(kind), integral=int(integral), delay=cal.timing.actuation_delay_samples,
         window=max(1, round(cal.reference.start_rate_window_s / T)), predict=int(sc.predict_bus_delay),
         without_flare=int(cal.reference.start_rate_without_flare), handover_engine=int(sh.handover_uses_engine_torque),
@@ -213,6 +219,10 @@ def power_on(C, S, UH, SH, i):
     s.osc_lp2 = 0.0
     s.osc_env = 0.0
     s.gain_scale = 1.0
+    s.theta = 1.0
+    s.zm = 0.0
+    s.sxx = 0.0
+    s.sxy = 0.0
     s.z_hat = 0.0
     s.engaged = 0
     s.has_prev = 0
@@ -362,6 +372,10 @@ def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
             s.osc_lp2 = 0.0
             s.osc_env = 0.0
             s.gain_scale = 1.0
+            s.theta = 1.0        # input-gain estimate: starts at the design model's
+            s.zm = z_hat
+            s.sxx = 0.0
+            s.sxy = 0.0
             s.lock_count = 0
             s.phase, s.phase_t0 = INERTIA, t
             t_in = 0.0
@@ -375,6 +389,19 @@ def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
             x2 = p_true
         else:
             x2 = z_hat
+        if c.adapt:
+            # input-gain estimate: the observer's torque-equivalent pressure against the
+            # nominal valve model driven by the same current (least squares, forgetting)
+            phi_v = c.valve_phi
+            s.zm = phi_v * s.zm + (1.0 - phi_v) * c.valve_gain * uh[s.uh_pos]
+            if t_in >= c.adapt_blank:
+                if s.sxx == 0.0:  # prior: theta = 1 with the weight of adapt_prior samples
+                    s.sxx = c.adapt_prior * s.zm * s.zm
+                    s.sxy = s.sxx
+                s.sxx = c.adapt_forget * s.sxx + s.zm * s.zm
+                s.sxy = c.adapt_forget * s.sxy + s.zm * x2
+                if s.sxx > 0.0:
+                    s.theta = _clip(s.sxy / s.sxx, c.adapt_min, c.adapt_max)
         x1c, x2c, ref_c, ref_dot_c = x1, x2, ref_i, ref_dot_i
         if c.predict and c.delay:
             # slip and pressure when the command computed now starts to act: the commands
@@ -383,7 +410,7 @@ def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
             p, x1p = x2, x1
             for j in range(1, nh):
                 u = uh[(s.uh_pos + j) % nh]
-                p_next = phi_v * p + (1.0 - phi_v) * c.valve_gain * u
+                p_next = phi_v * p + (1.0 - phi_v) * s.theta * c.valve_gain * u
                 x1p = x1p + T * (c.a1 * mu * 0.5 * (p + p_next) + f2)
                 p = p_next
             x1c, x2c = x1p, p
@@ -397,7 +424,7 @@ def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
             s.osc_env = s.osc_env + c.osc_a_env * (abs(hp) - s.osc_env)
             if t_in >= c.osc_blank and s.osc_env > c.osc_threshold:
                 s.gain_scale = _max(s.gain_scale - c.detune_rate * T, c.detune_floor)
-        u_i = slip_controller.law(c, s, x1c, ref_c, ref_dot_c, mu, f2, x2c, s.gain_scale)
+        u_i = slip_controller.law(c, s, x1c, ref_c, ref_dot_c, mu, f2, x2c, s.gain_scale, s.theta)
         x2d = s.x2d_t
         u_a = 0.0
         u_b = u_i

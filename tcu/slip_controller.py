@@ -39,10 +39,11 @@ def reset(s):
 
 
 @njit(cache=True)
-def law(c, s, x1, x1d, x1d_dot, mu, f2, x2, gain_scale):
+def law(c, s, x1, x1d, x1d_dot, mu, f2, x2, gain_scale, theta=1.0):
     """One sample: slip x1, reference and its rate, mu(x1), f2, pressure x2 (true or
     estimated). Returns the saturated valve current; the terms go to the state record.
-    gain_scale < 1 detunes the pressure loop: kappa2 times it."""
+    gain_scale < 1 detunes the pressure loop: kappa2 times it. theta: the estimated input
+    gain of the valve and clutch against the design model's (1: the paper's law)."""
     k2 = c.k2 * gain_scale
     e1 = x1 - x1d
     a1mu = c.a1 * mu
@@ -50,7 +51,7 @@ def law(c, s, x1, x1d, x1d_dot, mu, f2, x2, gain_scale):
     x2d = s.x2d if s.initialized else x2_bar  # eq. (15) initial condition
     x2d_dot = (x2_bar - x2d) / c.tau2
     e2 = x2 - x2d
-    u_raw = (-k2 * e2 - a1mu * e1 - c.a22 * x2 + x2d_dot) / c.b2
+    u_raw = (-k2 * e2 - a1mu * e1 - c.a22 * x2 + x2d_dot) / (c.b2 * theta)
     u = _clip(u_raw, c.u_min, c.u_max)
     saturated = u != u_raw
     if c.h and not (saturated or s.frozen):
@@ -63,5 +64,5 @@ def law(c, s, x1, x1d, x1d_dot, mu, f2, x2, gain_scale):
 
 
 @njit(cache=True)
-def law_at(C, S, i, x1, x1d, x1d_dot, mu, f2, x2, gain_scale):
-    return law(C[i], S[i], x1, x1d, x1d_dot, mu, f2, x2, gain_scale)
+def law_at(C, S, i, x1, x1d, x1d_dot, mu, f2, x2, gain_scale, theta=1.0):
+    return law(C[i], S[i], x1, x1d, x1d_dot, mu, f2, x2, gain_scale, theta)
