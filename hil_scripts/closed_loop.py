@@ -24,7 +24,10 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
+import dbc
+import dbc.messages
 from dbc.messages import POWERTRAIN, SAMPLE_S, period_ticks
+from dbc.numba_cache import drop_stale
 from plant_emulator import PlantParams
 from plant_emulator import core as pcore
 from tcu import core as tcore
@@ -32,6 +35,9 @@ from tcu.calibration import Calibration
 from tcu.phases import ControllerKind
 
 from .record import COLUMNS, RunRecord
+
+# the cores (and the frame period) the driver compiles in: numba checks only this file
+drop_stale(__file__, [*tcore.CACHE_SOURCES, tcore.__file__, pcore.__file__, dbc.messages.__file__, str(dbc.DBC_PATH)])
 
 POWERTRAIN_PERIOD_SAMPLES = period_ticks(POWERTRAIN)  # its signals are held between frames
 RECORD_COLUMNS = COLUMNS + ("loop_gain_scale",)

@@ -92,6 +92,10 @@ class TorqueConverterCal:
 class ObserverCal:
     l1: float = -1607.0
     l2: float = -2689.0
+    # At the inertia-phase start the observer takes over from the open-loop valve model.
+    # true: it starts from the pressure that explains the measured slip rate on the design
+    # model (the rate the reference starts from); false: from the valve model's estimate.
+    start_from_slip_rate: bool = False
 
 
 @dataclass(frozen=True)
