@@ -92,10 +92,6 @@ class TorqueConverterCal:
 class ObserverCal:
     l1: float = -1607.0
     l2: float = -2689.0
-    # At the inertia-phase start the observer takes over from the open-loop valve model.
-    # true: it starts from the pressure that explains the measured slip rate on the design
-    # model (the rate the reference starts from); false: from the valve model's estimate.
-    start_from_slip_rate: bool = False
 
 
 @dataclass(frozen=True)
@@ -145,7 +141,7 @@ class SlipControllerCal:
     # driven by the same current estimates that scale (least squares with a forgetting
     # time, a prior of theta = 1 worth gain_adaptation_prior_s of samples, clamped), and
     # the pressure law divides the current by it.
-    gain_adaptation: bool = False
+    gain_adaptation: bool = True
     gain_adaptation_time_s: float = 0.05
     gain_adaptation_blank_s: float = 0.02
     gain_adaptation_prior_s: float = 0.02

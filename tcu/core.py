@@ -67,7 +67,7 @@ _CONST_FLOATS = (
     "mu_a_static", "osc_threshold", "osc_blank", "osc_a_hp", "osc_a_env", "detune_rate", "detune_floor",
     "adapt_forget", "adapt_min", "adapt_max", "adapt_blank", "adapt_prior",
 )
-_CONST_INTS = ("adapt", "obs_start", "kind", "integral", "delay", "window", "predict", "without_flare", "handover_engine")
+_CONST_INTS = ("adapt", "kind", "integral", "delay", "window", "predict", "without_flare", "handover_engine")
 CONST_DTYPE = np.dtype([(n, np.float64) for n in _CONST_FLOATS] + [(n, np.int64) for n in _CONST_INTS])
 
 _STATE_FLOATS = (
@@ -130,7 +130,6 @@ def constants(cal: Calibration, kind: ControllerKind) -> dict:
         osc_a_env=1.0 - math.exp(-sc.oscillation_envelope_rad_s * T),
         detune_rate=sc.detune_rate_per_s, detune_floor=sc.detune_min if integral else sc.detune_min_without_integral,
         adapt=int(sc.gain_adaptation and integral),
-        obs_start=int(cal.observer.start_from_slip_rate),
         adapt_forget=math.exp(-T / sc.gain_adaptation_time_s), adapt_min=sc.gain_adaptation_min,
         adapt_max=sc.gain_adaptation_max, adapt_blank=sc.gain_adaptation_blank_s,
         adapt_prior=sc.gain_adaptation_prior_s / T,
@@ -375,9 +374,6 @@ def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
             reference.start(c, s, x1, v0)
             slip_controller.reset(s)   # integral reset at the inertia-phase start
             s.engaged = 1        # the observer runs eq. (5) from here
-            if c.obs_start:      # from the pressure that explains the slip rate, not the valve model's
-                z_hat = _clip((v0 - f2) / (c.a1 * mu), 0.0, c.x2_max)
-                s.z_hat = z_hat
             s.osc_lp = s.u_b
             s.osc_lp2 = 0.0
             s.osc_env = 0.0
