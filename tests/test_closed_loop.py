@@ -51,12 +51,22 @@ def test_ofb_int_meets_the_paper_figures(comparison):
     assert rows[("light", "ofb-int")]["max_abs_slip_error_rad_s"] <= 10.0
 
 
+def test_ofb_int_meets_the_robustness_targets_on_the_shipped_scenarios(comparison):
+    """With the mismatch on: nominal <= 3.6, heavy <= 5.0, light <= 3.0 rad/s (the input-gain
+    adaptation does most of it: without it 3.78 / 6.06 / 2.77 before the search)."""
+    _, rows, _ = comparison
+    for scenario, limit in (("nominal", 3.6), ("heavy", 5.0), ("light", 3.0)):
+        assert rows[(scenario, "ofb-int")]["max_abs_slip_error_rad_s"] <= limit, scenario
+
+
 @pytest.mark.parametrize("scenario", ["nominal", "heavy", "light"])
 def test_integral_action_beats_plain_output_feedback(comparison, scenario):
     _, rows, _ = comparison
     with_int, without = rows[(scenario, "ofb-int")], rows[(scenario, "ofb")]
     assert with_int["max_abs_slip_error_rad_s"] < without["max_abs_slip_error_rad_s"]
     assert with_int["rms_slip_error_rad_s"] < without["rms_slip_error_rad_s"]
+    sf = rows[(scenario, "sf")]
+    assert with_int["max_abs_slip_error_rad_s"] < sf["max_abs_slip_error_rad_s"]
 
 
 def test_observer_tracks_true_pressure(comparison):

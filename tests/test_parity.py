@@ -30,6 +30,8 @@ from tcu.calibration import load_calibration
 
 DATA = Path(__file__).resolve().parent / "data"
 ROOT = DATA.parents[1]
+# the calibration the records were made with (the shipped one has moved on since)
+PARITY_CAL = load_calibration(DATA / "parity_calibration.toml")
 
 
 @pytest.mark.parametrize("run", json.loads((DATA / "parity_compare.json").read_text())["runs"].items(),
@@ -37,7 +39,7 @@ ROOT = DATA.parents[1]
 def test_nine_runs_as_before(run):
     name, ref = run
     scenario, controller = name.split("_", 1)
-    s = summarize(simulate(load_scenario(scenario), load_calibration(), controller))
+    s = summarize(simulate(load_scenario(scenario), PARITY_CAL, controller))
     s.update(s["shifts"][0])
     assert abs(s["max_abs_slip_error_rad_s"] - ref["max_abs_slip_error_rad_s"]) <= 1e-6
     for key, v in ref.items():
@@ -76,7 +78,7 @@ def test_sweep_verdicts_as_before():
     assert len(cases) == n
     params = [with_overrides(base, c, name=f"sweep-{seed}-{i}") for i, c in enumerate(cases)]
     controllers = list(ref["controllers"])
-    res = simulate_batch(params, load_calibration(), controllers, SWEEP_OPTIONS, dtype=RECORD_DTYPE)
+    res = simulate_batch(params, PARITY_CAL, controllers, SWEEP_OPTIONS, dtype=RECORD_DTYPE)
     report = {}
     for j, ctl in enumerate(controllers):
         now = res.summaries[j * n:(j + 1) * n]

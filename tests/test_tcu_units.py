@@ -233,3 +233,11 @@ def test_shift_phase_values_match_the_dbc():
     from tcu.phases import ShiftPhase
     sig = load_database().get_message_by_name("TCU_Status").get_signal_by_name("ShiftPhase")
     assert {int(k): str(v) for k, v in sig.choices.items()} == {int(p): p.name.lower() for p in ShiftPhase}
+
+
+def test_the_shipped_file_restates_the_built_in_defaults():
+    """A calibration file is applied on top of Calibration()'s defaults, and the shipped file
+    (the tuner's output) lists every key: the two must agree, or a partial file would start
+    from other values than the shipped one."""
+    shipped = load_calibration()
+    assert shipped == dataclasses.replace(Calibration(), source=shipped.source)
