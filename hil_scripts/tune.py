@@ -2,9 +2,10 @@
 (so a killed search resumes), trials scored on a training set of envelope cases that the
 Dask cluster runs, and a validation of the best calibration on held-out seeds.
 
-The score of a trial (minimized) puts the pass rate first: the number of failing training
-cases, plus (mean + p95 of the max slip error) / (2 x the 15 rad/s limit), capped below 1,
-which only orders trials that fail equally many cases. The held-out seeds are fixed when
+The score of a trial (minimized) puts the targets first, then the pass rate: 1000 for each
+shipped scenario whose max slip error misses its target (the space file's [targets]), plus
+the number of failing training cases, plus (mean + p95 of the max slip error) / (2 x the
+15 rad/s limit), capped below 1, which only orders trials that fail equally many cases. The held-out seeds are fixed when
 the study is created, stored in it, and never run before the search has ended.
 """
 from __future__ import annotations
@@ -12,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import time
 import tomllib
 from collections import Counter
 from dataclasses import dataclass
@@ -20,6 +22,7 @@ from pathlib import Path
 from plant_emulator import PlantParams
 from tcu.calibration import Calibration, CalibrationError, envelope
 
+from . import cluster
 from .sweep import MAX_ERROR_LIMIT_RAD_S, controller_figures, evaluate, fingerprint, reason_class
 
 DEFAULT_SPACE_PATH = Path(__file__).with_name("tune_space.toml")
@@ -42,6 +45,21 @@ class SearchKey:
 
 
 @dataclass(frozen=True)
+class SearchSpace:
+    keys: tuple[SearchKey, ...]
+    targets: dict  # scenario -> max slip error ofb-int must stay under [rad/s]
+
+    def __iter__(self):
+        return iter(self.keys)
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+
+TARGET_MISS_SCORE = 1000.0
+
+
+@dataclass(frozen=True)
 class TuneSettings:
     trials: int
     train_n: int
@@ -51,8 +69,9 @@ class TuneSettings:
     sampler_seed: int
 
 
-def load_space(path: str | Path | None = None) -> list[SearchKey]:
-    """The search space file: [keys."section.field"] tables with low, high and optional log."""
+def load_space(path: str | Path | None = None) -> SearchSpace:
+    """The search space file: [keys."section.field"] tables with low, high and optional log,
+    and optionally [targets]: scenario = max slip error [rad/s]."""
     path = Path(path) if path is not None else DEFAULT_SPACE_PATH
     try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
@@ -61,8 +80,8 @@ def load_space(path: str | Path | None = None) -> list[SearchKey]:
     except tomllib.TOMLDecodeError as exc:
         raise TuneError(f"search space {path}: not valid TOML: {exc}") from None
     keys = data.get("keys")
-    if not isinstance(keys, dict) or not keys or set(data) != {"keys"}:
-        raise TuneError(f"search space {path}: expected only [keys.\"section.field\"] tables, got {sorted(data)}")
+    if not isinstance(keys, dict) or not keys or not set(data) <= {"keys", "targets"}:
+        raise TuneError(f"search space {path}: expected [keys.\"section.field\"] tables and [targets], got {sorted(data)}")
     space = []
     default = Calibration()
     for key, spec in keys.items():
@@ -81,7 +100,40 @@ def load_space(path: str | Path | None = None) -> list[SearchKey]:
         if ok is not None and not (ok[0] <= low and high <= ok[1]):
             raise TuneError(f"{where}: bounds [{low:g}, {high:g}] leave the accepted range [{ok[0]:g}, {ok[1]:g}]")
         space.append(SearchKey(key, float(low), float(high), log))
-    return space
+    return SearchSpace(tuple(space), _targets(data.get("targets", {}), path))
+
+
+def _targets(targets, path) -> dict[str, float]:
+    from plant_emulator import load_scenario
+    if not isinstance(targets, dict):
+        raise TuneError(f"search space {path}: [targets] must be a table of scenario = rad/s, got {targets!r}")
+    for name, v in targets.items():
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v < math.inf:
+            raise TuneError(f"search space {path}: target '{name}': expected a max slip error > 0 rad/s, got {v!r}")
+        try:
+            load_scenario(name)
+        except (ValueError, OSError) as exc:
+            raise TuneError(f"search space {path}: target '{name}': not a scenario ({exc})") from None
+    return {k: float(v) for k, v in targets.items()}
+
+
+def scenario_errors(task: tuple) -> dict[str, float]:
+    """Runs on a worker: ofb-int's max slip error on each named scenario, with cal."""
+    from plant_emulator import load_scenario
+
+    from . import cluster
+    from .batch import set_threads
+    from .closed_loop import simulate
+    from .metrics import summarize
+    cal, names = task
+    with cluster.core_lock():
+        set_threads(1)
+        return {n: summarize(simulate(load_scenario(n), cal, TUNED_CONTROLLER))["max_abs_slip_error_rad_s"]
+                for n in names}
+
+
+def target_misses(errors: dict[str, float], targets: dict[str, float]) -> list[str]:
+    return [n for n, limit in targets.items() if errors[n] is None or errors[n] > limit]
 
 
 def rounded(v: float) -> float:
@@ -100,18 +152,18 @@ def with_values(cal: Calibration, values: dict[str, float]) -> Calibration:
         raise TuneError(f"trial calibration: {exc}") from None
 
 
-def score(figures: dict) -> float:
-    n_fail = len(figures["failing_cases"])
+def score(figures: dict, misses: int = 0) -> float:
+    n_fail = len(figures["failing_cases"]) + TARGET_MISS_SCORE * misses
     mean, p95 = figures["max_error_mean_rad_s"], figures["max_error_p95_rad_s"]
     spread = 0.999 if mean is None else min(0.999, (mean + p95) / (2.0 * MAX_ERROR_LIMIT_RAD_S))
     return n_fail + spread
 
 
-def study_attrs(settings: TuneSettings, space: list[SearchKey], base: PlantParams, cal: Calibration) -> dict:
+def study_attrs(settings: TuneSettings, space: SearchSpace, base: PlantParams, cal: Calibration) -> dict:
     """What defines a study; stored in it at creation and checked on --resume."""
     return {"train_n": settings.train_n, "train_seed": settings.train_seed,
             "holdout_seeds": list(settings.holdout_seeds), "holdout_n": settings.holdout_n,
-            "sampler_seed": settings.sampler_seed, "space": [dataclasses.asdict(k) for k in space],
+            "sampler_seed": settings.sampler_seed, "space": [dataclasses.asdict(k) for k in space], "targets": space.targets,
             "scenario_fingerprint": fingerprint(base), "calibration_fingerprint": fingerprint(cal)}
 
 
@@ -140,7 +192,7 @@ def open_study(out: Path, attrs: dict, resume: bool):
     return study
 
 
-def run_search(client, study, space: list[SearchKey], base: PlantParams, cal: Calibration,
+def run_search(client, study, space: SearchSpace, base: PlantParams, cal: Calibration,
                settings: TuneSettings, on_trial=None) -> None:
     """Trials until the study holds settings.trials finished ones. The first trial of a new
     study is the base calibration itself, so every later one is measured against it."""
@@ -152,14 +204,22 @@ def run_search(client, study, space: list[SearchKey], base: PlantParams, cal: Ca
     while done() < settings.trials:
         trial = study.ask()
         values = {k.key: rounded(trial.suggest_float(k.key, k.low, k.high, log=k.log)) for k in space}
-        figures = controller_figures(evaluate(client, base, with_values(cal, values), settings.train_n,
+        trial_cal = with_values(cal, values)
+        errors = {}
+        if space.targets:
+            cluster.run_tasks(client, scenario_errors, [(trial_cal, tuple(space.targets))],
+                              [f"targets-{fingerprint((trial_cal, time.time_ns()))}"], lambda _t, r: errors.update(r))
+        misses = target_misses(errors, space.targets)
+        figures = controller_figures(evaluate(client, base, trial_cal, settings.train_n,
                                               settings.train_seed, (TUNED_CONTROLLER,))[TUNED_CONTROLLER])
         for name in ("pass_rate", "max_error_mean_rad_s", "max_error_p95_rad_s", "max_error_max_rad_s"):
             trial.set_user_attr(name, figures[name])
         trial.set_user_attr("values", values)
-        study.tell(trial, score(figures))
+        trial.set_user_attr("scenario_max_error_rad_s", errors)
+        trial.set_user_attr("target_misses", misses)
+        study.tell(trial, score(figures, len(misses)))
         if on_trial is not None:
-            on_trial(trial.number, done(), settings.trials, figures)
+            on_trial(trial.number, done(), settings.trials, figures, errors, misses)
 
 
 def _get(cal: Calibration, key: str) -> float:

@@ -6,7 +6,7 @@ import re
 import warnings
 from pathlib import Path
 
-from .tune import TUNED_CONTROLLER, SearchKey
+from .tune import TARGET_MISS_SCORE, TUNED_CONTROLLER, SearchSpace
 
 HEADER_MARK = "# tcu-hil tune: "
 _SECTION = re.compile(r"^\s*\[([A-Za-z0-9_]+)\]\s*(#.*)?$")
@@ -76,7 +76,7 @@ def importances(study) -> dict[str, float]:
         return {}
 
 
-def tune_markdown(study, space: list[SearchKey], settings, command: str, validation: dict,
+def tune_markdown(study, space: SearchSpace, settings, command: str, validation: dict,
                   toml_name: str, wall_s: float, where: str) -> str:
     import optuna
     trials = sorted(study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,)),
@@ -89,19 +89,24 @@ def tune_markdown(study, space: list[SearchKey], settings, command: str, validat
              f"TPE sampler seed {settings.sampler_seed}; {wall_s:.0f} s on {where}.", "",
              f"Held-out seeds, fixed before the search and not run during it: "
              f"{', '.join(map(str, settings.holdout_seeds))} ({settings.holdout_n} cases each).", "",
-             "Score (lower is better): failing training cases + (mean + p95 of the max slip error) / 30 rad/s, "
-             "the second term capped below 1.", "", "## Search space", "",
+             f"Score (lower is better): {TARGET_MISS_SCORE:g} per missed scenario target + failing training cases "
+             "+ (mean + p95 of the max slip error) / 30 rad/s, the last term capped below 1.", "",
+             "Scenario targets (max slip error of the shipped scenarios, mismatch on): "
+             + (", ".join(f"{n} ≤ {v:g} rad/s" for n, v in space.targets.items()) or "none") + ".", "",
+             "## Search space", "",
              "| key | low | high | scale |", "|---|---|---|---|"]
     lines += [f"| `{k.key}` | {k.low:g} | {k.high:g} | {'log' if k.log else 'linear'} |" for k in space]
     lines += ["", "## Best trials", "",
-              "| trial | score | pass rate | mean max err | p95 | max | " + " | ".join(k.key.split(".")[1] for k in space) + " |",
-              "|---" * (6 + len(space)) + "|"]
+              "| trial | score | pass rate | mean max err | p95 | max | "
+              + "".join(f"{n} | " for n in space.targets) + " | ".join(k.key.split(".")[1] for k in space) + " |",
+              "|---" * (6 + len(space.targets) + len(space)) + "|"]
     shown = trials[:5] + ([base] if base is not None and base not in trials[:5] and base.value is not None else [])
     for t in shown:
         u = t.user_attrs
         tag = " (base)" if u.get("baseline") else ""
         lines.append(f"| {t.number}{tag} | {t.value:.3f} | {100 * u['pass_rate']:.1f} % | {f(u['max_error_mean_rad_s'])} "
                      f"| {f(u['max_error_p95_rad_s'])} | {f(u['max_error_max_rad_s'])} | "
+                     + "".join(f"{f(u.get('scenario_max_error_rad_s', {}).get(n))} | " for n in space.targets)
                      + " | ".join(f"{u['values'][k.key]:g}" for k in space) + " |")
     imp = importances(study)
     lines += ["", "## Parameter importances (PED-ANOVA)", ""]

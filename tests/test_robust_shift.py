@@ -9,7 +9,10 @@ off by calibration, the same case tracks worse or fails. Simulated time only, de
   turbine inertia 0.103 -> B lags, A slips backwards at the end of the torque phase and its
   rebound would set the cubic's start rate (14.5 rad/s with the flare taken out, 20.7 without);
 - limit-cycle guard: fast strong valve (tau 17 ms, gain x1.14) with 4.6 ms dead time -> the
-  pressure loop rings unless kappa2 is lowered (6.0 rad/s with the guard, 20.9 without).
+  pressure loop rings unless kappa2 is lowered (6.0 rad/s with the guard, 20.9 without);
+- input-gain adaptation: weak valve x0.85 with mu x0.89 (and a slow valve, tau 28 ms) -> the
+  torque per ampere is ~0.76 of the design model's, the pressure loop lags its demand and the
+  outer loop rings slowly; dividing the current by the estimated gain takes it out.
 """
 from __future__ import annotations
 
@@ -64,6 +67,14 @@ def test_guard_floor_leaves_the_pressure_loop_fast_enough():
     assert min_gain_scale(params, "ofb") == pytest.approx(0.4)
     assert verdict(on) == [], on
     assert verdict(deep) != [] and deep["max_abs_slip_error_rad_s"] > on["max_abs_slip_error_rad_s"] + 2.0, (on, deep)
+
+
+def test_input_gain_adaptation_takes_out_a_weak_valve_with_low_mu():
+    # sweep 101/936 (a held-out seed: the tuner never ran it)
+    on = run("sweep_weak_valve_low_mu_seed101.toml")
+    off = run("sweep_weak_valve_low_mu_seed101.toml", slip_controller={"gain_adaptation": False})
+    assert verdict(on) == [], on
+    assert verdict(off) != [] and off["max_abs_slip_error_rad_s"] > on["max_abs_slip_error_rad_s"] + 3.0, (on, off)
 
 
 def min_gain_scale(params, controller="ofb-int") -> float:

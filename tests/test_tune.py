@@ -38,6 +38,10 @@ def test_tune_end_to_end_then_resume(tmp_path):
     report = (out / "tune.md").read_text()
     assert "Held-out seeds, fixed before the search and not run during it: 171, 172 (3 cases each)" in report
     assert "## Parameter importances" in report and "| tuned | ofb-int | all |" in report
+    assert "nominal ≤ 3.6 rad/s, heavy ≤ 5 rad/s, light ≤ 3 rad/s" in report
+    errors = study.trials[0].user_attrs["scenario_max_error_rad_s"]  # the base: the shipped figures
+    assert set(errors) == {"nominal", "heavy", "light"} and study.trials[0].user_attrs["target_misses"] == [
+        n for n, limit in (("nominal", 3.6), ("heavy", 5.0), ("light", 3.0)) if errors[n] > limit]
     assert (out / "tune_history.png").stat().st_size > 5000
 
     again = subprocess.run([*CLI, *TINY, "--trials", "4", "--out", str(out), "--resume"],
@@ -71,6 +75,14 @@ def test_the_held_out_seeds_are_not_run_during_the_search(tmp_path, monkeypatch)
     assert seen == [("search", 170), ("search", 170), ("validation", 171)]
 
 
+def test_a_missed_scenario_target_outweighs_any_pass_rate():
+    good = {"failing_cases": list(range(40)), "max_error_mean_rad_s": 14.0, "max_error_p95_rad_s": 15.0}
+    best = {"failing_cases": [], "max_error_mean_rad_s": 5.0, "max_error_p95_rad_s": 9.0}
+    assert tune.score(good) < tune.score(best, misses=1)
+    assert tune.score(best) < tune.score(good) and 0 < tune.score(best) < 1
+    assert tune.target_misses({"nominal": 3.7, "heavy": 4.0}, {"nominal": 3.6, "heavy": 5.0}) == ["nominal"]
+
+
 def test_calibration_text_rewrites_in_place_and_adds_missing_keys():
     base = DEFAULT_CALIBRATION_PATH.read_text()
     out = calibration_text(base, {"slip_controller.kappa1_per_s": 31.5, "observer.l1": -1500.0}, ["x"])
@@ -88,6 +100,10 @@ def test_calibration_text_rewrites_in_place_and_adds_missing_keys():
     ('[keys."slip_controller.kappa1_per_s"]\nlow = 5.0\nhigh = 2.0\n', "expected finite low < high"),
     ('[keys."slip_controller.kappa1_per_s"]\nlow = 1.0\nhigh = 2000.0\n', "leave the accepted range [1.4, 560]"),
     ('[keys."slip_controller.kappa1_per_s"]\nlow = 1.0\n', "expected low, high and optionally log"),
+    ('[keys."slip_controller.kappa1_per_s"]\nlow = 10.0\nhigh = 20.0\n[targets]\nnowhere = 3.0\n',
+     "target 'nowhere': not a scenario"),
+    ('[keys."slip_controller.kappa1_per_s"]\nlow = 10.0\nhigh = 20.0\n[targets]\nnominal = -1\n',
+     "target 'nominal': expected a max slip error > 0 rad/s"),
 ])
 def test_bad_search_space_is_one_line(tmp_path, space, message):
     path = tmp_path / "space.toml"
