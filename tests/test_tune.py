@@ -22,7 +22,10 @@ TINY = ["--train-n", "6", "--train-seed", "170", "--holdout-seeds", "171,172", "
 
 def test_tune_end_to_end_then_resume(tmp_path):
     out = tmp_path / "tune"
-    first = subprocess.run([*CLI, *TINY, "--trials", "3", "--out", str(out)], capture_output=True, text=True, timeout=600)
+    space = tmp_path / "space.toml"  # the shipped space with the scenario targets switched on
+    space.write_text(tune.DEFAULT_SPACE_PATH.read_text() + "\n[targets]\nnominal = 3.6\nheavy = 5.0\nlight = 3.0\n")
+    first = subprocess.run([*CLI, *TINY, "--space", str(space), "--trials", "3", "--out", str(out)],
+                           capture_output=True, text=True, timeout=600)
     assert first.returncode == 0, first.stderr
     assert "trial   2 (3/3)" in first.stdout and "held-out seeds: pass" in first.stdout
     cal = load_calibration(out / "calibration.toml")  # loads, and holds the best trial's values
@@ -44,13 +47,14 @@ def test_tune_end_to_end_then_resume(tmp_path):
         n for n, limit in (("nominal", 3.6), ("heavy", 5.0), ("light", 3.0)) if errors[n] > limit]
     assert (out / "tune_history.png").stat().st_size > 5000
 
-    again = subprocess.run([*CLI, *TINY, "--trials", "4", "--out", str(out), "--resume"],
+    again = subprocess.run([*CLI, *TINY, "--space", str(space), "--trials", "4", "--out", str(out), "--resume"],
                            capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr
     resumed = optuna.load_study(study_name=tune.STUDY_NAME, storage=f"sqlite:///{out / tune.STUDY_FILE}")
     assert len(resumed.trials) == 4 and "trial   3 (4/4)" in again.stdout
     assert [t.params for t in resumed.trials[:3]] == before
-    other = subprocess.run([*CLI, *TINY[:-4], "--holdout-seeds", "171,173", "--holdout-n", "3", "--trials", "5",
+    other = subprocess.run([*CLI, *TINY[:-4], "--space", str(space), "--holdout-seeds", "171,173", "--holdout-n", "3",
+                            "--trials", "5",
                             "--out", str(out), "--resume"], capture_output=True, text=True)
     assert other.returncode == 2 and "started with holdout_seeds [171, 172]" in other.stderr
 
