@@ -80,10 +80,11 @@ def run(args) -> int:
         print(where + (f"; dashboard {link}" if link else ""), flush=True)
 
         def show(number, done, total, figures, errors, misses):
-            scen = "  ".join(f"{n} {e:.2f}{'!' if n in misses else ''}" for n, e in errors.items())
-            print(f"trial {number:3d} ({done}/{total}): pass {100 * figures['pass_rate']:5.1f} %  "
-                  f"mean {figures['max_error_mean_rad_s']:.2f}  p95 {figures['max_error_p95_rad_s']:.2f} rad/s  "
-                  f"{scen}  best score {study.best_value:.3f}", flush=True)
+            parts = [f"trial {number:3d} ({done}/{total}): pass {100 * figures['pass_rate']:5.1f} %",
+                     f"mean {figures['max_error_mean_rad_s']:.2f}  p95 {figures['max_error_p95_rad_s']:.2f} rad/s",
+                     *(f"{n} {e:.2f}{'!' if n in misses else ''}" for n, e in errors.items()),
+                     f"best score {study.best_value:.3f}"]
+            print("  ".join(parts), flush=True)
 
         run_search(client, study, space, base, cal, settings, on_trial=show)
         best = with_values(cal, best_values(study))

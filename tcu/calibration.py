@@ -103,10 +103,12 @@ class SlipControllerCal:
     # ~145 rad/s over half of the sweep envelope. The integral carries the feedforward
     # mismatch instead. kappa2 (pressure loop) is raised from the paper's 15: kappa2 = 15
     # leaves it slower than the valve itself (1/tau = 50 1/s) and the Fig. 4-6 figures out
-    # of reach (paper_gains.toml reproduces those runs).
-    kappa1_per_s: float = 28.0
-    kappa2_per_s: float = 250.0
-    h_per_s2: float = 1470.0
+    # of reach (paper_gains.toml reproduces those runs). The values of these gains, of the
+    # guard's and of the adaptation's are the output of `tcu-hil tune` (default.toml's
+    # header has the command; docs/tuning/tune.md the search).
+    kappa1_per_s: float = 27.4
+    kappa2_per_s: float = 211.0
+    h_per_s2: float = 972.0
     # sf and ofb have no integral: with kappa1 = 28 alone they cannot hold the slip against
     # the feedforward mismatch (sf light ended its inertia phase at 0.32 s), so they run a
     # higher proportional gain (the paper's 82 left sf light at the edge of 0.40 +- 0.05 s).
@@ -123,17 +125,17 @@ class SlipControllerCal:
     # neither), and while the envelope of that exceeds oscillation_threshold_a it lowers
     # kappa2 (gain_scale, from 1 at the inertia-phase start, by detune_rate_per_s down to
     # detune_min), for the rest of the shift. It starts oscillation_blank_s into the phase.
-    # oscillation_threshold_a = 0 disables it. detune_min 0.55, not lower: a pressure loop
-    # detuned to 0.4 is too slow to take back the overshoot the ring left (full sweep
-    # seed 1: 0.4 -> 99.1 %, 0.5 -> 99.1 %, 0.55 -> 99.2 %, 0.7 -> 98.8 %).
-    oscillation_threshold_a: float = 0.07
+    # oscillation_threshold_a = 0 disables it. With the hand-tuned gains before the search
+    # (kappa2 250, no adaptation) a floor of 0.4 was too deep (sweep seed 1: 0.4 -> 99.1 %,
+    # 0.55 -> 99.2 %); the search, with kappa2 211 and a faster rate, settled at 0.485.
+    oscillation_threshold_a: float = 0.0743
     oscillation_blank_s: float = 0.01
     oscillation_highpass_rad_s: float = 60.0
     oscillation_envelope_rad_s: float = 50.0
-    detune_rate_per_s: float = 25.0
-    detune_min: float = 0.55
-    # sf and ofb (kappa1 100, no integral) keep the deeper floor: with 0.55 they passed
-    # fewer sweep cases (seed 1: sf 41.4 -> 36.5 %, ofb 59.1 -> 52.6 %)
+    detune_rate_per_s: float = 45.5
+    detune_min: float = 0.485
+    # sf and ofb (kappa1 100, no integral) keep their own floor: with ofb-int's 0.55 of
+    # before they passed fewer sweep cases (seed 1: sf 41.4 -> 36.5 %, ofb 59.1 -> 52.6 %)
     detune_min_without_integral: float = 0.4
     # Input-gain adaptation (ofb-int only; false: the paper's law). The valve gain and the
     # clutch's mu, both unknown to the design model, scale the torque per ampere; the
@@ -142,11 +144,11 @@ class SlipControllerCal:
     # time, a prior of theta = 1 worth gain_adaptation_prior_s of samples, clamped), and
     # the pressure law divides the current by it.
     gain_adaptation: bool = True
-    gain_adaptation_time_s: float = 0.05
+    gain_adaptation_time_s: float = 0.0495
     gain_adaptation_blank_s: float = 0.02
     gain_adaptation_prior_s: float = 0.02
-    gain_adaptation_min: float = 0.6
-    gain_adaptation_max: float = 1.6
+    gain_adaptation_min: float = 0.828
+    gain_adaptation_max: float = 1.1
 
 
 @dataclass(frozen=True)

@@ -35,7 +35,8 @@ def test_tune_end_to_end_then_resume(tmp_path):
         sec, name = key.split(".")
         assert getattr(getattr(cal, sec), name) == v
     before = [t.params for t in study.trials]
-    assert len(before) == 3 and study.trials[0].user_attrs["baseline"] and study.trials[0].params["slip_controller.kappa1_per_s"] == 28.0
+    assert len(before) == 3 and study.trials[0].user_attrs["baseline"]
+    assert study.trials[0].params["slip_controller.kappa1_per_s"] == load_calibration().slip_controller.kappa1_per_s
     text = (out / "calibration.toml").read_text()
     assert text.startswith("# tcu-hil tune: tcu-hil tune --train-n 6") and "# Backstepping gains" in text  # comments kept
     report = (out / "tune.md").read_text()
