@@ -108,7 +108,7 @@ def test_security_access_attempts_lockout_and_write():
     SecurityAccess.interpret_response(resp, mode=SecurityAccess.Mode.SendKey)
     assert resp.positive
     assert nrc(rig.request(b"\x2E\x02\x00" + struct.pack(">f", float("nan")))) == 0x31
-    assert nrc(rig.request(b"\x2E\x02\x00" + struct.pack(">f", 9999.0))) == 0x31  # outside 1.4..560
+    assert nrc(rig.request(b"\x2E\x02\x00" + struct.pack(">f", 9999.0))) == 0x31  # outside 1.37..548 (the default 27.4 /20 .. x20)
     assert nrc(rig.request(b"\x2E\x02\x02" + struct.pack(">f", 0.0))) == 0x31  # h: the envelope is 73.5..29400
     assert nrc(rig.request(b"\x2E\x02\x00\x00")) == 0x13
     assert nrc(rig.request(b"\x2E\x01\x04" + struct.pack(">h", 5))) == 0x31  # live data: not writable
@@ -190,8 +190,9 @@ def test_ecu_reset_hard_restarts_the_logic_and_a_new_operation_cycle():
     assert nrc(rig.request(b"\x11\x01")) is None
     assert rig.node.diag.memory.operation_cycle == 2
     assert rig.request(b"\x22\xF1\x86")[-1] == 1  # default session again
-    assert struct.unpack(">f", rig.request(b"\x22\x02\x00")[3:])[0] == 28.0  # RAM calibration gone
-    assert rig.node.cal.slip_controller.kappa1_per_s == 28.0
+    shipped = load_calibration().slip_controller.kappa1_per_s  # the RAM calibration is gone
+    assert rig.request(b"\x22\x02\x00")[3:] == struct.pack(">f", shipped)
+    assert rig.node.cal.slip_controller.kappa1_per_s == shipped
     assert rig.node.diag.resets[0]["kind"] == "hard"
     while rig.step():
         pass

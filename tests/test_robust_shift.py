@@ -8,11 +8,16 @@ off by calibration, the same case tracks worse or fails. Simulated time only, de
 - start slip rate without the flare: slow valve (tau 34 ms, 5.9 ms dead time), mu x0.85,
   turbine inertia 0.103 -> B lags, A slips backwards at the end of the torque phase and its
   rebound would set the cubic's start rate (14.5 rad/s with the flare taken out, 20.7 without);
-- limit-cycle guard: fast strong valve (tau 17 ms, gain x1.14) with 4.6 ms dead time -> the
-  pressure loop rings unless kappa2 is lowered (6.0 rad/s with the guard, 20.9 without);
-- input-gain adaptation: weak valve x0.85 with mu x0.89 (and a slow valve, tau 28 ms) -> the
-  torque per ampere is ~0.76 of the design model's, the pressure loop lags its demand and the
-  outer loop rings slowly; dividing the current by the estimated gain takes it out.
+- limit-cycle guard: fast strong valve (tau 19 ms, gain x1.15) with 5.2 ms dead time -> the
+  pressure loop rings unless kappa2 is lowered (9.0 rad/s with the guard, 31.0 without);
+- the guard's floor: fast valve (tau 15 ms) with 6.0 ms dead time: the guard detunes to its
+  floor 0.485; a floor of 0.3 leaves the pressure loop too slow to take back the overshoot,
+  0.7 too fast to stop the ring (13.2 rad/s, against 15.3 and 15.9);
+- input-gain adaptation: weak, slow valve (gain x0.87, tau 35 ms) with mu x0.94 -> the torque
+  per ampere is ~0.81 of the design model's, the pressure loop lags its demand and the outer
+  loop rings slowly; dividing the current by the estimated gain takes it out (11.7 rad/s
+  with it, 18.0 without).
+Every case is from the held-out seed 101 of the calibration search (the tuner never ran it).
 """
 from __future__ import annotations
 
@@ -50,31 +55,29 @@ def test_start_rate_ignores_a_flare_rebound():
 
 
 def test_guard_stops_the_dead_time_limit_cycle():
-    on = run("sweep_dead_time_fast_valve.toml")
-    off = run("sweep_dead_time_fast_valve.toml", slip_controller={"oscillation_threshold_a": 0.0})
+    on = run("sweep_dead_time_strong_valve_seed101.toml")
+    off = run("sweep_dead_time_strong_valve_seed101.toml", slip_controller={"oscillation_threshold_a": 0.0})
     assert verdict(on) == [], on
-    assert verdict(off) != [] and off["max_abs_slip_error_rad_s"] > 1.5 * on["max_abs_slip_error_rad_s"], (on, off)
+    assert verdict(off) != [] and off["max_abs_slip_error_rad_s"] > 2.0 * on["max_abs_slip_error_rad_s"], (on, off)
 
 
-def test_guard_floor_leaves_the_pressure_loop_fast_enough():
-    # sweep 1/259 (dead time 5.6 ms): the guard fires; detuned down to 0.4, the pressure
-    # loop cannot take back the overshoot the ring left (17.6 rad/s); the floor 0.55 does (14.5)
-    on = run("sweep_guard_floor_seed1.toml")
-    deep = run("sweep_guard_floor_seed1.toml", slip_controller={"detune_min": 0.4})
-    params = load_scenario(DATA / "sweep_guard_floor_seed1.toml")
-    assert min_gain_scale(params) == pytest.approx(0.55)
-    # sf and ofb (no integral) keep the deeper floor, which passes more of their sweep cases
-    assert min_gain_scale(params, "ofb") == pytest.approx(0.4)
+def test_guard_floor_is_neither_too_deep_nor_too_shallow():
+    case = "sweep_guard_floor_seed101.toml"
+    assert min_gain_scale(load_scenario(DATA / case)) == pytest.approx(load_calibration().slip_controller.detune_min)
+    # sf and ofb (no integral) keep their own floor
+    assert min_gain_scale(load_scenario(DATA / case), "ofb") == pytest.approx(0.4)
+    on = run(case)
     assert verdict(on) == [], on
-    assert verdict(deep) != [] and deep["max_abs_slip_error_rad_s"] > on["max_abs_slip_error_rad_s"] + 2.0, (on, deep)
+    for floor in (0.3, 0.7):
+        other = run(case, slip_controller={"detune_min": floor})
+        assert verdict(other) != [] and other["max_abs_slip_error_rad_s"] > on["max_abs_slip_error_rad_s"] + 1.5, (floor, other)
 
 
-def test_input_gain_adaptation_takes_out_a_weak_valve_with_low_mu():
-    # sweep 101/936 (a held-out seed: the tuner never ran it)
-    on = run("sweep_weak_valve_low_mu_seed101.toml")
-    off = run("sweep_weak_valve_low_mu_seed101.toml", slip_controller={"gain_adaptation": False})
+def test_input_gain_adaptation_takes_out_a_weak_slow_valve():
+    on = run("sweep_weak_slow_valve_seed101.toml")
+    off = run("sweep_weak_slow_valve_seed101.toml", slip_controller={"gain_adaptation": False})
     assert verdict(on) == [], on
-    assert verdict(off) != [] and off["max_abs_slip_error_rad_s"] > on["max_abs_slip_error_rad_s"] + 3.0, (on, off)
+    assert verdict(off) != [] and off["max_abs_slip_error_rad_s"] > on["max_abs_slip_error_rad_s"] + 4.0, (on, off)
 
 
 def min_gain_scale(params, controller="ofb-int") -> float:
@@ -85,7 +88,7 @@ def min_gain_scale(params, controller="ofb-int") -> float:
 
 
 @pytest.mark.parametrize("scenario, fires", [("nominal", False), ("heavy", False), ("light", False),
-                                             (DATA / "sweep_dead_time_fast_valve.toml", True)])
+                                             (DATA / "sweep_dead_time_strong_valve_seed101.toml", True)])
 def test_guard_fires_only_on_a_limit_cycle(scenario, fires):
     s = min_gain_scale(load_scenario(scenario))
     assert (s < 0.95) is fires, s

@@ -89,11 +89,13 @@ def test_a_missed_scenario_target_outweighs_any_pass_rate():
 
 
 def test_calibration_text_rewrites_in_place_and_adds_missing_keys():
-    base = DEFAULT_CALIBRATION_PATH.read_text()
-    out = calibration_text(base, {"slip_controller.kappa1_per_s": 31.5, "observer.l1": -1500.0}, ["x"])
+    base = "\n".join(line for line in DEFAULT_CALIBRATION_PATH.read_text().splitlines()
+                     if not line.startswith("# tcu-hil tune: "))
+    out = calibration_text(DEFAULT_CALIBRATION_PATH.read_text(), {"slip_controller.kappa1_per_s": 31.5, "observer.l1": -1500.0}, ["x"])
     data = tomllib.loads(out)
     assert data["slip_controller"]["kappa1_per_s"] == 31.5 and data["observer"]["l1"] == -1500.0
-    assert len(out.splitlines()) == len(base.splitlines()) + 1  # the header line; the rest in place
+    # the shipped file's own header (from its tune) replaced by this one line; the rest in place
+    assert len(out.splitlines()) == len(base.splitlines()) + 1 and out.startswith("# tcu-hil tune: x\n")
     partial = "[observer]\nl1 = -1607.0\n\n# gains\n[slip_controller]\nh_per_s2 = 1470.0\n"
     data = tomllib.loads(calibration_text(partial, {"observer.l2": -2000.0, "shift.fill_s": 0.2}, []))
     assert data == {"observer": {"l1": -1607.0, "l2": -2000.0}, "slip_controller": {"h_per_s2": 1470.0},
@@ -103,7 +105,7 @@ def test_calibration_text_rewrites_in_place_and_adds_missing_keys():
 @pytest.mark.parametrize("space, message", [
     ('[keys."slip_controller.nope"]\nlow = 1.0\nhigh = 2.0\n', "'slip_controller.nope': expected a numeric"),
     ('[keys."slip_controller.kappa1_per_s"]\nlow = 5.0\nhigh = 2.0\n', "expected finite low < high"),
-    ('[keys."slip_controller.kappa1_per_s"]\nlow = 1.0\nhigh = 2000.0\n', "leave the accepted range [1.4, 560]"),
+    ('[keys."slip_controller.kappa1_per_s"]\nlow = 1.0\nhigh = 2000.0\n', "leave the accepted range [1.37, 548]"),
     ('[keys."slip_controller.kappa1_per_s"]\nlow = 1.0\n', "expected low, high and optionally log"),
     ('[keys."slip_controller.kappa1_per_s"]\nlow = 10.0\nhigh = 20.0\n[targets]\nnowhere = 3.0\n',
      "target 'nowhere': not a scenario"),
