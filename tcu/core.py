@@ -17,7 +17,9 @@ ABORT_RETURN, in INERTIA/LOCKUP -> ABORT_RAMP (tcu.logic has the story).
 The inertia phase is the paper's controller: reduced-order pressure observer (eq. 5,
 integrated exactly over the sample, tcu/observer.py), no-lurch cubic reference, the
 backstepping law with dynamic-surface filter and integral action (eqs. 9, 12, 14, 15, 26,
-tcu/slip_controller.py), the one-sample bus-delay prediction and the limit-cycle guard.
+tcu/slip_controller.py), the one-sample bus-delay prediction, the limit-cycle guard and,
+for ofb-int, the input-gain adaptation (theta: the observer's torque-equivalent pressure
+against the nominal valve model, least squares; the law divides the current by it).
 
 The arithmetic is written operation for operation as the pure-Python logic it replaced
 (commit ddae076), so the two agree bit for bit (tests/test_parity.py).

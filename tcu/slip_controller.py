@@ -14,6 +14,9 @@ Eq. (27) as printed puts (a1 mu e1 - a2 x2 + x2d') under one minus sign, which f
 signs of the a2 x2 and x2d' terms; the law here is (14) with x2d taken from (26), which
 is what the Lyapunov argument gives. h = 0 is the controller without integral action.
 
+With the input-gain adaptation (ofb-int), u is divided by theta, the estimated ratio of the
+plant's torque per ampere to the design model's (b22 -> theta b22); theta = 1 is the law above.
+
 Saturation: u is clipped to the valve's current range and the integral is frozen while it
 is clipped (anti-windup), and at lock-up (``s.frozen``). x2bar is clamped to the physical
 pressure range; mu comes in floored (``mu_min``), away from zero in the division.
