@@ -98,6 +98,17 @@ def run_tasks(client, fn: Callable, tasks: Iterable, keys: Iterable[str],
             fut.release()
 
 
-def core_lock():
-    """Held while a task runs the compiled batch core (see _CORE_LOCK)."""
-    return _CORE_LOCK
+@contextlib.contextmanager
+def compiled_core():
+    """Around a task's call of the compiled batch core: one call per process at a time (see
+    _CORE_LOCK), on one numba thread (the cluster's workers are the parallelism)."""
+    import numba
+    with _CORE_LOCK:
+        numba.set_num_threads(1)
+        yield
+
+
+def announce(client) -> str:
+    """The line a command prints first: where it runs, and the dashboard when there is one."""
+    link = dashboard_link(client)
+    return describe(client) + (f"; dashboard {link}" if link else "")

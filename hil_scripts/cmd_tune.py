@@ -76,8 +76,7 @@ def run(args) -> int:
     t0 = time.perf_counter()
     with cluster.open_client(cluster.scheduler_address(args.scheduler), args.workers) as client:
         where = cluster.describe(client)
-        link = cluster.dashboard_link(client)
-        print(where + (f"; dashboard {link}" if link else ""), flush=True)
+        print(cluster.announce(client), flush=True)
 
         def show(number, done, total, figures, errors, misses):
             parts = [f"trial {number:3d} ({done}/{total}): pass {100 * figures['pass_rate']:5.1f} %",

@@ -24,7 +24,7 @@ from plant_emulator import PlantParams
 from tcu.calibration import Calibration
 
 from . import cluster
-from .batch import set_threads, simulate_batch, with_overrides
+from .batch import simulate_batch, with_overrides
 from .closed_loop import SimOptions
 from .sweep_report import plot_sweep, sweep_markdown, write_case
 from .sweep_store import FIELDS, ResultsStore, StoreError
@@ -127,8 +127,7 @@ def run_chunk(task: ChunkTask) -> dict:
     first = task.chunk * task.chunk_cases
     cases = draw_chunk(task.seed, task.chunk, task.size)
     params = [with_overrides(task.base, c, name=f"sweep-{task.seed}-{first + i}") for i, c in enumerate(cases)]
-    with cluster.core_lock():
-        set_threads(1)
+    with cluster.compiled_core():
         res = simulate_batch(params, task.cal, list(task.controllers), task.options, dtype=RECORD_DTYPE, jobs=1)
     rows = []
     for j, ctl in enumerate(task.controllers):
@@ -191,8 +190,7 @@ def run_sweep(base: PlantParams, cal: Calibration, n: int, seed: int, out: Path,
         t0 = time.perf_counter()
         with cluster.open_client(scheduler, workers) as client:
             where = cluster.describe(client)
-            link = cluster.dashboard_link(client)
-            print(where + (f"; dashboard {link}" if link else ""), flush=True)
+            print(cluster.announce(client), flush=True)
             tasks = [ChunkTask(base, cal, seed, k, sizes[k], controllers, options) for k in todo]
             token = fingerprint((meta, time.time_ns()))
             bar = _progress_bar(n, sum(sizes[k] for k in done), progress)

@@ -121,13 +121,10 @@ def scenario_errors(task: tuple) -> dict[str, float]:
     """Runs on a worker: ofb-int's max slip error on each named scenario, with cal."""
     from plant_emulator import load_scenario
 
-    from . import cluster
-    from .batch import set_threads
     from .closed_loop import simulate
     from .metrics import summarize
     cal, names = task
-    with cluster.core_lock():
-        set_threads(1)
+    with cluster.compiled_core():
         return {n: summarize(simulate(load_scenario(n), cal, TUNED_CONTROLLER))["max_abs_slip_error_rad_s"]
                 for n in names}
 
