@@ -41,6 +41,10 @@ def script_misses(s, ref_new, ref_default):
     if len(r) != 7:
         why.append(f"script results {len(r)} of 7: {r}")
         return why
+    # every command answered as the exchange expects: line 5 (write without unlock) refused
+    off = {k: x for k, x in r.items() if bool(x.get("ok")) is not (k != 5)}
+    if off:
+        why.append(f"commands not answered as expected: {off}")
     if s["_returncode"] != 0 or not s["shift_completed"]:
         why.append(f"shift not completed (exit {s['_returncode']})")
     err = s.get("max_abs_slip_error_rad_s")
