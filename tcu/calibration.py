@@ -106,9 +106,9 @@ class SlipControllerCal:
     # of reach (paper_gains.toml reproduces those runs). The values of these gains, of the
     # guard's and of the adaptation's are the output of `tcu-hil tune` (default.toml's
     # header has the command; docs/tuning/tune.md the search).
-    kappa1_per_s: float = 27.4
-    kappa2_per_s: float = 211.0
-    h_per_s2: float = 972.0
+    kappa1_per_s: float = 29.2
+    kappa2_per_s: float = 258.0
+    h_per_s2: float = 561.0
     # sf and ofb have no integral: with kappa1 = 28 alone they cannot hold the slip against
     # the feedforward mismatch (sf light ended its inertia phase at 0.32 s), so they run a
     # higher proportional gain (the paper's 82 left sf light at the edge of 0.40 +- 0.05 s).
@@ -127,13 +127,13 @@ class SlipControllerCal:
     # detune_min), for the rest of the shift. It starts oscillation_blank_s into the phase.
     # oscillation_threshold_a = 0 disables it. With the hand-tuned gains before the search
     # (kappa2 250, no adaptation) a floor of 0.4 was too deep (sweep seed 1: 0.4 -> 99.1 %,
-    # 0.55 -> 99.2 %); the search, with kappa2 211 and a faster rate, settled at 0.485.
-    oscillation_threshold_a: float = 0.0743
+    # 0.55 -> 99.2 %); the search settled at 0.506.
+    oscillation_threshold_a: float = 0.0421
     oscillation_blank_s: float = 0.01
     oscillation_highpass_rad_s: float = 60.0
     oscillation_envelope_rad_s: float = 50.0
-    detune_rate_per_s: float = 45.5
-    detune_min: float = 0.485
+    detune_rate_per_s: float = 27.8
+    detune_min: float = 0.506
     # sf and ofb (kappa1 100, no integral) keep their own floor: with ofb-int's 0.55 of
     # before they passed fewer sweep cases (seed 1: sf 41.4 -> 36.5 %, ofb 59.1 -> 52.6 %)
     detune_min_without_integral: float = 0.4
@@ -144,11 +144,11 @@ class SlipControllerCal:
     # time, a prior of theta = 1 worth gain_adaptation_prior_s of samples, clamped), and
     # the pressure law divides the current by it.
     gain_adaptation: bool = True
-    gain_adaptation_time_s: float = 0.0495
+    gain_adaptation_time_s: float = 0.0513
     gain_adaptation_blank_s: float = 0.02
     gain_adaptation_prior_s: float = 0.02
-    gain_adaptation_min: float = 0.828
-    gain_adaptation_max: float = 1.1
+    gain_adaptation_min: float = 0.757
+    gain_adaptation_max: float = 1.29
 
 
 @dataclass(frozen=True)

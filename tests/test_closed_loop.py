@@ -51,13 +51,12 @@ def test_ofb_int_meets_the_paper_figures(comparison):
     assert rows[("light", "ofb-int")]["max_abs_slip_error_rad_s"] <= 10.0
 
 
-def test_ofb_int_on_the_shipped_scenarios_holds_what_the_tuned_calibration_reached(comparison):
-    """With the mismatch on. The targets are nominal <= 3.6, heavy <= 5.0, light <= 3.0 rad/s;
-    the shipped (tuned) calibration gives 3.06 / 5.02 / 3.04, so heavy and light are 0.4 % and
-    1.3 % short of them. These bounds hold what it reached (before the input-gain adaptation
-    and the search: 3.78 / 6.06 / 2.77)."""
+def test_ofb_int_meets_the_robustness_targets_on_the_shipped_scenarios(comparison):
+    """With the mismatch on: nominal <= 3.6, heavy <= 5.0, light <= 3.0 rad/s (2.92 / 4.46 /
+    2.73 with the shipped calibration; before the input-gain adaptation and the search:
+    3.78 / 6.06 / 2.77)."""
     _, rows, _ = comparison
-    for scenario, limit in (("nominal", 3.6), ("heavy", 5.1), ("light", 3.1)):
+    for scenario, limit in (("nominal", 3.6), ("heavy", 5.0), ("light", 3.0)):
         assert rows[(scenario, "ofb-int")]["max_abs_slip_error_rad_s"] <= limit, scenario
 
 

@@ -9,14 +9,14 @@ off by calibration, the same case tracks worse or fails. Simulated time only, de
   turbine inertia 0.103 -> B lags, A slips backwards at the end of the torque phase and its
   rebound would set the cubic's start rate (14.5 rad/s with the flare taken out, 20.7 without);
 - limit-cycle guard: fast strong valve (tau 19 ms, gain x1.15) with 5.2 ms dead time -> the
-  pressure loop rings unless kappa2 is lowered (9.0 rad/s with the guard, 31.0 without);
-- the guard's floor: fast valve (tau 15 ms) with 6.0 ms dead time: the guard detunes to its
-  floor 0.485; a floor of 0.3 leaves the pressure loop too slow to take back the overshoot,
-  0.7 too fast to stop the ring (13.2 rad/s, against 15.3 and 15.9);
+  pressure loop rings unless kappa2 is lowered (12.4 rad/s with the guard, 38.0 without);
+- the guard's floor: fast strong valve (tau 19 ms, gain x1.14) with 5.0 ms dead time: the guard
+  detunes to its floor 0.506; a floor of 0.3 leaves the pressure loop too slow to take back
+  the overshoot, 0.7 too fast to stop the ring (12.4 rad/s, against 15.4 and 16.5);
 - input-gain adaptation: weak, slow valve (gain x0.87, tau 35 ms) with mu x0.94 -> the torque
   per ampere is ~0.81 of the design model's, the pressure loop lags its demand and the outer
-  loop rings slowly; dividing the current by the estimated gain takes it out (11.7 rad/s
-  with it, 18.0 without).
+  loop rings slowly; dividing the current by the estimated gain takes it out (12.8 rad/s
+  with it, 26.0 without).
 Every case is from the held-out seed 101 of the calibration search (the tuner never ran it).
 """
 from __future__ import annotations
