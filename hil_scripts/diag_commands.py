@@ -7,7 +7,7 @@ import shlex
 import time
 
 import numpy as np
-from udsoncan.exceptions import TimeoutException
+from udsoncan.exceptions import TimeoutException, UnexpectedResponseException
 from udsoncan.services import DiagnosticSessionControl as DSC, ECUReset as ER
 
 from tcu.diag.routine import RESULT_NAMES, ROUTINE_ID
@@ -77,14 +77,22 @@ def parse_script(text: str, source: str) -> list[tuple[int, argparse.Namespace]]
 
 
 def execute(client, args) -> dict:
-    """Run one command; {'command', 'ok', 'nrc' or results, 'ms'}."""
+    """Run one command; {'command', 'ok', 'nrc' or results, 'ms'}. A response that belongs to
+    an earlier request (one that had timed out, answered late) is not this command's answer:
+    the command runs once more (udsoncan empties its receive queue before each request)."""
     t0 = time.perf_counter()
     res = {"command": args.cmd}
     try:
-        res.update(_run(client, args))
+        try:
+            res.update(_run(client, args))
+        except UnexpectedResponseException as exc:
+            res["stale_responses"] = [str(exc)]
+            res.update(_run(client, args))
         res.setdefault("ok", True)
     except NegativeResponse as exc:
         res.update(ok=False, nrc=exc.code, error=str(exc))
+    except UnexpectedResponseException as exc:
+        res.update(ok=False, error=f"unexpected response twice: {exc}")
     res["ms"] = round((time.perf_counter() - t0) * 1000, 1)
     return res
 

@@ -202,3 +202,33 @@ def test_lockstep_run_with_a_written_gain_replays_identically(tmp_path):
     assert res["valve_cmd_frames_identical"] == res["valve_cmd_frames_compared"] > 3000
     d = res["diagnostics"]
     assert [w["name"] for w in d["calibration_writes"]] == ["kappa1"] and d["calibration_writes"][0]["applied_s"]
+
+
+def test_a_late_answer_to_an_earlier_request_does_not_end_the_script():
+    """A response that arrives after its request timed out can meet the next request:
+    udsoncan raises UnexpectedResponseException. The command runs once more (and the script
+    goes on); twice in a row, it is recorded as failed, not a crash of the tester."""
+    from types import SimpleNamespace
+
+    from udsoncan import Response
+    from udsoncan.exceptions import UnexpectedResponseException
+
+    from hil_scripts.diag_commands import execute, parse_script
+
+    class Client:
+        def __init__(self, stale):
+            self.stale, self.calls = stale, 0
+
+        def clear_dtc(self, group):
+            self.calls += 1
+            if self.calls <= self.stale:
+                raise UnexpectedResponseException(Response(), "service ID 0x62, expected 0x54")
+            return SimpleNamespace(positive=True)
+
+    (_, clear), = parse_script("clear\n", "test")
+    once = Client(stale=1)
+    r = execute(once, clear)
+    assert r["ok"] and once.calls == 2 and len(r["stale_responses"]) == 1
+    twice = Client(stale=2)
+    r = execute(twice, clear)
+    assert not r["ok"] and "unexpected response twice" in r["error"] and twice.calls == 2
