@@ -12,7 +12,7 @@ from udsoncan.services import DiagnosticSessionControl as DSC, ECUReset as ER
 
 from tcu.diag.routine import RESULT_NAMES, ROUTINE_ID
 
-from .tester import BY_NAME_BY_ID, NegativeResponse, did_of, nrc_or_none, positive, read_dtcs
+from .tester import BY_NAME_BY_ID, NegativeResponse, did_of, nrc_or_none, positive, read_dtcs, resync
 
 SESSIONS = {"default": DSC.Session.defaultSession, "programming": DSC.Session.programmingSession,
             "extended": DSC.Session.extendedDiagnosticSession}
@@ -79,7 +79,7 @@ def parse_script(text: str, source: str) -> list[tuple[int, argparse.Namespace]]
 def execute(client, args) -> dict:
     """Run one command; {'command', 'ok', 'nrc' or results, 'ms'}. A response that belongs to
     an earlier request (one that had timed out, answered late) is not this command's answer:
-    the command runs once more (udsoncan empties its receive queue before each request)."""
+    the late answers are let in and dropped, and the command runs once more."""
     t0 = time.perf_counter()
     res = {"command": args.cmd}
     try:
@@ -87,6 +87,7 @@ def execute(client, args) -> dict:
             res.update(_run(client, args))
         except UnexpectedResponseException as exc:
             res["stale_responses"] = [str(exc)]
+            resync(client)
             res.update(_run(client, args))
         res.setdefault("ok", True)
     except NegativeResponse as exc:

@@ -43,7 +43,7 @@ def main(argv=None) -> int:
 def _main(args) -> int:
     from udsoncan.exceptions import TimeoutException
 
-    from .tester import open_tester
+    from .tester import open_tester, resync
     commands = parse_script(args.script.read_text(encoding="utf-8"), str(args.script))
     if args.rt:
         import os
@@ -75,6 +75,7 @@ def _main(args) -> int:
             except TimeoutException:
                 if time.monotonic() > t_end:
                     raise ValueError(f"no answer from the TCU on 0x7E9 within {args.start_timeout:g} s") from None
+        resync(client)  # answers to the polls that timed out while the TCU started
         client.set_config("request_timeout", 5.0)
         try:
             for line, cmd in commands:

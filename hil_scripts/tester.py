@@ -4,6 +4,7 @@ from the TCU's DID table (tcu.diag.dids) and its documented seed/key. ``tcu-hil 
 from __future__ import annotations
 
 import logging
+import time
 from contextlib import contextmanager
 
 import isotp
@@ -110,6 +111,18 @@ def read_dtcs(client: Client, mask: int = 0xFF) -> list[dict]:
         entry["snapshot"] = {BY_NAME_BY_ID[s.did]: s.data for s in snaps}
         out.append(entry)
     return out
+
+
+# Time for answers still in flight to arrive (the TCU answers within a few ms; a late one is
+# an answer to a request that had already timed out)
+RESYNC_S = 0.3
+
+
+def resync(client) -> None:
+    """Let late answers to earlier requests arrive, then drop them: after a request timed out
+    its answer can still come and would be taken for the next request's (one behind)."""
+    time.sleep(RESYNC_S)
+    client.conn.empty_rxqueue()
 
 
 def positive(resp, what: str):

@@ -207,7 +207,8 @@ def test_lockstep_run_with_a_written_gain_replays_identically(tmp_path):
 def test_a_late_answer_to_an_earlier_request_does_not_end_the_script():
     """A response that arrives after its request timed out can meet the next request:
     udsoncan raises UnexpectedResponseException. The command runs once more (and the script
-    goes on); twice in a row, it is recorded as failed, not a crash of the tester."""
+    goes on) after the answers still in flight are dropped; twice in a row, it is recorded as
+    failed, not a crash of the tester."""
     from types import SimpleNamespace
 
     from udsoncan import Response
@@ -217,7 +218,11 @@ def test_a_late_answer_to_an_earlier_request_does_not_end_the_script():
 
     class Client:
         def __init__(self, stale):
-            self.stale, self.calls = stale, 0
+            self.stale, self.calls, self.emptied = stale, 0, 0
+            self.conn = SimpleNamespace(empty_rxqueue=self.empty)
+
+        def empty(self):
+            self.emptied += 1
 
         def clear_dtc(self, group):
             self.calls += 1
@@ -229,6 +234,7 @@ def test_a_late_answer_to_an_earlier_request_does_not_end_the_script():
     once = Client(stale=1)
     r = execute(once, clear)
     assert r["ok"] and once.calls == 2 and len(r["stale_responses"]) == 1
+    assert once.emptied == 1  # the late answers were let in and dropped before the retry
     twice = Client(stale=2)
     r = execute(twice, clear)
     assert not r["ok"] and "unexpected response twice" in r["error"] and twice.calls == 2
