@@ -100,8 +100,15 @@ def test_external_scheduler_and_workers_with_one_killed_mid_sweep(reference, tmp
                                 env={**os.environ, cluster.ENV_SCHEDULER: address})
         try:
             wait_for(lambda: chunks_done(out) >= 2 or proc.poll() is not None, 300, "two chunks")
-            workers[0].send_signal(signal.SIGKILL)
-            assert workers[0].wait(timeout=10) == -signal.SIGKILL
+            # the worker that stored the last chunk: it has taken its next one
+            with contextlib.closing(sqlite3.connect(out / STORE_NAME, timeout=5.0)) as db:
+                (busy,) = db.execute("SELECT worker FROM chunks ORDER BY rowid DESC LIMIT 1").fetchone()
+            from dask.distributed import Client
+            with Client(address, timeout=30) as c:
+                pid = c.run(os.getpid)[busy]
+            victim = next(w for w in workers if w.pid == pid)
+            victim.send_signal(signal.SIGKILL)
+            assert victim.wait(timeout=10) == -signal.SIGKILL
             stdout, stderr = proc.communicate(timeout=600)
         finally:
             proc.kill()
