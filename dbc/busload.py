@@ -1,6 +1,6 @@
 """Bus load of a DBC from its frame lengths and GenMsgCycleTime, with worst-case bit stuffing.
 
-Worst-case length of a classic CAN frame with s data bytes (Davis, Burns, Bril, Lukkien,
+Classic CAN, worst-case length of a frame with s data bytes (Davis, Burns, Bril, Lukkien,
 "Controller Area Network (CAN) schedulability analysis: Refuted, revisited and revised",
 Real-Time Systems 35 (2007), eq. 3):
 
@@ -9,6 +9,21 @@ Real-Time Systems 35 (2007), eq. 3):
 g + 8s bits (SOF .. CRC) are subject to stuffing; 13 = CRC delimiter, ACK, EOF (10) plus the
 3-bit inter-frame space, which occupies the bus too. For an 11-bit ID that is
 8s + 47 + floor((34 + 8s - 1) / 4): 135 bits for 8 bytes (132 without the inter-frame space).
+
+CAN FD with bit-rate switch (ISO 11898-1:2015, 11-bit ID, n data bytes after DLC rounding),
+counted field by field, conservatively:
+
+* nominal (arbitration) bit rate: SOF, ID (11), RRS, IDE, FDF, res, BRS = 17 bits, their
+  worst-case dynamic stuff bits floor((17 - 1) / 4) = 4, and the tail CRC delimiter, ACK,
+  ACK delimiter, EOF (7) and inter-frame space (3) = 13: 34 bits (the switch back happens at
+  the CRC delimiter's sample point; all of it is counted at the slow rate);
+* data bit rate: ESI + DLC + data = 5 + 8n bits with ceil((5 + 8n) / 4) dynamic stuff bits
+  (a stuff bit may fall at once: the run can start in the arbitration field), the stuff
+  count (4), the CRC (17 bits up to 16 bytes, 21 above) and its fixed stuff bits,
+  ceil((4 + CRC) / 4): 6 for CRC-17, 7 for CRC-21.
+
+A 12-byte FD frame is then 34 nominal + 154 data bits: 145 µs at 500 kbit/s / 2 Mbit/s.
+Classic frames on an FD bus (diagnostics) run at the nominal rate throughout.
 """
 from __future__ import annotations
 
@@ -23,10 +38,11 @@ CONTROL_LIMIT_BITRATE = 500_000
 # Control set: the two 1 ms loop frames plus every 10 ms frame.
 CONTROL_1MS = ("PLANT_Speeds", "TCU_ValveCmd")
 CONTROL_PERIOD_MS = 10
+FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 
 __all__ = [
-    "BITRATES", "CONTROL_LIMIT", "CONTROL_LIMIT_BITRATE", "MessageLoad", "BusLoad",
-    "frame_bits", "message_load", "control_set", "bus_load",
+    "BITRATES", "CONTROL_LIMIT", "CONTROL_LIMIT_BITRATE", "FD_LENGTHS", "MessageLoad", "BusLoad",
+    "frame_bits", "fd_frame_bits", "message_load", "control_set", "bus_load",
 ]
 
 
@@ -39,24 +55,50 @@ def frame_bits(dlc: int, extended: bool = False, include_ifs: bool = True) -> in
     return bits if include_ifs else bits - 3
 
 
+def fd_frame_bits(length: int) -> tuple[int, int]:
+    """(nominal-rate bits, data-rate bits) of one CAN FD frame with bit-rate switch, 11-bit ID,
+    `length` data bytes (0..8, 12, 16, 20, 24, 32, 48 or 64), worst case (see module doc)."""
+    if isinstance(length, bool) or length not in FD_LENGTHS:
+        raise ValueError(f"CAN FD length: expected one of {', '.join(map(str, FD_LENGTHS))} bytes, got {length!r}")
+    stuffable = 5 + 8 * length
+    crc = 17 if length <= 16 else 21
+    data = stuffable + -(-stuffable // 4) + 4 + crc + -(-(4 + crc) // 4)
+    return 17 + (17 - 1) // 4 + 13, data
+
+
 @dataclass(frozen=True)
 class MessageLoad:
     name: str
     frame_id: int
     dlc: int
     cycle_time_ms: int | None  # None: no GenMsgCycleTime (not cyclic; not counted)
-    frame_bits: int
+    frame_bits: int            # classic: all bits; FD: the nominal-rate part
+    data_bits: int = 0         # FD: the bits at the data bit rate
+    fd: bool = False
 
     @property
     def bits_per_s(self) -> float:
-        return 0.0 if not self.cycle_time_ms else self.frame_bits * 1000.0 / self.cycle_time_ms
+        return 0.0 if not self.cycle_time_ms else (self.frame_bits + self.data_bits) * 1000.0 / self.cycle_time_ms
 
-    def load(self, bitrate: int) -> float:
-        """Fraction of the bus at `bitrate` bit/s (1.0 = full)."""
-        return self.bits_per_s / bitrate
+    def frame_time_s(self, bitrate: int, data_bitrate: int | None = None) -> float:
+        if self.fd and data_bitrate is None:
+            raise ValueError(f"message {self.name}: a CAN FD frame needs a data bit rate")
+        return self.frame_bits / bitrate + (self.data_bits / data_bitrate if self.data_bits else 0.0)
+
+    def load(self, bitrate: int, data_bitrate: int | None = None) -> float:
+        """Fraction of the bus (1.0 = full) at `bitrate` bit/s (FD: and the data phase's rate)."""
+        if not self.cycle_time_ms:
+            return 0.0
+        return self.frame_time_s(bitrate, data_bitrate) * 1000.0 / self.cycle_time_ms
 
 
 def message_load(message: Message) -> MessageLoad:
+    if message.is_fd:
+        if message.is_extended_frame:
+            raise ValueError(f"message {message.name}: 29-bit CAN FD frames are not counted here")
+        nominal, data = fd_frame_bits(message.length)
+        return MessageLoad(message.name, message.frame_id, message.length, message.cycle_time or None,
+                           nominal, data, True)
     if message.length > 8:
         raise ValueError(f"message {message.name}: classic CAN allows 8 bytes, got {message.length}")
     return MessageLoad(message.name, message.frame_id, message.length, message.cycle_time or None,
@@ -72,6 +114,10 @@ class BusLoad:
         return sum(m.bits_per_s for m in self.messages if names is None or m.name in names)
 
     @property
+    def fd(self) -> bool:
+        return any(m.fd for m in self.messages)
+
+    @property
     def control_bits_per_s(self) -> float:
         return self._bits(self.control_names)
 
@@ -79,21 +125,25 @@ class BusLoad:
     def total_bits_per_s(self) -> float:
         return self._bits()
 
-    def control_load(self, bitrate: int) -> float:
-        return self.control_bits_per_s / bitrate
+    def control_load(self, bitrate: int, data_bitrate: int | None = None) -> float:
+        return sum(m.load(bitrate, data_bitrate) for m in self.messages if m.name in self.control_names)
 
-    def total_load(self, bitrate: int) -> float:
-        return self.total_bits_per_s / bitrate
+    def total_load(self, bitrate: int, data_bitrate: int | None = None) -> float:
+        return sum(m.load(bitrate, data_bitrate) for m in self.messages)
 
     @property
     def control_ok(self) -> bool:
-        return self.control_load(CONTROL_LIMIT_BITRATE) < CONTROL_LIMIT
+        return self.fd or self.control_load(CONTROL_LIMIT_BITRATE) < CONTROL_LIMIT
 
 
 def control_set(db: Database) -> tuple[str, ...]:
     """Names in the control set present in `db`: PLANT_Speeds, TCU_ValveCmd and all 10 ms frames."""
     return tuple(m.name for m in db.messages
-                 if m.name in CONTROL_1MS or m.cycle_time == CONTROL_PERIOD_MS)
+                 if m.name in CONTROL_1MS or m.cycle_time == CONTROL_PERIOD_MS and m.name in _CONTROL_10MS)
+
+
+# the control set's 10 ms frames (a profile may decimate review frames to 10 ms: not control)
+_CONTROL_10MS = ("PLANT_Powertrain", "TCU_Status")
 
 
 def bus_load(db: Database) -> BusLoad:

@@ -27,6 +27,7 @@ from cantools.database.can import Database, Message
 
 from . import load_database
 from .e2e import E2EMonitor, E2EProtector, E2EStatus, data_id_of
+from .secoc import Authenticator, SecOCSender, SecOCSpec, SecOCStatus, SecOCVerifier, secoc_spec_of
 
 __all__ = ["Codec", "Decoded", "crc_signal", "counter_signal"]
 
@@ -46,11 +47,13 @@ class Decoded(NamedTuple):
     name: str
     signals: dict[str, Any]
     e2e: E2EStatus | None = None
+    secoc: SecOCStatus | None = None
+    freshness: int | None = None  # SecOC: the full freshness value of an authentic frame
 
     @property
     def valid(self) -> bool:
-        """True if the frame may be used (unprotected, or E2E check passed)."""
-        return self.e2e is None or self.e2e is E2EStatus.OK
+        """True if the frame may be used (unprotected, or its E2E and SecOC checks passed)."""
+        return (self.e2e is None or self.e2e is E2EStatus.OK) and (self.secoc is None or self.secoc is SecOCStatus.OK)
 
 
 @dataclass(frozen=True)
@@ -63,14 +66,21 @@ class _Spec:
     # the hot path's view of the same: (signal, min, max, value names or None) in DBC order
     fields: tuple = field(default=())
     user_keys: frozenset = field(default=frozenset())
+    secoc: SecOCSpec | None = None
+    brs: bool = False
 
 
 class Codec:
     """Encode by message name, decode by arbitration ID, with E2E profile 2 and counts."""
 
     def __init__(self, db: Database | None = None, *, timeout_periods: int = 3,
-                 start_s: float | None = None, decode_choices: bool = False) -> None:
+                 start_s: float | None = None, decode_choices: bool = False,
+                 secoc_key: bytes | None = None) -> None:
         self.db = db if db is not None else load_database()
+        self.secoc_senders: dict[str, SecOCSender] = {}
+        self.secoc_verifiers: dict[str, SecOCVerifier] = {}
+        auth = Authenticator(secoc_key) if secoc_key is not None else None
+        self.has_key = auth is not None
         self.decode_choices = decode_choices
         self.unknown_frames = 0
         self.malformed_frames = 0
@@ -91,7 +101,13 @@ class Codec:
             choices = {s.name: frozenset(map(str, s.choices.values()))
                        for s in message.signals if s.choices}
             fields_ = tuple((n, lo, hi, choices.get(n)) for n, (lo, hi) in limits.items())
-            spec = _Spec(message, data_id, limits, e2e, choices, fields_, frozenset(limits))
+            sec = secoc_spec_of(message)
+            brs = _brs(message)
+            spec = _Spec(message, data_id, limits, e2e, choices, fields_, frozenset(limits), sec, brs)
+            if sec is not None:
+                self.secoc_verifiers[message.name] = SecOCVerifier(sec, auth)
+                if auth is not None:
+                    self.secoc_senders[message.name] = SecOCSender(sec, auth)
             self._specs[message.name] = spec
             if not message.is_extended_frame:
                 self._by_id[message.frame_id] = spec
@@ -110,8 +126,12 @@ class Codec:
         return self.message(name).frame_id
 
     # --- encode -------------------------------------------------------------------------
-    def encode(self, name: str, signals: Mapping[str, Any]) -> bytes:
-        """Payload for message `name` from physical values; E2E counter and CRC filled in."""
+    def secured(self, name: str) -> bool:
+        return self.message(name) is not None and self._specs[name].secoc is not None
+
+    def encode(self, name: str, signals: Mapping[str, Any], freshness: int | None = None) -> bytes:
+        """Payload for message `name` from physical values; E2E counter and CRC filled in;
+        SecOC (a secured message): freshness value `freshness`, MAC under the codec's key."""
         spec = self._specs.get(name)
         if spec is None:
             self.message(name)  # the error naming the known messages
@@ -152,7 +172,18 @@ class Codec:
             payload = spec.message.encode(data, scaling=True, padding=False, strict=False)
         except Exception as exc:  # e.g. an unknown choice name
             raise ValueError(f"message {name}: cannot encode: {exc}") from exc
-        return protector.protect(payload) if protector is not None else bytes(payload)
+        sec = spec.secoc
+        if sec is None:
+            return protector.protect(payload) if protector is not None else bytes(payload)
+        payload = bytes(payload[:sec.payload_length])
+        if protector is not None:
+            payload = protector.protect(payload)
+        sender = self.secoc_senders.get(name)
+        if sender is None:
+            raise ValueError(f"message {name}: SecOC secured, but this node has no key")
+        if freshness is None:
+            raise ValueError(f"message {name}: SecOC secured, expected a freshness value, got none")
+        return sender.secure(payload, freshness)
 
     @staticmethod
     def _check_keys(name: str, spec: _Spec, signals: Mapping[str, Any]) -> None:
@@ -164,10 +195,15 @@ class Codec:
         if missing:
             raise ValueError(f"message {name}: signal {missing[0]} missing")
 
-    def frame(self, name: str, signals: Mapping[str, Any]) -> can.Message:
-        """A classic 11-bit python-can frame for `name` (timestamp left to the bus)."""
-        return can.Message(arbitration_id=self.frame_id(name), data=self.encode(name, signals),
-                           is_extended_id=False, is_fd=False)
+    def frame(self, name: str, signals: Mapping[str, Any], freshness: int | None = None) -> can.Message:
+        """An 11-bit python-can frame for `name`, classic or FD as the DBC says (timestamp
+        left to the bus)."""
+        spec = self._specs.get(name)
+        data = self.encode(name, signals, freshness)
+        if spec.message.is_fd:
+            return can.Message(arbitration_id=spec.message.frame_id, data=data, is_extended_id=False,
+                               is_fd=True, bitrate_switch=spec.brs)
+        return can.Message(arbitration_id=spec.message.frame_id, data=data, is_extended_id=False, is_fd=False)
 
     # --- decode -------------------------------------------------------------------------
     def decode(self, arbitration_id: int, data: bytes, now_s: float) -> Decoded | None:
@@ -186,14 +222,25 @@ class Codec:
         except Exception:  # never let bus input raise in the loop
             self.malformed_frames += 1
             return None
+        sec, fv, e2e_data = None, None, data
+        if spec.secoc is not None:
+            sec, fv = self.secoc_verifiers[message.name].verify(data, now_s)
+            if sec is not SecOCStatus.OK and sec is not SecOCStatus.NO_KEY:
+                return Decoded(message.name, values, None, sec)  # not authentic: E2E never sees it
+            e2e_data = data[:spec.secoc.payload_length]
         monitor = self.monitors.get(message.name)
-        verdict = monitor.check(data, now_s) if monitor is not None else None
-        return Decoded(message.name, values, verdict)
+        verdict = monitor.check(e2e_data, now_s) if monitor is not None else None
+        return Decoded(message.name, values, verdict, sec, fv)
 
     def decode_frame(self, frame: can.Message, now_s: float) -> Decoded | None:
-        """Like decode() for a python-can frame; extended, remote, error and FD frames are not ours."""
-        if frame.is_extended_id or frame.is_fd:
+        """Like decode() for a python-can frame; extended, remote and error frames are not
+        ours, and neither is an FD frame of a classic message or a classic frame of an FD one."""
+        if frame.is_extended_id:
             self.unknown_frames += 1
+            return None
+        spec = self._by_id.get(frame.arbitration_id)
+        if spec is not None and bool(frame.is_fd) != spec.message.is_fd:
+            self.malformed_frames += 1
             return None
         if frame.is_remote_frame or frame.is_error_frame:
             self.malformed_frames += 1
@@ -216,4 +263,14 @@ class Codec:
             "malformed_frames": self.malformed_frames,
             "clipped_values": self.clipped_values,
             "e2e": {name: mon.counts() for name, mon in self.monitors.items()},
+            **({"secoc": {name: dict(v.counts) for name, v in self.secoc_verifiers.items()}}
+               if self.secoc_verifiers else {}),
         }
+
+
+def _brs(message: Message) -> bool:
+    """CAN FD bit-rate switch from the DBC attribute CANFD_BRS (default: on for FD frames)."""
+    if not message.is_fd:
+        return False
+    attr = (message.dbc.attributes if message.dbc is not None else {}).get("CANFD_BRS")
+    return True if attr is None else str(attr.value) in ("1", "Yes")

@@ -1,0 +1,245 @@
+"""AUTOSAR SecOC on this bus (profile fd-secoc, docs/secoc.md): AES-128-CMAC, truncated.
+
+Layout of a secured frame, as cantools.autosar.secoc lays it out: the payload
+(``SecOCPayloadLength`` bytes, E2E-protected first), then the low ``SecOCFreshnessTxBits`` bits
+of the freshness value, then the first ``SecOCAuthTxBits`` bits of the MAC. The MAC is
+computed over data ID (16 bits, big-endian) ‖ payload ‖ full freshness value
+(``SecOCFreshnessBits``, big-endian): ``cantools.autosar.secoc.apply_authenticator`` gives the
+same bytes (tests/test_secoc.py checks it for every secured message); it packs with
+bitstruct at ~30 µs a frame, so the 1 ms loop uses the byte-aligned path here (~4 µs).
+
+Freshness: one time base for the whole rig, the plant's step. The full value is
+``epoch << 24 | step``: the plant's step (1 ms) and its boot epoch (a counter the plant keeps
+in its state file; 0 without one). The plant's frames carry their step's value; the TCU's
+command carries one more than the value of the speeds it used (and never less than its last
+plus one). The wire carries the low 8 bits; a receiver rebuilds the full value as the one
+with those low bits nearest to its expectation (within ±128 steps):
+
+* the plant expects its own step;
+* the TCU expects the last value it accepted plus the time since (its own clock).
+
+A value not above the last one accepted on that PDU is a replay and is rejected before the
+MAC is computed; a MAC that does not verify is rejected. Resynchronisation: with no value
+accepted yet (a restarted TCU), or after ``RESYNC_AFTER`` rejections in a row, the receiver
+also tries the value nearest to a hint (the TCU: PLANT_Truth.SimTime, unauthenticated, so it
+only chooses the candidate; the MAC decides) in the same epoch and in the next one (a
+restarted plant). A replayed frame therefore never verifies, whatever the hint says.
+"""
+from __future__ import annotations
+
+import enum
+import os
+import secrets
+import stat
+from dataclasses import dataclass
+from pathlib import Path
+
+from cantools.database.can import Message
+from cryptography.hazmat.primitives.ciphers import algorithms
+from cryptography.hazmat.primitives.cmac import CMAC
+
+KEY_BYTES = 16
+EPOCH_SHIFT = 24
+STEP_MASK = (1 << EPOCH_SHIFT) - 1
+WINDOW = 128          # steps either side of the expectation
+RESYNC_AFTER = 3      # rejections in a row before the hint is tried as well
+_ATTRS = ("SecOCDataID", "SecOCPayloadLength", "SecOCFreshnessBits", "SecOCFreshnessTxBits", "SecOCAuthTxBits")
+
+__all__ = ["SecOCSpec", "SecOCStatus", "secoc_spec_of", "cantools_properties", "Authenticator",
+           "SecOCSender", "SecOCVerifier", "load_key", "write_key", "new_key", "KEY_BYTES"]
+
+
+class SecOCStatus(str, enum.Enum):
+    OK = "ok"
+    MAC_ERROR = "mac_error"       # the MAC does not verify (no key, another key, altered frame)
+    STALE = "stale"               # freshness not above the last accepted one (a replay)
+    NO_KEY = "no_key"             # this node has no key: cannot verify
+
+
+@dataclass(frozen=True)
+class SecOCSpec:
+    name: str
+    data_id: int
+    payload_length: int
+    freshness_bits: int
+    freshness_tx_bits: int
+    auth_tx_bits: int
+
+    @property
+    def trailer_bytes(self) -> int:
+        return (self.freshness_tx_bits + self.auth_tx_bits) // 8
+
+
+def secoc_spec_of(message: Message) -> SecOCSpec | None:
+    """The message's SecOC parameters from its DBC attributes, or None if it is not secured."""
+    attrs = message.dbc.attributes if message.dbc is not None else {}
+    if "SecOCDataID" not in attrs:
+        return None
+    missing = [a for a in _ATTRS if a not in attrs]
+    if missing:
+        raise ValueError(f"message {message.name}: SecOC secured but has no attribute {missing[0]}")
+    v = [attrs[a].value for a in _ATTRS]
+    spec = SecOCSpec(message.name, *(int(x) for x in v))
+    if spec.freshness_tx_bits % 8 or spec.auth_tx_bits % 8 or spec.freshness_bits % 8:
+        raise ValueError(f"message {message.name}: SecOC bit lengths must be whole bytes, got "
+                         f"{spec.freshness_bits}/{spec.freshness_tx_bits}/{spec.auth_tx_bits}")
+    if spec.payload_length + spec.trailer_bytes != message.length:
+        raise ValueError(f"message {message.name}: SecOC payload {spec.payload_length} + trailer "
+                         f"{spec.trailer_bytes} bytes, expected the frame length {message.length}")
+    if not 0 < spec.auth_tx_bits <= 128 or not 0 < spec.freshness_tx_bits <= spec.freshness_bits <= 64:
+        raise ValueError(f"message {message.name}: SecOC lengths out of range")
+    return spec
+
+
+def cantools_properties(spec: SecOCSpec):
+    """The same parameters as cantools' AutosarSecOCProperties (for its reference helpers)."""
+    from cantools.database.can.formats.arxml.secoc_properties import AutosarSecOCProperties
+    return AutosarSecOCProperties(auth_algorithm_name="AES-128-CMAC", freshness_algorithm_name="plant step",
+                                  payload_length=spec.payload_length, data_id=spec.data_id,
+                                  auth_tx_bit_length=spec.auth_tx_bits, freshness_bit_length=spec.freshness_bits,
+                                  freshness_tx_bit_length=spec.freshness_tx_bits)
+
+
+# --- keys ---------------------------------------------------------------------------------
+def new_key() -> bytes:
+    return secrets.token_bytes(KEY_BYTES)
+
+
+def write_key(path: str | os.PathLike, key: bytes) -> Path:
+    """Write `key` as 32 hex digits to a new file readable by its owner only (mode 0600)."""
+    path = Path(path)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(key.hex() + "\n")
+    os.chmod(path, 0o600)
+    return path
+
+
+def load_key(path: str | os.PathLike) -> bytes:
+    """A 128-bit key from a file of 32 hex digits; ValueError naming the file (never the key)."""
+    path = Path(path)
+    try:
+        text = path.read_text().strip()
+    except OSError as exc:
+        raise ValueError(f"SecOC key file {path}: cannot read it ({exc.strerror or exc})") from None
+    try:
+        key = bytes.fromhex(text)
+    except ValueError:
+        key = b""
+    if len(key) != KEY_BYTES:
+        raise ValueError(f"SecOC key file {path}: expected {2 * KEY_BYTES} hex digits (a 128-bit AES key), "
+                         f"got {len(text)} characters")
+    mode = stat.S_IMODE(path.stat().st_mode)
+    if mode & 0o077:
+        raise ValueError(f"SecOC key file {path}: expected mode 0600 (owner only), got {mode:04o}")
+    return key
+
+
+class Authenticator:
+    """AES-128-CMAC under one key (cryptography's CMAC; the key object is made once)."""
+
+    def __init__(self, key: bytes) -> None:
+        if len(key) != KEY_BYTES:
+            raise ValueError(f"SecOC key: expected {KEY_BYTES} bytes, got {len(key)}")
+        self._algo = algorithms.AES128(key)
+
+    def mac(self, data: bytes) -> bytes:
+        c = CMAC(self._algo)
+        c.update(data)
+        return c.finalize()
+
+    def __repr__(self) -> str:  # never the key
+        return "Authenticator(AES-128-CMAC)"
+
+
+def _auth_data(spec: SecOCSpec, payload: bytes, fv: int) -> bytes:
+    return spec.data_id.to_bytes(2, "big") + payload[:spec.payload_length] + \
+        (fv & ((1 << spec.freshness_bits) - 1)).to_bytes(spec.freshness_bits // 8, "big")
+
+
+class SecOCSender:
+    """Sender side of one PDU: payload + truncated freshness + truncated MAC."""
+
+    def __init__(self, spec: SecOCSpec, auth: Authenticator) -> None:
+        self.spec, self.auth = spec, auth
+        self._fv_bytes = spec.freshness_tx_bits // 8
+        self._mac_bytes = spec.auth_tx_bits // 8
+        self.last_fv: int | None = None
+
+    def secure(self, payload: bytes, fv: int) -> bytes:
+        s = self.spec
+        if len(payload) != s.payload_length:
+            raise ValueError(f"SecOC {s.name}: expected a {s.payload_length}-byte payload, got {len(payload)}")
+        mac = self.auth.mac(_auth_data(s, payload, fv))
+        self.last_fv = fv
+        return payload + (fv & ((1 << s.freshness_tx_bits) - 1)).to_bytes(self._fv_bytes, "big") + \
+            mac[:self._mac_bytes]
+
+
+class SecOCVerifier:
+    """Receiver side of one PDU (policy in the module doc). ``verify(data, now_s)`` with
+    ``expect`` (the plant: its step value) or the time since the last accepted frame."""
+
+    def __init__(self, spec: SecOCSpec, auth: Authenticator | None, step_s: float = 0.001) -> None:
+        self.spec, self.auth, self.step_s = spec, auth, step_s
+        self.last_fv: int | None = None
+        self.last_s: float | None = None
+        self.expect: int | None = None   # set by the node before verify (the plant's own step)
+        self.hint: int | None = None     # resynchronisation hint (the TCU: SimTime's step)
+        self.in_a_row = 0
+        self.counts = {"verified": 0, "mac_errors": 0, "stale": 0, "no_key": 0, "resyncs": 0}
+        self._tx = (1 << spec.freshness_tx_bits) - 1
+        self._p = spec.payload_length
+        self._fv_end = self._p + spec.freshness_tx_bits // 8
+
+    def _nearest(self, around: int, wire: int) -> int:
+        mod = self._tx + 1
+        d = (wire - around) % mod
+        if d >= mod // 2:
+            d -= mod
+        return around + d
+
+    def candidates(self, wire: int, now_s: float) -> list[int]:
+        out = []
+        if self.expect is not None:
+            out.append(self._nearest(self.expect, wire))
+        elif self.last_fv is not None:
+            ahead = int(round((now_s - self.last_s) / self.step_s)) if self.last_s is not None else 0
+            out.append(self._nearest(self.last_fv + max(ahead, 1), wire))
+        if self.last_fv is None or self.in_a_row >= RESYNC_AFTER:
+            base = self.hint if self.hint is not None else (self.last_fv if self.last_fv is not None else 0)
+            epoch_step = base & STEP_MASK
+            for epoch in (base >> EPOCH_SHIFT, (base >> EPOCH_SHIFT) + 1):
+                c = (epoch << EPOCH_SHIFT) | self._nearest(epoch_step, wire) & STEP_MASK
+                if epoch > base >> EPOCH_SHIFT:
+                    c = (epoch << EPOCH_SHIFT) | wire  # a restarted plant: its steps begin again at 0
+                if c not in out:
+                    out.append(c)
+        return out
+
+    def verify(self, data: bytes, now_s: float) -> tuple[SecOCStatus, int | None]:
+        """(verdict, the full freshness value if accepted). Only OK frames may be used."""
+        c = self.counts
+        if self.auth is None:
+            c["no_key"] += 1
+            return SecOCStatus.NO_KEY, None
+        wire = int.from_bytes(data[self._p:self._fv_end], "big")
+        mac = bytes(data[self._fv_end:])
+        payload = bytes(data[:self._p])
+        stale = False
+        for i, fv in enumerate(self.candidates(wire, now_s)):
+            if self.last_fv is not None and fv <= self.last_fv:
+                stale = True
+                continue
+            if self.auth.mac(_auth_data(self.spec, payload, fv))[:len(mac)] == mac:
+                if i > 0:
+                    c["resyncs"] += 1
+                self.last_fv, self.last_s, self.in_a_row = fv, now_s, 0
+                c["verified"] += 1
+                return SecOCStatus.OK, fv
+        self.in_a_row += 1
+        if stale:
+            c["stale"] += 1
+            return SecOCStatus.STALE, None
+        c["mac_errors"] += 1
+        return SecOCStatus.MAC_ERROR, None
