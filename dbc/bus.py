@@ -10,8 +10,13 @@ Choice, first match wins:
    the caller's ``default_group``, else python-can's default IPv4 group.
 
 Whenever the result is ``udp_multicast`` the hop limit is ``--udp-hop-limit`` (default 0, so
-nothing leaves the host; this overrides a python-can config value) and ``fd=False`` (classic
-CAN only). A udp_multicast sender hears its own frames even with receive_own_messages=False:
+nothing leaves the host; this overrides a python-can config value).
+
+The bus profile (dbc.profiles, ``--bus-profile``) decides CAN FD: for an FD profile the bus
+is opened with ``fd=True`` and, for interfaces that take them, ``data_bitrate`` (the
+profile's data phase) or, given ``--f-clock``, a ``can.BitTimingFd`` at the profile's two
+rates (80 % sample points), as python-can names these. A classic profile opens the bus
+with ``fd=False`` on interfaces that have the switch. A udp_multicast sender hears its own frames even with receive_own_messages=False:
 pass ``node=`` to install filters for the IDs this node receives (``receive_filters``), or
 drop ``own_ids(node)`` yourself.
 """
@@ -34,7 +39,9 @@ ENV_UDP_GROUP = "CAN_HIL_UDP_GROUP"
 ENV_UDP_PORT = "CAN_HIL_UDP_PORT"
 UDP = "udp_multicast"
 VCAN0 = Path("/sys/class/net/vcan0")
-_KEYS = ("interface", "channel", "bitrate", "udp_hop_limit", "udp_port")
+_KEYS = ("interface", "channel", "bitrate", "udp_hop_limit", "udp_port", "f_clock")
+# interfaces whose FD switch is the ``fd`` keyword with a ``data_bitrate`` (others: --f-clock)
+DATA_BITRATE_INTERFACES = frozenset({"kvaser", "vector", "ixxat", "neovi"})
 # Interfaces where python-can filters in Python after reading each frame: a filter there
 # saves nothing (the frame is read and unpacked anyway) and makes recv(0) return None
 # for a dropped frame; the node layer checks IDs itself (dbc/node/io.py).
@@ -64,6 +71,9 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--udp-hop-limit", type=int, default=0, metavar="N",
                    help="udp_multicast IP hop limit/TTL (default 0: stay on this host)")
     g.add_argument("--udp-port", type=int, metavar="PORT", help="udp_multicast UDP port")
+    g.add_argument("--f-clock", type=int, metavar="HZ",
+                   help="CAN FD: the controller's clock (e.g. 80000000 for a PCAN-USB FD); the bit timing "
+                        "for the bus profile's two rates is then computed (can.BitTimingFd)")
 
 
 def choose_udp_group(rng: random.Random | None = None) -> UdpGroup:
@@ -122,6 +132,8 @@ def _options(args_or_kwargs: argparse.Namespace | Mapping[str, Any] | None) -> d
         _check_int("--udp-port", opts["udp_port"], 1, 65535)
     if opts["bitrate"] is not None:
         _check_int("--bitrate", opts["bitrate"], 1, 10_000_000)
+    if opts["f_clock"] is not None:
+        _check_int("--f-clock", opts["f_clock"], 1_000_000, 1_000_000_000)
     return opts
 
 
@@ -161,7 +173,8 @@ def _python_can_config() -> dict[str, Any] | None:
 
 def open_bus(args_or_kwargs: argparse.Namespace | Mapping[str, Any] | None = None, *,
              default_group: UdpGroup | tuple[str, int] | None = None,
-             node: str | None = None, receives: Iterable[str] | None = None) -> tuple[can.BusABC, str]:
+             node: str | None = None, receives: Iterable[str] | None = None,
+             profile=None) -> tuple[can.BusABC, str]:
     """Open the bus (choice in module doc); return it and a one-line description.
 
     `node`: install receive filters for the messages this node receives (``receives``,
@@ -169,6 +182,8 @@ def open_bus(args_or_kwargs: argparse.Namespace | Mapping[str, Any] | None = Non
     in the kernel or the controller; not on SOFTWARE_FILTERED interfaces (dbc.node.io drops
     the rest by ID).
     """
+    from .profiles import get_profile
+    prof = get_profile(profile)
     opts = _options(args_or_kwargs)
     kwargs: dict[str, Any]
     if opts["interface"] or opts["channel"]:
@@ -198,9 +213,9 @@ def open_bus(args_or_kwargs: argparse.Namespace | Mapping[str, Any] | None = Non
         if opts["udp_port"] is not None:
             kwargs["port"] = opts["udp_port"]
         kwargs["hop_limit"] = opts["udp_hop_limit"]
-        kwargs["fd"] = False
+    _fd_options(kwargs, prof, opts["f_clock"])
     if node is not None and kwargs.get("interface") not in SOFTWARE_FILTERED:
-        kwargs["can_filters"] = receive_filters(node, receives=receives)
+        kwargs["can_filters"] = receive_filters(node, prof.database(), receives=receives)
     where = f"interface={kwargs.get('interface', '(python-can config)')} " \
             f"channel={kwargs.get('channel', '(python-can config)')}"
     try:
@@ -213,4 +228,28 @@ def open_bus(args_or_kwargs: argparse.Namespace | Mapping[str, Any] | None = Non
     extra = ""
     if kwargs.get("interface") == UDP:
         extra = f" port={kwargs['port']} hop_limit={kwargs['hop_limit']}"
+    if prof.fd:
+        extra += " fd=True"
     return bus, f"{where}{extra} ({source})"
+
+
+def _fd_options(kwargs: dict[str, Any], prof, f_clock: int | None) -> None:
+    """CAN FD on or off as the profile says (module doc)."""
+    interface = kwargs.get("interface")
+    if not prof.fd:
+        if interface in (UDP, "socketcan", "virtual") or "fd" in kwargs:
+            kwargs["fd"] = False
+        return
+    kwargs["fd"] = True
+    if f_clock is not None:
+        try:
+            kwargs["timing"] = can.BitTimingFd.from_sample_point(
+                f_clock=f_clock, nom_bitrate=prof.nominal_bitrate_bps, nom_sample_point=80.0,
+                data_bitrate=prof.data_bitrate_bps, data_sample_point=80.0)
+        except ValueError as exc:
+            raise ValueError(f"--f-clock {f_clock}: no CAN FD bit timing for "
+                             f"{prof.nominal_bitrate_bps}/{prof.data_bitrate_bps} bit/s: {exc}") from None
+        kwargs.pop("bitrate", None)
+    elif interface in DATA_BITRATE_INTERFACES:
+        kwargs.setdefault("bitrate", prof.nominal_bitrate_bps)
+        kwargs["data_bitrate"] = prof.data_bitrate_bps

@@ -126,6 +126,10 @@ class Codec:
         return self.message(name).frame_id
 
     # --- encode -------------------------------------------------------------------------
+    def has(self, name: str) -> bool:
+        """Whether the message set has message `name` (a profile may merge one into another)."""
+        return name in self._specs
+
     def secured(self, name: str) -> bool:
         return self.message(name) is not None and self._specs[name].secoc is not None
 

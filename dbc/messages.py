@@ -27,6 +27,16 @@ def period_ticks(name: str, db=None) -> int:
     return max(1, round(period_s(name, db) / SAMPLE_S))
 
 
+def carrier(signal: str, db=None) -> str:
+    """The message that carries `signal` in this message set (signal names are the contract;
+    a profile may move a signal into another message, e.g. SimTime into PLANT_Truth)."""
+    db = db or load_database()
+    for m in db.messages:
+        if any(s.name == signal for s in m.signals):
+            return m.name
+    raise ValueError(f"signal {signal}: expected in a message of the DBC, found in none")
+
+
 DIAG_FUNCTIONAL, DIAG_PHYSICAL, DIAG_RESPONSE = "DIAG_FunctionalRequest", "DIAG_TCU_PhysRequest", "DIAG_TCU_Response"
 
 

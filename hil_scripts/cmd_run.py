@@ -46,6 +46,8 @@ import numpy as np
 
 from dbc.bus import UDP, VCAN0, _python_can_config, add_bus_arguments, choose_udp_group, open_bus, udp_env
 from dbc.netns import netns_command, netns_unavailable_reason
+from dbc.profiles import DEFAULT_PROFILE, get_profile, profile_names
+from dbc.secoc import load_key, new_key, secoc_spec_of, write_key
 from plant_emulator import load_scenario
 from tcu.calibration import load_calibration
 from tcu.phases import ControllerKind
@@ -105,6 +107,12 @@ def add_run_arguments(p):
     p.add_argument("--nvm", type=Path, metavar="FILE",
                    help="the TCU's DTC memory (default: OUT/dtc_memory.json, kept from run to run as an "
                         "ECU keeps it from one ignition cycle to the next)")
+    p.add_argument("--bus-profile", default=DEFAULT_PROFILE, choices=profile_names(), metavar="NAME",
+                   help=f"message set and bus ({', '.join(profile_names())}; default {DEFAULT_PROFILE}; "
+                        "see tcu-hil busload)")
+    p.add_argument("--secoc-key", type=Path, metavar="FILE",
+                   help="SecOC key file for profiles with SecOC (32 hex digits, mode 0600; default: a random "
+                        "key made for this run and handed to the nodes in a private file)")
     p.add_argument("--inside-netns", action="store_true", help=argparse_suppress())
     add_bus_arguments(p)
 
@@ -143,9 +151,10 @@ def _self_argv(args) -> list[str]:
              "--after-shift", str(args.after_shift), "--inside-netns"]
     if args.calibration:
         argv += ["--calibration", str(Path(args.calibration).resolve())]
-    for opt in ("diag", "nvm"):
+    argv += ["--bus-profile", args.bus_profile]
+    for opt in ("diag", "nvm", "secoc_key"):
         if getattr(args, opt, None):
-            argv += [f"--{opt}", str(Path(getattr(args, opt)).resolve())]
+            argv += [f"--{opt.replace('_', '-')}", str(Path(getattr(args, opt)).resolve())]
     for flag in ("no_plots", "no_rt"):
         if getattr(args, flag):
             argv.append("--" + flag.replace("_", "-"))
@@ -344,13 +353,28 @@ class HilRun:
         clear_outputs(out)
         nodes.mkdir()
         # Check the bus once here: one clear error line instead of three failing children.
-        bus, _ = open_bus({k: v for k, v in _bus_opts(self.bus_argv).items()})
+        bus, _ = open_bus({k: v for k, v in _bus_opts(self.bus_argv).items()}, profile=self.args.bus_profile)
         bus.shutdown()
         self.work = Path(tempfile.mkdtemp(prefix="tcu-hil-run-"))
         try:
             return self._execute()
         finally:
             shutil.rmtree(self.work, ignore_errors=True)
+
+    def secoc_key_argv(self) -> list[str]:
+        """--secoc-key for the nodes: the user's key file, or a random key made for this run in
+        the run's private working directory (mode 0600; never in the output folder)."""
+        prof = get_profile(self.args.bus_profile)
+        if not any(secoc_spec_of(m) for m in prof.database().messages):
+            if self.args.secoc_key:
+                raise ValueError(f"--secoc-key: bus profile {prof.name} has no SecOC, expected no key")
+            return []
+        if self.args.secoc_key:
+            self.args.secoc_key_bytes = load_key(self.args.secoc_key)  # one clear error here, not in each node
+            return ["--secoc-key", str(Path(self.args.secoc_key).resolve())]
+        key = new_key()
+        self.args.secoc_key_bytes = key  # for the trace check in the summary; never written out
+        return ["--secoc-key", str(write_key(self.work / "secoc.key", key))]
 
     def _execute(self) -> int:
         a, out, nodes, work = self.args, self.out, self.nodes, self.work
@@ -363,6 +387,8 @@ class HilRun:
         fault_argv = [x for sp in specs if sp.sender in ("TCU", "PLANT") for x in ("--fault", sp.text)]
         if fault_argv:
             fault_argv += ["--fault-seed", str(a.fault_seed)]
+        prof = ["--bus-profile", a.bus_profile]
+        key = self.secoc_key_argv()
         t_wall = time.monotonic()
         interrupted = False
 
@@ -379,7 +405,7 @@ class HilRun:
             # file, created once every other node listens.
             self._spawn("recorder", "hil_scripts.recorder",
                         ["--out", str(out / "trace.log"), "--counts", str(nodes / "recorder.json"),
-                         "--timestamps", "virtual" if lock else "wall", "--batch-s", "0.002",
+                         "--timestamps", "virtual" if lock else "wall", "--batch-s", "0.002", *prof,
                          *([] if lock or a.no_rt else ["--rt"])])
             node_specs = [sp for sp in specs if sp.sender == "INJECTOR"]
             if node_specs or kill_specs:
@@ -387,7 +413,8 @@ class HilRun:
                             [*(x for sp in node_specs for x in ("--fault", sp.text)), "--seed", str(a.fault_seed),
                              *(x for k in kill_specs for x in (f"--{k.action}", k.text)),
                              "--pid-dir", str(work), "--restart-dir", str(work),
-                             "--events", str(nodes / "injector.json"), *([] if lock or a.no_rt else ["--rt"])])
+                             "--events", str(nodes / "injector.json"), *prof, *key,
+                             *([] if lock or a.no_rt else ["--rt"])])
             if a.diag is not None:
                 self._spawn("tester", "hil_scripts.diag_script",
                             [str(Path(a.diag).resolve()), "--out", str(nodes / "diag.jsonl"), *start_timeout,
@@ -395,14 +422,15 @@ class HilRun:
             plant_max_s = plant_max_duration_s(a.max_duration, self.restarts.get("tcu"))
             self._spawn("plant", *self._node("plant", "plant_emulator.runner", [
                 "--scenario", str(a.scenario), "--mode", a.mode, "--log", str(nodes / "plant.npz"),
-                "--stats", str(nodes / "plant.json"), "--max-duration", str(plant_max_s), *rt, *start_timeout],
+                "--stats", str(nodes / "plant.json"), "--max-duration", str(plant_max_s), *rt, *start_timeout,
+                *prof, *key, *(["--secoc-epoch-file", str(work / "plant.epoch")] if key else [])],
                 fault_argv))
             cal = ["--calibration", str(a.calibration)] if a.calibration else []
             go = work / "go"
             self._spawn("tcu", *self._node("tcu", "tcu.runner", [
                 "--controller", a.controller, "--mode", a.mode, "--log", str(nodes / "tcu.npz"),
                 "--stats", str(nodes / "tcu.json"), "--max-duration", str(a.max_duration),
-                "--after-shift", str(a.after_shift), "--go-file", str(go), *start_timeout, *cal, *rt,
+                "--after-shift", str(a.after_shift), "--go-file", str(go), *start_timeout, *cal, *rt, *prof, *key,
                 "--nvm", str(Path(a.nvm) if a.nvm else out / "dtc_memory.json")], fault_argv))
             for name in list(self.procs):
                 self._wait_ready(name)
@@ -568,6 +596,7 @@ def build_summary(out: Path, a, bus_desc: str, wall_s: float, *, killed=(), rest
         summary["diag_script"] = [json.loads(ln) for ln in (nodes / "diag.jsonl").read_text().splitlines() if ln]
     summary["wall_time_s"] = round(wall_s, 3)
     summary["bus"] = bus_desc
+    summary["bus_profile"] = getattr(a, "bus_profile", None) or "classic-1m"
     loop = dict(tstats.get("loop", {}))
     loop["sensor_to_command_us"] = sensor_to_command_us(tcu, plant) if rec is not None else None
     loop["plant"] = pstats.get("loop")
@@ -594,8 +623,10 @@ def build_summary(out: Path, a, bus_desc: str, wall_s: float, *, killed=(), rest
     # every fault the trace shows (also on a clean run: it should be empty then)
     from .faults import faults_seen
     try:
+        prof = get_profile(getattr(a, "bus_profile", None))
         summary["faults"] = faults_seen(out / "trace.log", until_tcu_end=tstats.get("end_reason") in
-                                        ("shift completed", "max duration"))
+                                        ("shift completed", "max duration"), db=prof.database(),
+                                        secoc_key=getattr(a, "secoc_key_bytes", None))
     except Exception as exc:  # a damaged trace must not lose the rest of the summary
         summary["faults"] = [{"kind": "trace-unreadable", "message": str(exc), "first_detected_s": None,
                               "flag": None, "recovered_s": None}]
@@ -619,12 +650,12 @@ def frames_table(tframes: dict, pframes: dict, rcounts: dict) -> dict:
     for side in (tframes.get("messages", {}), pframes.get("messages", {})):
         for name, c in side.items():
             row = table.setdefault(name, {"sent": 0, "received": 0, "e2e_rejected": 0, "timeouts": 0,
-                                          "out_of_range": 0})
+                                          "out_of_range": 0, "secoc_rejected": 0})
             for k in row:
                 row[k] += int(c.get(k, 0))
     for name, n in rcounts.items():
         table.setdefault(name, {"sent": 0, "received": 0, "e2e_rejected": 0, "timeouts": 0,
-                                "out_of_range": 0})["in_trace"] = int(n)
+                                "out_of_range": 0, "secoc_rejected": 0})["in_trace"] = int(n)
     for row in table.values():
         row.setdefault("in_trace", 0)
     table = dict(sorted(table.items()))
@@ -658,6 +689,9 @@ def print_summary(s: dict, out: Path) -> None:
         print(f"  timeouts              {frame_timeouts(s) or 'none'}")
     rej = sum(r.get("e2e_rejected", 0) for n, r in s["frames"].items() if not n.startswith("_"))
     print(f"  E2E rejected frames   {rej}")
+    if s.get("bus_profile") not in (None, "classic-1m"):
+        srej = sum(r.get("secoc_rejected", 0) for n, r in s["frames"].items() if not n.startswith("_"))
+        print(f"  bus profile           {s['bus_profile']}; SecOC rejected frames {srej}")
     if s.get("metrics_unavailable"):
         print(f"  metrics               unavailable: {s['metrics_unavailable']}")
     dg = s.get("diagnostics") or {}

@@ -426,7 +426,8 @@ class _Entry:
                 "count": self.count, "last_s": round(self.last, 6)}
 
 
-def faults_seen(record_or_frames, *, timeout_periods: int = 3, until_tcu_end: bool = False) -> list[dict]:
+def faults_seen(record_or_frames, *, timeout_periods: int = 3, until_tcu_end: bool = False, db=None,
+                secoc_key: bytes | None = None) -> list[dict]:
     """Every fault visible in a trace, with its first detection time (simulated seconds).
 
     Input: a candump/ASC/BLF path, an object with ``.frames``, or an iterable of
@@ -439,21 +440,26 @@ def faults_seen(record_or_frames, *, timeout_periods: int = 3, until_tcu_end: bo
     wire-level faults as a receiver judges them (``corrupt-crc``, ``counter``, ``dlc``,
     ``out-of-range``, ``unknown-id``, ``timeout`` (a message missing for more than
     `timeout_periods` periods), ``node-silent`` (no frame from PLANT/TCU for 20 ms),
-    ``plant-restart``) and the
+    ``plant-restart``, and with a SecOC key ``secoc`` for a frame whose MAC or freshness does
+    not verify; without a key, secured frames are E2E-checked only) and the
     reactions the nodes report (``tcu-flag`` for TCU_Status fault flags, ``tcu-phase`` for
     abort_return/abort_ramp/fault, ``plant-deenergized``). ``recovered_s``: first normal
     frame / flag cleared after the last occurrence (None: not recovered by the end)."""
     from dbc.e2e import E2EMonitor, E2EStatus
-    from dbc.messages import diagnostic_ids
-    db = load_database()
+    from dbc.messages import SAMPLE_S, carrier, diagnostic_ids
+    from dbc.secoc import Authenticator, SecOCStatus, SecOCVerifier, secoc_spec_of
+    db = db if db is not None else load_database()
     frames = _frames(record_or_frames)
     if until_tcu_end:
         tcu_ids = {m.frame_id for m in db.messages if "TCU" in m.senders}
         last = max((i for i, f in enumerate(frames) if f.arbitration_id in tcu_ids), default=len(frames) - 1)
         frames = frames[:last + 1]
     by_id = {m.frame_id: m for m in db.messages}
-    time_msg = db.get_message_by_name("PLANT_Time")
+    time_msg = db.get_message_by_name(carrier("SimTime", db))
     monitors = {m.frame_id: E2EMonitor.for_message(m, timeout_periods) for m in db.messages if data_id_of(m) is not None}
+    secured = {m.frame_id: secoc_spec_of(m) for m in db.messages if secoc_spec_of(m) is not None}
+    auth = Authenticator(secoc_key) if secoc_key is not None else None
+    verifiers = {aid: SecOCVerifier(spec, auth) for aid, spec in secured.items()} if auth else {}
     entries: dict[tuple[str, str], _Entry] = {}
     order: list[_Entry] = []
 
@@ -501,7 +507,7 @@ def faults_seen(record_or_frames, *, timeout_periods: int = 3, until_tcu_end: bo
         if msg is time_msg and len(data) == time_msg.length:
             st = float(time_msg.decode(data)["SimTime"])
             if st < last_sim - 0.5:
-                hit("plant-restart", "PLANT_Time", "PLANT_Time.SimTime back to 0", t)
+                hit("plant-restart", time_msg.name, f"{time_msg.name}.SimTime back to 0", t)
             last_sim = st
         # timeouts: periodic messages not seen for > timeout_periods periods, with the receivers'
         # half period of sampling tolerance, so that the trace and the nodes judge alike
@@ -532,9 +538,16 @@ def faults_seen(record_or_frames, *, timeout_periods: int = 3, until_tcu_end: bo
         if len(data) != msg.length:
             hit("dlc", msg.name, "malformed_frames", t)
             continue
+        ver = verifiers.get(aid)
+        if ver is not None:
+            ver.expect = int(round(t / SAMPLE_S))  # freshness is the plant's step (dbc.secoc)
+            if ver.verify(data, t)[0] is not SecOCStatus.OK:
+                hit("secoc", msg.name, "secoc_rejected", t)
+                continue
+            clear("secoc", msg.name, t)
         mon = monitors.get(aid)
         if mon is not None:
-            v = mon.check(data, t)
+            v = mon.check(data[:secured[aid].payload_length] if aid in secured else data, t)
             if v is E2EStatus.CRC_ERROR:
                 hit("corrupt-crc", msg.name, "e2e_rejected (crc)", t)
                 continue

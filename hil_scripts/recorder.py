@@ -2,8 +2,10 @@
 CanutilsLogWriter), plus per-ID counts as JSON.
 
 Timestamps: ``wall`` keeps the bus receive timestamps (epoch seconds, as candump); ``virtual``
-(lockstep runs) writes the plant's simulation time: each PLANT_Time frame sets the time to its
-SimTime and every frame after it, up to the next PLANT_Time, gets +1 µs so that the order
+(lockstep runs) writes the plant's simulation time: each frame carrying SimTime (PLANT_Time,
+or PLANT_Truth in fd-secoc) sets the time to it and every frame after it, up to the next, gets +1 µs;
+where SimTime is decimated (classic-500k) a PLANT_Speeds frame with no SimTime before it since
+the last one advances the time by a step (the plant sends speeds every step) so that the order
 survives sorting by time. Stops on SIGINT/SIGTERM, drains what is queued, flushes and closes.
 
     python -m hil_scripts.recorder --out trace.log [--timestamps wall|virtual] [bus options]
@@ -19,8 +21,9 @@ from pathlib import Path
 
 import can
 
-from dbc import load_database
 from dbc.bus import add_bus_arguments, open_bus
+from dbc.messages import carrier
+from dbc.profiles import DEFAULT_PROFILE, get_profile, profile_names
 from dbc.node.hardening import enlarge_receive_buffer, harden
 from dbc.node.io import Drain
 from dbc.node.shell import StopFlag, run_node
@@ -39,22 +42,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-s", type=float, default=0.0,
                    help="read the queue every this many seconds instead of on each frame (0: on each frame)")
     p.add_argument("--debug", action="store_true")
+    p.add_argument("--bus-profile", default=DEFAULT_PROFILE, choices=profile_names(), metavar="NAME")
     add_bus_arguments(p)
     return p
 
 
 class VirtualClock:
-    def __init__(self) -> None:
-        msg = load_database().get_message_by_name("PLANT_Time")
+    def __init__(self, db) -> None:
+        msg = db.get_message_by_name(carrier("SimTime", db))
         self.time_id, self.msg = msg.frame_id, msg
-        self.base, self.j = 0.0, 0
+        self.speeds_id = db.get_message_by_name("PLANT_Speeds").frame_id
+        self.decimated = (msg.cycle_time or 1) > 1
+        self.base, self.j, self.fresh = 0.0, 0, False
 
     def stamp(self, frame: can.Message) -> float:
         if frame.arbitration_id == self.time_id and not frame.is_extended_id and len(frame.data) == self.msg.length:
             try:
                 self.base, self.j = float(self.msg.decode(bytes(frame.data))["SimTime"]), 0
+                self.fresh = True
             except Exception:  # a bad frame must not stop the recording
                 pass
+        elif self.decimated and frame.arbitration_id == self.speeds_id and not frame.is_extended_id:
+            if not self.fresh:
+                self.base, self.j = round(self.base + 0.001, 6), 0
+            self.fresh = False
         ts = self.base + self.j * 1e-6
         self.j += 1
         return ts
@@ -66,15 +77,16 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(args, _wrap_bus=None) -> int:
     flag = StopFlag()
-    bus, desc = open_bus(args)
+    profile = get_profile(args.bus_profile)
+    bus, desc = open_bus(args, profile=profile)
     rcvbuf = enlarge_receive_buffer(bus)
     if args.rt:
         harden(PROG, fifo_priority=50, lock_memory=False, dma_latency=False)
     print(f"{PROG}: bus {desc}; receive buffer {rcvbuf} B; writing {args.out}", file=sys.stderr, flush=True)
-    db = load_database()
+    db = profile.database()
     names = {m.frame_id: m.name for m in db.messages}
     counts: Counter[str] = Counter()
-    clock = VirtualClock() if args.timestamps == "virtual" else None
+    clock = VirtualClock(db) if args.timestamps == "virtual" else None
     writer = can.CanutilsLogWriter(args.out, channel=args.label)
     try:
         if args.ready_file:

@@ -11,8 +11,9 @@ when the TCU's first valid TCU_ValveCmd (the power-on command) arrives.
   idle time after the tick (docs/timing.md); command timed out (no valid frame for 3 periods) -> valves de-energized (0 A), reported in
   PLANT_Truth. Deadlines the loop skipped (the process did not run) are caught up in the
   physics with the command held, not on the bus.
-* ``lockstep``: after publishing step k (PLANT_Speeds last) it waits for the TCU's step k (its TCU_Debug, the last
-  frame of a TCU step), then steps with the latest valid command as of the TCU's step k-1 (the
+* ``lockstep``: after publishing step k (PLANT_Speeds last) it waits for the TCU's step k (its
+  step marker, the last frame of a TCU step: TCU_Debug, or TCU_ValveCmd in the profiles
+  that decimate TCU_Debug; with SecOC only an authentic one counts), then steps with the latest valid command as of the TCU's step k-1 (the
   one-sample bus delay of `tcu-hil sim`). Timeouts run on virtual time (a frame per step), so
   a missing or invalid command frame still advances the plant (with the held command) and
   three in a row de-energize. If a wrapping bus kept step k's PLANT_Speeds off the wire, the
@@ -23,14 +24,16 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from pathlib import Path
 
 
 from dbc.messages import SAMPLE_S, SPEEDS
 from dbc.node.hardening import GcWatch, allowed_cpu, harden
 from dbc.node.io import Drain, IdleWork, recv_soon
 from dbc.node.loop import LoopStats, RtLoop, RunningClock
-from dbc.node.shell import (StopFlag, add_node_arguments, check_node_arguments, frames_on_wire, open_node_bus,
-                            run_node, write_outputs)
+from dbc.node.shell import (StopFlag, add_node_arguments, check_node_arguments, frames_on_wire, node_secoc_key,
+                            open_node_bus, run_node, write_outputs)
+from dbc.profiles import get_profile
 from dbc.node.ticklog import TickLog, breakdown_us
 
 from . import core
@@ -53,19 +56,39 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", default="nominal", help="scenario name (nominal, heavy, light) or TOML file")
     add_node_arguments(p, max_duration_s=60.0, default_cpu="CPU 0",
                        start_help="give up if no TCU_ValveCmd within this (s)")
+    p.add_argument("--secoc-epoch-file", type=Path, metavar="FILE",
+                   help="SecOC: the plant's boot counter (read, incremented and written at start: a "
+                        "restarted plant's freshness values stay ahead of its earlier ones; default: epoch 0)")
     return p
 
 
+def next_epoch(path: Path | None) -> int:
+    """The plant's SecOC epoch for this boot (docs/secoc.md): one more than the file says."""
+    if path is None:
+        return 0
+    try:
+        prev = int(path.read_text().strip()) if path.exists() else -1
+    except (OSError, ValueError):
+        raise ValueError(f"--secoc-epoch-file {path}: expected an integer, got an unreadable file") from None
+    epoch = (prev + 1) % 256
+    path.write_text(f"{epoch}\n")
+    return epoch
+
+
 class PlantProcess:
-    def __init__(self, args, bus, params) -> None:
+    def __init__(self, args, bus, params, secoc_key=None, epoch: int = 0) -> None:
         self.args, self.bus = args, bus
         self.plant = Plant(params)
-        self.io = PlantCanIO(timeout_periods=args.timeout_periods)
+        self.profile = get_profile(args.bus_profile)
+        self.io = PlantCanIO(timeout_periods=args.timeout_periods, db=self.profile.database(),
+                             secoc_key=secoc_key, secoc_epoch=epoch)
         self.n_max = int(round(args.max_duration / SAMPLE_S))
         self.stats = LoopStats(self.n_max + 1000)
         self.log = TickLog(LOG_COLUMNS, self.n_max + 2)
         self.flag = StopFlag()
-        self.debug_id = self.io.debug_id
+        self.marker_id = self.io.io.codec.frame_id(self.profile.step_marker)
+        self.marker_is_command = self.profile.step_marker == "TCU_ValveCmd"
+        self.marker_needs_auth = self.marker_is_command and self.io.cmd_verifier is not None
         self.speeds_id = self.io.io.codec.frame_id(SPEEDS)
         self.end_reason = "running"
         self._row = None
@@ -123,8 +146,8 @@ class PlantProcess:
         n0 = self._speeds_on_wire()
         self.publish(0, latest, False)
         speeds_sent = self._speeds_on_wire() > n0
-        after = {-1: latest}  # TCU step -> latest valid command as of its TCU_Debug
-        st = {"n_debug": 0, "latest": latest}  # TCU steps seen (TCU_Debug frames)
+        after = {-1: latest}  # TCU step -> latest valid command as of its step marker
+        st = {"n_debug": 0, "latest": latest}  # TCU steps seen (step markers)
 
         def wait_tcu(need: int, now: float) -> bool:
             last = time.monotonic()
@@ -140,13 +163,17 @@ class PlantProcess:
                 cmd = self.io.receive(frame, now)
                 if cmd is not None:
                     st["latest"] = cmd
-                if frame.arbitration_id == self.debug_id and not frame.is_extended_id:
+                # the marker: by ID; a secured command only when authentic (a forged one is
+                # not the TCU's step)
+                if frame.arbitration_id == self.marker_id and not frame.is_extended_id \
+                        and (cmd is not None or not self.marker_needs_auth):
                     after[st["n_debug"]] = st["latest"]
                     st["n_debug"] += 1
             return True
 
         while not self.flag.stop and k < self.n_max:
             now = (k + 1) * SAMPLE_S
+            self.io.expect_step(k + 1)
             # step k's speeds on the wire: wait for the TCU's step k. If not, the TCU takes step k
             # on our next PLANT_Time: we wait for it right after sending that (publish below),
             # so the frame order stays reproducible.
@@ -202,6 +229,7 @@ class PlantProcess:
             applied, deen = cmd, cmd_deen
             plant.step_raw(applied.valve_a_current_a, applied.valve_b_current_a, SAMPLE_S)
             step += 1
+            io.expect_step(step)
             t4 = pc()
             r = self._row
             r[_RX] = (t1 - tf) / 1e3
@@ -240,10 +268,14 @@ def main(argv: list[str] | None = None, wrap_bus=None) -> int:
 def _main(args, wrap_bus) -> int:
     check_node_arguments(args)
     params = load_scenario(args.scenario)
+    key = node_secoc_key(args)
     core.warm_up()  # compiled (or loaded from the cache) before the bus opens: never in a tick
-    bus, desc = open_node_bus(args, "PLANT", plant_receives(args.mode), wrap_bus)
-    print(f"{PROG}: bus {desc}; scenario {params.name}; mode {args.mode}", file=sys.stderr, flush=True)
-    proc = PlantProcess(args, bus, params)
+    profile = get_profile(args.bus_profile)
+    epoch = next_epoch(args.secoc_epoch_file) if key is not None else 0
+    bus, desc = open_node_bus(args, "PLANT", plant_receives(args.mode, profile.step_marker), wrap_bus)
+    print(f"{PROG}: bus {desc}; profile {profile.name}; scenario {params.name}; mode {args.mode}",
+          file=sys.stderr, flush=True)
+    proc = PlantProcess(args, bus, params, key, epoch)
     rt = {}
     try:
         if args.mode == "realtime" and not args.no_rt:

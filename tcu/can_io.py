@@ -6,6 +6,11 @@ The TCU uses PLANT_Speeds (1 ms), PLANT_Powertrain (10 ms: OutputSpeed, Throttle
 EngineTorque) and PLANT_Time (the plant's step, for the log and lockstep). Only the ``sf``
 controller, which is allowed the truth, receives and decodes PLANT_Truth (PressureB).
 
+The message set is the bus profile's (dbc.profiles): the messages are looked up by their
+signals where a profile may have moved them (SimTime: PLANT_Time, or PLANT_Truth in
+fd-secoc), and periods come from its DBC. With SecOC the speeds' step is their authentic
+freshness value, and the command's freshness is one more than that of the speeds in use.
+
 ``speeds_valid`` handed to the logic is False when PLANT_Speeds or PLANT_Powertrain (it
 carries OutputSpeed) is timed out, and, for ``sf``, when PLANT_Truth has not come for
 ``timeout_periods`` ms.
@@ -19,8 +24,9 @@ import numpy as np
 
 from dbc.codec import Codec
 from dbc.e2e import SAMPLING_TOLERANCE_PERIODS
-from dbc.messages import DEBUG, POWERTRAIN, SAMPLE_S, SPEEDS, STATUS, TIME, TRUTH, VALVE_CMD, period_ticks
+from dbc.messages import DEBUG, POWERTRAIN, SAMPLE_S, SPEEDS, STATUS, TIME, TRUTH, VALVE_CMD, carrier, period_ticks
 from dbc.node.io import FrameCounters, NodeIO
+from dbc.secoc import EPOCH_SHIFT, STEP_MASK
 
 from . import core
 from .logic import TcuInputs, TcuOutputs
@@ -55,14 +61,19 @@ class _Latest:
     engine_torque: float = 0.0
     pressure_b: float | None = None
     truth_s: float | None = None
-    sim_step: int = -1  # plant step of the last PLANT_Time
-    speeds_step: int = -1  # plant step of the speeds in use (PLANT_Time before them)
+    sim_step: int = -1  # plant step of the last SimTime
+    speeds_step: int = -1  # plant step of the speeds in use (the SimTime before them)
     speeds_rx_ts: float | None = None  # bus timestamp of the speeds frame in use
+    speeds_fv: int | None = None  # SecOC: the full freshness value of the speeds in use
+    time_fresh: bool = False  # a SimTime came since the last speeds
 
 
-def tcu_receives(kind: ControllerKind) -> tuple[str, ...]:
-    """The messages the TCU receives: only ``sf``, which is allowed the truth, takes PLANT_Truth."""
-    return (SPEEDS, POWERTRAIN, TIME) + ((TRUTH,) if kind is ControllerKind.SF else ())
+def tcu_receives(kind: ControllerKind, db=None) -> tuple[str, ...]:
+    """The messages the TCU receives: the speeds, the powertrain frame and SimTime's message;
+    only ``sf``, which is allowed the truth, takes PLANT_Truth (where SimTime travels in
+    PLANT_Truth, every controller receives it and only ``sf`` reads its pressure)."""
+    names = (SPEEDS, POWERTRAIN, carrier("SimTime", db)) + ((TRUTH,) if kind is ControllerKind.SF else ())
+    return tuple(dict.fromkeys(names))
 
 
 class TcuCanIO:
@@ -70,9 +81,19 @@ class TcuCanIO:
 
     def __init__(self, controller: ControllerKind | str = ControllerKind.OFB_INT, *,
                  timeout_periods: int = 3, start_s: float | None = 0.0, codec: Codec | None = None,
-                 valve_max_a: float = 1.0, valve_min_a: float = 0.0) -> None:
+                 valve_max_a: float = 1.0, valve_min_a: float = 0.0, db=None,
+                 secoc_key: bytes | None = None) -> None:
         self.kind = ControllerKind.parse(controller) if isinstance(controller, str) else controller
-        self.io = NodeIO("TCU", tcu_receives(self.kind), timeout_periods=timeout_periods, start_s=start_s, codec=codec)
+        codec = codec or Codec(db, timeout_periods=timeout_periods, start_s=start_s, secoc_key=secoc_key)
+        db = codec.db
+        self.io = NodeIO("TCU", tcu_receives(self.kind, db), timeout_periods=timeout_periods, start_s=start_s,
+                         codec=codec)
+        self.time_name = carrier("SimTime", db)
+        self.status_ticks = period_ticks(STATUS, db)
+        self.debug_ticks = period_ticks(DEBUG, db)
+        self.secured = codec.secured(VALVE_CMD)
+        self._speeds_verifier = codec.secoc_verifiers.get(SPEEDS)
+        self._cmd_fv = -1  # SecOC: the last command's freshness value
         self.latest = _Latest()
         self.truth_timeout_s = timeout_periods * SAMPLE_S
         self.start_s = start_s
@@ -80,7 +101,7 @@ class TcuCanIO:
         self._truth_timed_out = False
         self.truth_timeouts = 0
         c = self.io.codec
-        self.ids = {n: c.frame_id(n) for n in (SPEEDS, POWERTRAIN, TRUTH, TIME)}
+        self.ids = {n: c.frame_id(n) for n in (SPEEDS, POWERTRAIN, TRUTH, TIME) if c.has(n)}
         self.controller_choice = self.kind.name.lower()
 
     @property
@@ -100,13 +121,26 @@ class TcuCanIO:
         s, L = d.signals, self.latest
         if d.name == SPEEDS:
             L.turbine, L.slip, L.engine = s["TurbineSpeed"], s["ClutchBSlip"], s["EngineSpeed"]
-            L.speeds_step = L.sim_step
+            if d.freshness is not None:  # SecOC: the authentic step of these speeds
+                L.speeds_fv = d.freshness
+                L.speeds_step = L.sim_step = d.freshness & STEP_MASK
+            elif L.time_fresh or L.speeds_step < 0:
+                L.speeds_step = L.sim_step
+            else:  # SimTime decimated (classic-500k): the plant sends speeds every step
+                L.speeds_step = L.sim_step = L.speeds_step + 1
+            L.time_fresh = False
             L.speeds_rx_ts = frame.timestamp
-        elif d.name == TIME:
+            return d.name
+        if d.name == self.time_name:
             L.sim_step = int(round(s["SimTime"] / SAMPLE_S))
-        elif d.name == POWERTRAIN:
+            L.time_fresh = True
+            v = self._speeds_verifier
+            if v is not None:  # the resynchronisation hint (dbc.secoc): only picks a candidate
+                epoch = (L.speeds_fv >> EPOCH_SHIFT) if L.speeds_fv is not None else 0
+                v.hint = (epoch << EPOCH_SHIFT) | (L.sim_step & STEP_MASK)
+        if d.name == POWERTRAIN:
             L.output_speed, L.throttle, L.engine_torque = s["OutputSpeed"], s["ThrottlePos"], s["EngineTorque"]
-        elif d.name == TRUTH:
+        elif d.name == TRUTH and self.kind is ControllerKind.SF:
             L.pressure_b, L.truth_s = s["PressureB"], now_s
             self._truth_timed_out = False
         return d.name
@@ -152,15 +186,27 @@ class TcuCanIO:
 
     # --- send ---------------------------------------------------------------------------
     def command_frame(self, valve_a_a: float, valve_b_a: float) -> can.Message:
-        return self.io.frame(VALVE_CMD, {"ValveA_Current": valve_a_a, "ValveB_Current": valve_b_a})
+        fv = None
+        if self.secured:  # one more than the speeds in use, and always more than the last
+            fv = self._cmd_fv = max(self._cmd_fv + 1, (self.latest.speeds_fv if self.latest.speeds_fv is not None
+                                                       else -1) + 1)
+        return self.io.frame(VALVE_CMD, {"ValveA_Current": valve_a_a, "ValveB_Current": valve_b_a}, fv)
+
+    def debug_due(self, tick: int) -> bool:
+        return tick % self.debug_ticks == 0
+
+    def status_due(self, tick: int) -> bool:
+        return tick % self.status_ticks == 0
 
     def output_frames(self, out, tick: int, now_s: float, *, loop_overruns: int = 0,
                       loop_time_max_us: float = 0.0) -> list[can.Message]:
-        """TCU_ValveCmd and TCU_Debug every tick, TCU_Status every 10th (tick % 10 == 0);
+        """TCU_ValveCmd every tick, TCU_Debug and TCU_Status when due (their DBC periods);
         ``out``: the logic's output row (or TcuOutputs)."""
         o = outputs_row(out)
-        frames = [self.command_frame(o[_O.valve_a_current_a], o[_O.valve_b_current_a]), self.debug_frame(o)]
-        if tick % STATUS_PERIOD_TICKS == 0:
+        frames = [self.command_frame(o[_O.valve_a_current_a], o[_O.valve_b_current_a])]
+        if self.debug_due(tick):
+            frames.append(self.debug_frame(o))
+        if self.status_due(tick):
             frames.append(self.status_frame(o, now_s, loop_overruns, loop_time_max_us))
         return frames
 
@@ -176,7 +222,7 @@ class TcuCanIO:
     def status_signals(self, out, now_s: float, loop_overruns: int = 0, loop_time_max_us: float = 0.0) -> dict:
         o = outputs_row(out)
         f = self.faults(now_s)
-        e2e = self.io.e2e_since_status
+        e2e, sec = self.io.e2e_since_status, self.io.secoc_since_status
         phase = int(o[_O.shift_phase])
         ub = o[_O.valve_b_current_a]
         saturated = phase == ShiftPhase.INERTIA and (ub >= self.valve_max_a - 1e-9 or ub <= self.valve_min_a + 1e-9)
@@ -190,10 +236,12 @@ class TcuCanIO:
             "Fault_ShiftAborted": int(o[_O.shift_aborted]),
             "ShiftInhibit": int(o[_O.shift_inhibit] or phase == ShiftPhase.ABORT_RETURN),
             "ValveSaturated": int(saturated),
+            "Fault_SecOC": int(any(sec.values())),
             "LoopOverruns": min(int(loop_overruns), 65535),
             "LoopTimeMax": min(max(float(loop_time_max_us), 0.0), 65535.0),
         }
         e2e.clear()
+        sec.clear()
         return sig
 
     def report(self) -> dict:

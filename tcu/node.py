@@ -5,8 +5,9 @@ replays to the very commands the process sent.
 
 Lockstep (virtual time): one step per received PLANT_Speeds frame (valid or not), at
 t = k ms with k counted here, E2E timeouts on that virtual clock. A step whose PLANT_Speeds
-never came (a fault on the wire) is taken when the next step's PLANT_Time arrives, on the
-step boundary and without it (``lockstep_steps``). In each step TCU_Debug goes last: it
+never came (a fault on the wire) is taken when the next step's SimTime arrives, on the
+step boundary and without it (``lockstep_steps``). In each step the bus profile's step
+marker goes last (TCU_Debug in classic-1m; TCU_ValveCmd where TCU_Debug is decimated): it
 releases the plant's next step, so every frame of a step is on the bus before the next.
 
 End of the run: ``after_shift_s`` after the shift completed (2nd gear, IDLE), or at
@@ -17,12 +18,13 @@ from __future__ import annotations
 import can
 import numpy as np
 
-from dbc.messages import SAMPLE_S, SPEEDS, TIME
+from dbc.messages import SAMPLE_S, SPEEDS, VALVE_CMD
+from dbc.profiles import get_profile
 from dbc.node.ticklog import TickLog, breakdown_us as _breakdown_us
 
 from . import core
 from .calibration import Calibration
-from .can_io import STATUS_PERIOD_TICKS, TcuCanIO
+from .can_io import TcuCanIO
 from .diag.diagnostics import Diagnostics
 from .logic import TcuLogic
 from .phases import ControllerKind, ShiftPhase
@@ -52,14 +54,18 @@ _IDLE = int(ShiftPhase.IDLE)
 class TcuNode:
     def __init__(self, cal: Calibration, controller: ControllerKind | str, *, mode: str = "realtime",
                  timeout_periods: int = 3, max_duration_s: float = 12.0, after_shift_s: float = 0.6,
-                 diagnostics: bool = False, nvm_path=None, diag_rng=None) -> None:
+                 diagnostics: bool = False, nvm_path=None, diag_rng=None, profile=None,
+                 secoc_key: bytes | None = None) -> None:
         self.cal = cal
+        self.profile = get_profile(profile)
         self.kind = ControllerKind.parse(controller) if isinstance(controller, str) else controller
         self.mode = mode
         self.logic = TcuLogic(cal, self.kind)
         start = 0.0 if mode == "lockstep" else None  # realtime: the clock starts at the first frame
         self.io = TcuCanIO(self.kind, timeout_periods=timeout_periods, start_s=start,
-                           valve_max_a=cal.valve.current_max_a, valve_min_a=cal.valve.current_min_a)
+                           valve_max_a=cal.valve.current_max_a, valve_min_a=cal.valve.current_min_a,
+                           db=self.profile.database(), secoc_key=secoc_key)
+        self.marker_is_command = self.profile.step_marker == VALVE_CMD
         self.n_max = int(round(max_duration_s / SAMPLE_S))
         self.n_after = None if after_shift_s < 0 else int(round(after_shift_s / SAMPLE_S))
         self.log = TickLog(LOG_COLUMNS, self.n_max + 2)
@@ -89,7 +95,7 @@ class TcuNode:
         if self.diag is not None and self.diag.feed(frame):
             return range(0)
         name = self.io.receive(frame, k * SAMPLE_S)
-        if name == TIME and self.io.latest.sim_step > k:
+        if name == self.io.time_name and self.io.latest.sim_step > k:
             return range(k, self.io.latest.sim_step)  # the speeds of these steps never came
         if frame.arbitration_id == self._speeds_id and not frame.is_extended_id:
             return range(k, k + 1)
@@ -126,16 +132,26 @@ class TcuNode:
     def frames(self, k: int, now_s: float, *, loop_overruns: int = 0, loop_time_max_us: float = 0.0):
         """This step's frames (compute() first), in the order to send them, each encoded when
         it is taken: the command first, so it is on the bus before the review frames are
-        encoded. In lockstep TCU_Debug goes last: it releases the plant's next step (not the
-        command: a fault on TCU_ValveCmd must not stall the handshake)."""
+        encoded. In lockstep the step marker goes last: it releases the plant's next step.
+        In classic-1m that is TCU_Debug, not the command, so that a fault on TCU_ValveCmd
+        does not stall the handshake; where TCU_Debug is decimated it is the command (and a
+        command kept off the wire stalls the plant until its --lockstep-timeout)."""
         io, o = self.io, self.logic.out[0]
+        debug, status = io.debug_due(k), io.status_due(k)
+        lockstep = self.mode == "lockstep"
+        if lockstep and self.marker_is_command:
+            if debug:
+                yield io.debug_frame(o)
+            if status:
+                yield io.status_frame(o, now_s, loop_overruns, loop_time_max_us)
+            yield io.command_frame(o[_O.valve_a_current_a], o[_O.valve_b_current_a])
+            return
         yield io.command_frame(o[_O.valve_a_current_a], o[_O.valve_b_current_a])
-        status = k % STATUS_PERIOD_TICKS == 0
-        if self.mode != "lockstep":
+        if debug and not lockstep:
             yield io.debug_frame(o)
         if status:
             yield io.status_frame(o, now_s, loop_overruns, loop_time_max_us)
-        if self.mode == "lockstep":
+        if debug and lockstep:
             yield io.debug_frame(o)
 
     def prepare_calibration(self, cal: Calibration) -> np.ndarray:

@@ -31,12 +31,13 @@ from dbc.messages import DIAG_FUNCTIONAL, DIAG_PHYSICAL, SAMPLE_S
 from dbc.node.hardening import GcWatch, allowed_cpu, harden
 from dbc.node.io import Drain, IdleWork, recv_soon
 from dbc.node.loop import LoopStats, RtLoop, RunningClock
-from dbc.node.shell import (StopFlag, add_node_arguments, check_node_arguments, open_node_bus, run_node,
-                            wait_for_file, write_outputs)
+from dbc.node.shell import (StopFlag, add_node_arguments, check_node_arguments, node_secoc_key, open_node_bus,
+                            run_node, wait_for_file, write_outputs)
+from dbc.profiles import get_profile
 
 from . import core
 from .calibration import load_calibration
-from .can_io import STATUS_PERIOD_TICKS, tcu_receives
+from .can_io import tcu_receives
 from .node import TcuNode, breakdown_us
 from .phases import ControllerKind
 
@@ -74,11 +75,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 class TcuProcess:
-    def __init__(self, args, bus, cal) -> None:
+    def __init__(self, args, bus, cal, secoc_key=None) -> None:
         self.args, self.bus = args, bus
         self.node = TcuNode(cal, args.controller, mode=args.mode, timeout_periods=args.timeout_periods,
                             max_duration_s=args.max_duration, after_shift_s=args.after_shift,
-                            diagnostics=True, nvm_path=nvm_path(args))
+                            diagnostics=True, nvm_path=nvm_path(args), profile=args.bus_profile,
+                            secoc_key=secoc_key)
         self.stats = LoopStats(self.node.n_max + 1000)
         self.flag = StopFlag()
         self.gc = None  # GcWatch, from the power-on
@@ -218,7 +220,7 @@ class TcuProcess:
                 bus.send(next(frames))  # TCU_ValveCmd
                 idle.defer(frames)
                 node.note("cmd_wall_s", time.time())
-                if k % STATUS_PERIOD_TICKS == 0:
+                if io.status_due(k):
                     self._tmax_ns = 0  # LoopTimeMax: the longest tick since the last TCU_Status
             t3 = pc()
             node.note("rx_us", (t1 - tf) / 1e3)
@@ -259,11 +261,15 @@ def main(argv: list[str] | None = None, wrap_bus=None) -> int:
 def _main(args, wrap_bus) -> int:
     check_node_arguments(args)
     cal = load_calibration(args.calibration)
+    key = node_secoc_key(args)
     core.warm_up()  # compiled (or loaded from the cache) before the bus opens: never in a tick
-    receives = tcu_receives(ControllerKind.parse(args.controller)) + (DIAG_PHYSICAL, DIAG_FUNCTIONAL)
+    profile = get_profile(args.bus_profile)
+    receives = tcu_receives(ControllerKind.parse(args.controller), profile.database()) + (DIAG_PHYSICAL,
+                                                                                           DIAG_FUNCTIONAL)
     bus, desc = open_node_bus(args, "TCU", receives, wrap_bus)
-    print(f"{PROG}: bus {desc}; controller {args.controller}; mode {args.mode}", file=sys.stderr, flush=True)
-    tcu = TcuProcess(args, bus, cal)
+    print(f"{PROG}: bus {desc}; profile {profile.name}; controller {args.controller}; mode {args.mode}",
+          file=sys.stderr, flush=True)
+    tcu = TcuProcess(args, bus, cal, key)
     rt = {}
     try:
         if args.mode == "realtime" and not args.no_rt:

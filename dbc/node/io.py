@@ -11,8 +11,10 @@ Receive policy, in the order a frame meets it:
    not ours either (``unknown_frames`` / ``malformed_frames``);
 3. the rest is decoded; a frame of the wrong length or one cantools cannot decode is counted
    (``malformed_frames``) and dropped;
-4. an E2E-protected frame that fails its check (bad CRC or counter jump) is counted under
-   ``e2e_rejected`` and dropped: its signals are never used;
+4. a SecOC-secured frame that fails its check (MAC, or a freshness value already used) is
+   counted under ``secoc_rejected`` and dropped; an E2E-protected frame that fails its check
+   (bad CRC or counter jump) is counted under ``e2e_rejected`` and dropped: neither one's
+   signals are ever used;
 5. a frame that passes E2E but carries a value outside its signal's DBC range (e.g. an
    all-ones "not available" raw value) is counted under ``out_of_range`` and dropped.
 
@@ -44,12 +46,15 @@ class FrameCounters:
         self.e2e_rejected: Counter[str] = Counter()
         self.timeouts: Counter[str] = Counter()
         self.out_of_range: Counter[str] = Counter()
+        self.secoc_rejected: Counter[str] = Counter()
 
     def as_dict(self) -> dict:
-        names = sorted(set(self.sent) | set(self.received) | set(self.e2e_rejected) | set(self.timeouts))
+        names = sorted(set(self.sent) | set(self.received) | set(self.e2e_rejected) | set(self.timeouts)
+                       | set(self.secoc_rejected))
         return {n: {"sent": self.sent[n], "received": self.received[n],
                     "e2e_rejected": self.e2e_rejected[n], "timeouts": self.timeouts[n],
-                    "out_of_range": self.out_of_range[n]} for n in names}
+                    "out_of_range": self.out_of_range[n], "secoc_rejected": self.secoc_rejected[n]}
+                for n in names}
 
 
 class NodeIO:
@@ -62,7 +67,8 @@ class NodeIO:
         db = self.codec.db or load_database()
         self.node = node
         self.own = own_ids(node, db)
-        self.uses = tuple(uses)
+        present = {m.name for m in db.messages}
+        self.uses = tuple(n for n in uses if n in present)  # a profile may merge a message into another
         self.used_ids = frozenset(self.codec.frame_id(n) for n in self.uses)
         self._known_ids = frozenset(m.frame_id for m in db.messages)
         self.counters = FrameCounters()
@@ -70,6 +76,7 @@ class NodeIO:
         self.own_echoes = 0
         self.ignored = 0
         self.e2e_since_status: defaultdict[str, bool] = defaultdict(bool)
+        self.secoc_since_status: defaultdict[str, bool] = defaultdict(bool)
         self._limits: dict[str, list[tuple[str, float | None, float | None]]] = {}
         self._last_ok_s: dict[str, float] = {}       # last valid and plausible frame
         self._implausible_out: dict[str, bool] = {}   # timed out by implausible frames only
@@ -93,6 +100,10 @@ class NodeIO:
         if d is None:
             return None
         self.counters.received[d.name] += 1
+        if d.secoc is not None and d.secoc.value != "ok":
+            self.counters.secoc_rejected[d.name] += 1
+            self.secoc_since_status[d.name] = True
+            return None
         if not d.valid:
             self.counters.e2e_rejected[d.name] += 1
             self.e2e_since_status[d.name] = True
@@ -129,10 +140,15 @@ class NodeIO:
         return out or implausible
 
     # --- send ---------------------------------------------------------------------------
-    def frame(self, name: str, signals: dict) -> can.Message:
-        """The frame of message `name` (E2E counter and CRC filled in), counted as sent."""
+    def frame(self, name: str, signals: dict, freshness: int | None = None) -> can.Message:
+        """The frame of message `name` (E2E counter and CRC filled in; SecOC with the
+        freshness value `freshness`), counted as sent."""
         self.counters.sent[name] += 1
-        return self.codec.frame(name, signals)
+        return self.codec.frame(name, signals, freshness)
+
+    def has(self, name: str) -> bool:
+        """Whether this profile's message set has message `name`."""
+        return self.codec.has(name)
 
     # --- report -------------------------------------------------------------------------
     def sync_timeouts(self) -> None:
@@ -145,7 +161,9 @@ class NodeIO:
         return {"messages": self.counters.as_dict(), "unknown_frames": self.codec.unknown_frames,
                 "timeouts_at_s": {n: m.timeouts_at_s for n, m in self.codec.monitors.items() if m.timeouts_at_s},
                 "malformed_frames": self.codec.malformed_frames, "clipped_values": self.codec.clipped_values,
-                "own_echoes": self.own_echoes, "ignored_frames": self.ignored}
+                "own_echoes": self.own_echoes, "ignored_frames": self.ignored,
+                **({"secoc": {n: dict(v.counts) for n, v in self.codec.secoc_verifiers.items()
+                              if n in self.uses}} if self.codec.secoc_verifiers else {})}
 
 
 def _range_checks(message) -> list[tuple[str, float, float]]:

@@ -23,11 +23,14 @@ from typing import Callable
 import can
 
 from ..bus import add_bus_arguments, open_bus
+from ..profiles import DEFAULT_PROFILE, get_profile, profile_names
+from ..secoc import load_key, secoc_spec_of
 from .hardening import enlarge_receive_buffer
 from .loop import format_stats
 
 __all__ = ["run_node", "StopFlag", "WrappingBus", "open_node_bus", "add_node_arguments", "wait_for_file",
-           "write_outputs", "set_parent_death_signal", "frames_on_wire"]
+           "write_outputs", "set_parent_death_signal", "frames_on_wire", "add_profile_arguments",
+           "node_secoc_key"]
 
 # wrap_bus(bus, node, mode) -> a bus (a WrappingBus around `bus`, or `bus` itself)
 WrapBus = Callable[[can.BusABC, str, str], can.BusABC]
@@ -111,7 +114,30 @@ def add_node_arguments(p: argparse.ArgumentParser, *, max_duration_s: float, sta
     p.add_argument("--cpu", type=int, help=f"pin the loop to this CPU (default: {default_cpu})")
     p.add_argument("--timeout-periods", type=int, default=3, help="E2E timeout in cycle times (default 3)")
     p.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    add_profile_arguments(p)
     add_bus_arguments(p)
+
+
+def add_profile_arguments(p: argparse.ArgumentParser, key_help: str | None = None) -> None:
+    """--bus-profile and --secoc-key (the key file: 32 hex digits, mode 0600)."""
+    p.add_argument("--bus-profile", default=DEFAULT_PROFILE, choices=profile_names(), metavar="NAME",
+                   help=f"message set and bus ({', '.join(profile_names())}; default {DEFAULT_PROFILE})")
+    p.add_argument("--secoc-key", type=Path, metavar="FILE",
+                   help=key_help or "SecOC key file (32 hex digits, mode 0600); needed by profiles with SecOC")
+
+
+def node_secoc_key(args) -> bytes | None:
+    """The node's SecOC key: required by a profile with secured messages, refused by one without."""
+    db = get_profile(args.bus_profile).database()
+    secured = any(secoc_spec_of(m) is not None for m in db.messages)
+    if args.secoc_key is None:
+        if secured:
+            raise ValueError(f"--secoc-key: bus profile {args.bus_profile} secures its control frames "
+                             "(SecOC), expected a key file, got none")
+        return None
+    if not secured:
+        raise ValueError(f"--secoc-key: bus profile {args.bus_profile} has no SecOC, expected no key")
+    return load_key(args.secoc_key)
 
 
 def check_node_arguments(args) -> None:
@@ -123,7 +149,7 @@ def check_node_arguments(args) -> None:
 
 def open_node_bus(args, node: str, receives, wrap_bus: WrapBus | None = None):
     """The node's bus (see module doc) and its one-line description."""
-    bus, desc = open_bus(args, node=node, receives=receives)
+    bus, desc = open_bus(args, node=node, receives=receives, profile=getattr(args, "bus_profile", None))
     enlarge_receive_buffer(bus)
     if wrap_bus is not None:
         bus = wrap_bus(bus, node, args.mode)
