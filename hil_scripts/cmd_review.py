@@ -17,6 +17,10 @@ from tcu.calibration import load_calibration
 from tcu.phases import ShiftPhase
 
 from .metrics import DEFINITIONS, summarize
+from dbc.profiles import get_profile, profile_names
+from dbc.secoc import load_key
+
+from .trace import detect_profile
 from .trace import (bus_load_stats, build_record, controller_of, decode_trace, e2e_stats, fault_stats,
                     message_stats, read_trace)
 
@@ -41,6 +45,12 @@ def add_parser(sub):
                                          "friction energy (default: the shipped one)")
     p.add_argument("--out", type=Path, required=True, help="output directory")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--bus-profile", choices=profile_names(), metavar="NAME",
+                   help=f"the bus profile the trace was recorded on ({', '.join(profile_names())}; "
+                        "default: told from the trace)")
+    p.add_argument("--secoc-key", type=Path, metavar="FILE",
+                   help="SecOC key file: verify every MAC and freshness value in the trace (without it, "
+                        "secured frames are E2E-checked only and the report says so)")
     p.set_defaults(func=run)
 
 
@@ -56,12 +66,15 @@ def _load_db(path: Path | None):
         raise ValueError(f"--dbc {path}: not a DBC file cantools can load: {exc}") from None
 
 
-def review(trace_path: Path, out: Path, *, dbc: Path | None = None, calibration=None, plots=True):
+def review(trace_path: Path, out: Path, *, dbc: Path | None = None, calibration=None, plots=True,
+           bus_profile: str | None = None, secoc_key: Path | None = None):
     """Review one trace; returns (summary, record). Writes summary.json, report.md, PNGs."""
-    db = _load_db(dbc)
     cal = load_calibration(calibration)
+    key = load_key(secoc_key) if secoc_key is not None else None
     trace = read_trace(trace_path)
-    dec = decode_trace(trace, db)
+    profile = get_profile(bus_profile or detect_profile(trace))
+    db = _load_db(dbc) or profile.database()
+    dec = decode_trace(trace, db, secoc_key=key)
     if dec.n_rows == 0:
         raise ValueError(f"trace {trace_path}: no frames of the DBC's messages")
     rec = build_record(dec, cal, {"controller": controller_of(dec), "scenario": None})
@@ -77,6 +90,9 @@ def review(trace_path: Path, out: Path, *, dbc: Path | None = None, calibration=
                         "unknown_ids": dict(dec.unknown_ids), "malformed_frames": dec.codec.malformed_frames,
                         "non_data_frames": dict(dec.other_frames),
                         "damage": trace.damage.as_dict()}
+    summary["trace"]["bus_profile"] = profile.name
+    summary["trace"]["resolution_ms"] = {m.name: m.cycle_time for m in db.messages if m.cycle_time}
+    summary["secoc"] = secoc_stats(dec, key is not None)
     summary["messages"] = message_stats(dec, db)
     summary["e2e"] = e2e_stats(dec)
     summary["faults"] = fault_stats(dec)
@@ -101,6 +117,29 @@ def review(trace_path: Path, out: Path, *, dbc: Path | None = None, calibration=
     (out / "summary.json").write_text(json.dumps(_clean(summary), indent=2) + "\n")
     (out / "report.md").write_text(report_markdown(summary))
     return summary, rec
+
+
+def secoc_stats(dec, verified: bool) -> dict:
+    """Per secured message: frames verified / rejected, or why nothing was verified."""
+    vs = dec.codec.secoc_verifiers
+    if not vs:
+        return {"secured_messages": []}
+    if not verified:
+        return {"secured_messages": sorted(vs), "verified": False,
+                "note": "no SecOC key given (--secoc-key): MACs cannot be verified; secured frames were E2E-checked only"}
+    return {"secured_messages": sorted(vs), "verified": True,
+            "by_message": {n: {k: v.counts[k] for k in ("verified", "mac_errors", "stale", "resyncs")}
+                           for n, v in vs.items()}}
+
+
+def resolution_text(s: dict) -> str:
+    res = s["trace"].get("resolution_ms") or {}
+    coarse = sorted(n for n, ms in res.items() if ms > 1 and n in ("TCU_Debug", "PLANT_Truth", "PLANT_Time"))
+    if not coarse:
+        return "every frame every 1 ms: full resolution"
+    return (f"{', '.join(coarse)} every {max(res[n] for n in coarse)} ms in this profile: their signals "
+            "(slip reference and error, observer pressure, truth) have that resolution; the nodes' own logs "
+            "have every step")
 
 
 def phase_table(rec, shift: dict) -> list[dict]:
@@ -223,14 +262,20 @@ def report_markdown(s: dict) -> str:
     L += ["## Notes", "",
           f"- Clutch-B friction energy: {s['derived']['clutch_b_energy']}.",
           *[f"- Phases: {n}." for n in s["derived"]["phases"]],
-          "- Times are the plant's simulation time (PLANT_Time.SimTime) when the trace has it.",
+          "- Times are the plant's simulation time (SimTime) when the trace has it.",
+          f"- Bus profile {s['trace'].get('bus_profile')}: {resolution_text(s)}.",
+          *([f"- SecOC: {s['secoc']['note']}."] if s.get("secoc", {}).get("verified") is False else []),
+          *([f"- SecOC: {sum(c['verified'] for c in s['secoc']['by_message'].values())} frames verified, "
+             f"{sum(c['mac_errors'] + c['stale'] for c in s['secoc']['by_message'].values())} rejected."]
+            if s.get("secoc", {}).get("verified") else []),
           "", "## Definitions", ""]
     L += [f"- **{k}**: {v}" for k, v in s["definitions"].items()]
     return "\n".join(L) + "\n"
 
 
 def run(args) -> int:
-    summary, _ = review(args.trace, args.out, dbc=args.dbc, calibration=args.calibration, plots=not args.no_plots)
+    summary, _ = review(args.trace, args.out, dbc=args.dbc, calibration=args.calibration, plots=not args.no_plots,
+                        bus_profile=args.bus_profile, secoc_key=args.secoc_key)
     d = summary["trace"]["damage"]
     print(f"review of {args.trace}: {summary['trace']['frames']} frames, {summary['n_shifts']} shift(s)"
           + (f"; DAMAGED: {d['bad_lines']} bad lines" + (", last line cut" if d['truncated_last_line'] else "")
@@ -241,5 +286,14 @@ def run(args) -> int:
               f"{_f(sh['rms_slip_error_rad_s'])} rad/s, jerk {_f(sh['lockup_jerk_max_m_s3'], 1)} m/s^3, "
               f"E_B {_f(sh['clutch_b_energy_kj'])} kJ")
     rej = sum(e["crc_errors"] + e["counter_errors"] for e in summary["e2e"].values())
+    print(f"  bus profile {summary['trace']['bus_profile']}: {resolution_text(summary)}")
+    sc = summary["secoc"]
+    if sc.get("secured_messages"):
+        if sc["verified"]:
+            bad = sum(c["mac_errors"] + c["stale"] for c in sc["by_message"].values())
+            ok = sum(c["verified"] for c in sc["by_message"].values())
+            print(f"  SecOC: {ok} frames verified, {bad} rejected")
+        else:
+            print(f"  SecOC: not verified: {sc['note']}")
     print(f"  E2E rejections {rej}; written to {args.out}/report.md, summary.json")
     return 0 if summary["shifts"] and all(sh["shift_completed"] for sh in summary["shifts"]) else 1

@@ -236,15 +236,36 @@ def _frame_kind(msg: can.Message) -> str | None:
     return None
 
 
-def decode_trace(trace: Trace, db=None, timeout_periods: int = 3) -> Decoded:
+def detect_profile(trace: Trace) -> str:
+    """The bus profile a trace was recorded on: CAN FD frames -> fd-secoc; PLANT_Time about
+    ten times rarer than PLANT_Speeds -> classic-500k; else classic-1m."""
+    from dbc.profiles import get_profile
+    if any(f.is_fd for f in trace.frames[:2000]):
+        return "fd-secoc"
+    db = get_profile("classic-1m").database()
+    tid, sid = (db.get_message_by_name(n).frame_id for n in ("PLANT_Time", "PLANT_Speeds"))
+    n_t = sum(1 for f in trace.frames if f.arbitration_id == tid)
+    n_s = sum(1 for f in trace.frames if f.arbitration_id == sid)
+    return "classic-500k" if n_s > 20 and n_t * 5 < n_s else "classic-1m"
+
+
+def decode_trace(trace: Trace, db=None, timeout_periods: int = 3, secoc_key: bytes | None = None) -> Decoded:
+    """Decode every frame of the message set `db`; rows are the plant's steps (SimTime, and
+    where SimTime is decimated, one more for each PLANT_Speeds frame in between). With a
+    SecOC key every secured frame's MAC and freshness are verified (failures are not valid)."""
+    from dbc.messages import carrier
     db = db if db is not None else load_database()
-    codec = Codec(db, timeout_periods=timeout_periods, start_s=None)
+    codec = Codec(db, timeout_periods=timeout_periods, start_s=None, secoc_key=secoc_key)
+    fd_ids = {m.frame_id for m in db.messages if m.is_fd}
     frames = trace.frames
     t0 = float(frames[0].timestamp or 0.0)
     try:
-        time_msg = db.get_message_by_name("PLANT_Time")
-    except KeyError:
+        time_msg = db.get_message_by_name(carrier("SimTime", db))
+    except (KeyError, ValueError):
         time_msg = None
+    time_name = time_msg.name if time_msg is not None else None
+    decimated = time_msg is not None and (time_msg.cycle_time or 1) > 1
+    fresh = False
     try:
         speeds_id = db.get_message_by_name("PLANT_Speeds").frame_id
     except KeyError:
@@ -269,16 +290,25 @@ def decode_trace(trace: Trace, db=None, timeout_periods: int = 3) -> Decoded:
     for i, msg in enumerate(frames):
         t = float(msg.timestamp or 0.0) - t0
         kind = _frame_kind(msg)
+        if kind == "fd" and msg.arbitration_id in fd_ids and not msg.is_extended_id:
+            kind = None  # an FD frame of an FD message of this set
         d = None
         if kind is not None:
             other[kind] += 1
         elif msg.arbitration_id not in diag_ids:
+            for v in codec.secoc_verifiers.values():  # freshness is the plant's step (dbc.secoc)
+                v.expect = row - offset if last_step is not None else None
             d = codec.decode(msg.arbitration_id, bytes(msg.data), t)
             if d is None and msg.arbitration_id not in known_ids:
                 unknown[f"0x{msg.arbitration_id:03X}"] += 1
         # row of this frame
         if timebase == "PLANT_Time.SimTime":
-            if d is not None and d.name == "PLANT_Time":
+            if decimated and d is not None and d.name == "PLANT_Speeds" and last_step is not None:
+                if not fresh:  # SimTime decimated: the plant sends speeds every step
+                    row = last_step = row + 1
+                fresh = False
+            if d is not None and d.name == time_name:
+                fresh = True
                 step = int(round(d.signals["SimTime"] / SAMPLE_S))
                 if last_step is not None and step + offset <= last_step:
                     # SimTime went backwards (or repeated): a restarted plant; continue the rows
@@ -354,6 +384,19 @@ def _held(dec: Decoded, message: str, signal: str) -> np.ndarray:
     ok = idx >= 0
     out[ok] = v[idx[ok]]
     return out
+
+
+def _interpolated(dec: Decoded, message: str, signal: str) -> np.ndarray:
+    """A smooth signal of a decimated message (a profile's 10 ms review frames) at every row:
+    linear between its frames, held before the first and after the last."""
+    log = dec.messages.get(message)
+    out = np.full(dec.n_rows, np.nan)
+    if log is None or signal not in log.signals or not log.rows_valid:
+        return out
+    r = np.asarray(log.rows_valid, dtype=float)
+    v = np.asarray(log.signals[signal], dtype=float)
+    o = np.argsort(r, kind="stable")
+    return np.interp(np.arange(dec.n_rows, dtype=float), r[o], v[o])
 
 
 def _at_rows(dec: Decoded, message: str, signal: str) -> np.ndarray:
@@ -465,10 +508,18 @@ def build_record(dec: Decoded, cal, meta: dict | None = None) -> RunRecord:
     c["pressure_b_kpa"] = H("PLANT_Truth", "PressureB")
     c["output_torque_nm"] = H("PLANT_Truth", "OutputTorque")
     c["vehicle_accel_m_s2"] = H("PLANT_Truth", "VehicleAccel")
-    c["vehicle_speed_m_s"] = H("PLANT_Time", "VehicleSpeed")
+    c["vehicle_speed_m_s"] = H("PLANT_Time" if "PLANT_Time" in dec.messages else "PLANT_Truth", "VehicleSpeed")
     c["valve_a_current_a"] = H("TCU_ValveCmd", "ValveA_Current")
     c["valve_b_current_a"] = H("TCU_ValveCmd", "ValveB_Current")
     c["slip_ref_rad_s"] = H("TCU_Debug", "SlipRef")
+    debug = dec.messages.get("TCU_Debug")
+    if debug is not None and len(debug.rows_valid) * 3 < dec.n_rows:
+        # TCU_Debug decimated (a profile's 10 ms review frames): the reference is a smooth
+        # trajectory, zero outside the inertia phase; interpolate inside it, not hold
+        ref = _interpolated(dec, "TCU_Debug", "SlipRef")
+        held = c["slip_ref_rad_s"]
+        nxt = ref.copy()
+        c["slip_ref_rad_s"] = np.where((held != 0) & (nxt != 0), ref, held)
     c["slip_error_rad_s"] = H("TCU_Debug", "SlipError")
     c["pressure_b_est_kpa"] = H("TCU_Debug", "PressureB_Est")
     c["pressure_b_des_kpa"] = H("TCU_Debug", "PressureB_Des")
