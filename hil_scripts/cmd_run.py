@@ -413,7 +413,7 @@ class HilRun:
                             [*(x for sp in node_specs for x in ("--fault", sp.text)), "--seed", str(a.fault_seed),
                              *(x for k in kill_specs for x in (f"--{k.action}", k.text)),
                              "--pid-dir", str(work), "--restart-dir", str(work),
-                             "--events", str(nodes / "injector.json"), *prof, *key,
+                             "--events", str(nodes / "injector.json"), *prof,
                              *([] if lock or a.no_rt else ["--rt"])])
             if a.diag is not None:
                 self._spawn("tester", "hil_scripts.diag_script",

@@ -20,6 +20,10 @@ and lockstep; a bare number is seconds)::
     unknown-id:ID:R/s[@T[+D]]     same, ID must not be in the DBC
     spoof:MSG[:R/s][@T[+D]]       a third node sends MSG (protected) at R/s (default 200/s) with
                                   implausible values (every current 1.2 A) and a bad CRC
+    forge:MSG[:R/s][@T[+D]]       the same values with a valid E2E CRC and the next counter (and,
+                                  with SecOC, the next freshness and a MAC made without the key)
+    wrongkey:MSG[:R/s][@T[+D]]    as forge, with a MAC made under another key
+    replay:MSG[:R/s][@T[+D]]      authentic frames of MSG recorded earlier in the run, sent again
 
 Window: no ``@``: the whole run. ``@T`` without ``+D``: from T to the end of the run, except
 ``nan`` and ``dlc``, where ``@T`` means the one frame sent first at or after T. A frame is
@@ -50,11 +54,13 @@ __all__ = ["FaultSpec", "KillSpec", "parse_fault", "parse_kill", "REACTIONS", "f
            "WIRE_KINDS", "NODE_KINDS", "GRAMMAR"]
 
 GRAMMAR = ("KIND:TARGET[:PARAM][@T[+D]] with KIND one of drop, corrupt-crc, delay, freeze-counter, stop, "
-           "nan, dlc, flood, unknown-id, spoof (see docs/faults.md)")
+           "nan, dlc, flood, unknown-id, spoof, forge, replay, wrongkey (see docs/faults.md)")
 # Faults the sending node's wrapping bus applies to its own frames (hil_scripts.injector.FaultBus).
 WIRE_KINDS = ("drop", "corrupt-crc", "delay", "freeze-counter", "stop", "nan", "dlc")
 # Faults a third node (the injector process) puts on the bus.
-NODE_KINDS = ("flood", "unknown-id", "spoof")
+NODE_KINDS = ("flood", "unknown-id", "spoof", "forge", "replay", "wrongkey")
+# third-node attacks on a protected message (the SecOC profile's reason to exist, docs/secoc.md)
+ATTACK_KINDS = ("forge", "replay", "wrongkey")
 KINDS = WIRE_KINDS + NODE_KINDS
 # lockstep: the TCU steps on PLANT_Speeds or the next PLANT_Time, the plant on TCU_Debug.
 LOCKSTEP_MARKERS = ("PLANT_Time", "TCU_Debug")
@@ -209,8 +215,8 @@ def parse_fault(spec: str, mode: str | None = None) -> FaultSpec:
             raise _fail(opt, spec, "an ID that is not in the DBC", f"{hex(fid)} ({name})")
         kw.update(frame_id=fid, rate_per_s=_rate(params[0], opt, spec), sender="INJECTOR")
         return FaultSpec(**kw)
-    if kind == "spoof":
-        nparams(0, 1, "spoof:MSG[:RATE/s][@T[+D]]")
+    if kind in ("spoof",) + ATTACK_KINDS:
+        nparams(0, 1, f"{kind}:MSG[:RATE/s][@T[+D]]")
         msg = _message(target, opt, spec, protected=True)
         rate = _rate(params[0], opt, spec) if params else 200.0
         kw.update(message=msg.name, frame_id=msg.frame_id, rate_per_s=rate, sender="INJECTOR")
@@ -375,6 +381,27 @@ REACTIONS: dict[str, dict[str, str]] = {
         within_ms="1 ms (each spoofed frame)",
         flag="frames.TCU_ValveCmd.e2e_rejected at the plant (plant.json), faults_seen: corrupt-crc/counter entries",
         recovery="immediate: genuine frames keep being accepted"),
+    "forge": dict(
+        tcu="(forge of a PLANT_* frame) classic profiles: accepted when it wins the counter race; fd-secoc: "
+            "rejected by SecOC (MAC), never used",
+        plant="(forge of TCU_ValveCmd) classic profiles: E2E-valid, so some forged commands are applied (why "
+              "fd-secoc exists); fd-secoc: rejected by SecOC, the valves keep the TCU's commands",
+        within_ms="1 ms (each forged frame)",
+        flag="fd-secoc: frames.*.secoc_rejected, PLANT_Truth.CommandSecOCFailed / TCU_Status.Fault_SecOC",
+        recovery="immediate"),
+    "wrongkey": dict(
+        tcu="fd-secoc: rejected by SecOC (the MAC does not verify under the rig's key)",
+        plant="fd-secoc: rejected by SecOC, the valves keep the TCU's commands",
+        within_ms="1 ms (each frame)",
+        flag="as forge",
+        recovery="immediate"),
+    "replay": dict(
+        tcu="fd-secoc: rejected (freshness not ahead of the last accepted value, or the MAC fails for the "
+            "freshness rebuilt now)",
+        plant="fd-secoc: rejected, the valves keep the TCU's current commands",
+        within_ms="1 ms (each frame)",
+        flag="as forge",
+        recovery="immediate"),
     "kill-tcu": dict(
         tcu="gone (SIGKILL): its frames stop",
         plant="command timeout -> valves de-energized (0 A): PLANT_Truth.ValvesDeenergized=1",

@@ -20,9 +20,11 @@ from pathlib import Path
 
 import can
 
-from dbc import load_database
 from dbc.bus import add_bus_arguments, open_bus
 from dbc.e2e import data_id_of, profile2_crc
+from dbc.messages import carrier
+from dbc.profiles import DEFAULT_PROFILE, get_profile, profile_names
+from dbc.secoc import Authenticator, SecOCSender, new_key, secoc_spec_of
 from dbc.node.hardening import harden
 from dbc.node.shell import StopFlag, run_node
 
@@ -47,6 +49,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ready-file", type=Path)
     p.add_argument("--rt", action="store_true", help="SCHED_FIFO 60 (realtime runs: the TCU and plant spin at 80/70)")
     p.add_argument("--debug", action="store_true")
+    p.add_argument("--bus-profile", default=DEFAULT_PROFILE, choices=profile_names(), metavar="NAME",
+                   help="the run's bus profile (the injector never has the SecOC key: it is the attacker)")
     add_bus_arguments(p)
     return p
 
@@ -54,15 +58,22 @@ def build_parser() -> argparse.ArgumentParser:
 class _Sender:
     """Frames of one third-node fault, due by SimTime."""
 
-    def __init__(self, spec: FaultSpec, rng: random.Random) -> None:
+    def __init__(self, spec: FaultSpec, rng: random.Random, db) -> None:
         self.spec, self.rng = spec, rng
         self.sent = 0
         self.t0: float | None = None
         self.first_s: float | None = None
-        db = load_database()
         self.msg = db.get_message_by_name(spec.message) if spec.message else None
         self.last_counter = 0
+        self.last_fv_wire = 0
         self.own: set[bytes] = set()
+        self.recorded: list[bytes] = []  # replay: authentic frames heard
+        self.replayed = 0
+        self.secoc = secoc_spec_of(self.msg) if self.msg is not None else None
+        # wrongkey: a valid MAC, under a key that is not the rig's
+        self.other = SecOCSender(self.secoc, Authenticator(new_key())) if self.secoc and spec.kind == "wrongkey" \
+            else None
+        self.step = 0  # SimTime's step (the freshness a wrong-key attacker guesses)
 
     def due(self, t: float) -> int:
         s = self.spec
@@ -80,22 +91,49 @@ class _Sender:
         if s.kind in ("flood", "unknown-id"):
             data = bytes(self.rng.getrandbits(8) for _ in range(8)) if s.kind == "unknown-id" else bytes(8)
             return can.Message(arbitration_id=s.frame_id, data=data, is_extended_id=False)
-        # spoof: implausible values (every non-E2E signal at its maximum: 1.2 A currents), then
-        # with the last genuine counter (a repeat) and always a bad CRC
         m = self.msg
+        if s.kind == "replay":  # an authentic frame heard earlier, sent again (oldest first)
+            data = self.recorded[self.replayed % len(self.recorded)] if self.recorded else bytes(m.length)
+            self.replayed += 1
+            return self._message(data)
+        # spoof: implausible values (every non-E2E signal at its maximum: 1.2 A currents), then
+        # with the last genuine counter (a repeat) and always a bad CRC; forge / wrongkey: the
+        # next counter and a valid CRC (what E2E alone cannot tell from the sender's)
         vals = {sg.name: (sg.maximum if sg.maximum is not None else 0) for sg in m.signals}
         vals[f"{m.name}_CRC"] = 0
-        vals[f"{m.name}_Counter"] = self.last_counter
+        forge = s.kind in ("forge", "wrongkey")
+        vals[f"{m.name}_Counter"] = (self.last_counter + 1) % 16 if forge else self.last_counter
         data = bytearray(m.encode(vals, strict=False, padding=False))
-        crc = profile2_crc(data, data_id_of(m))
-        data[0] = crc ^ 0xFF  # always a bad CRC (a valid-CRC spoof can follow the sequence: see docs)
-        self.own.add(bytes(data))
-        return can.Message(arbitration_id=m.frame_id, data=bytes(data), is_extended_id=False)
+        n = self.secoc.payload_length if self.secoc else len(data)
+        payload = data[:n]
+        crc = profile2_crc(payload, data_id_of(m))
+        payload[0] = crc if forge else crc ^ 0xFF  # spoof: always a bad CRC
+        out = bytes(payload)
+        if self.secoc is not None:
+            if self.other is not None:
+                out = self.other.secure(out, self.step + 1)
+            else:  # no key: the next freshness, and a MAC guessed at random
+                out += bytes([(self.last_fv_wire + 1) & 0xFF]) + bytes(self.rng.getrandbits(8) for _ in range(
+                    self.secoc.auth_tx_bits // 8))
+        self.own.add(out)
+        return self._message(out)
 
-    def heard(self, frame: can.Message) -> None:
+    def _message(self, data: bytes) -> can.Message:
+        m = self.msg
+        return can.Message(arbitration_id=m.frame_id, data=data, is_extended_id=False, is_fd=m.is_fd,
+                           bitrate_switch=m.is_fd)
+
+    def heard(self, frame: can.Message, sim_s: float | None) -> None:
+        if sim_s is not None:
+            self.step = int(round(sim_s * 1000))
         if self.msg is not None and frame.arbitration_id == self.msg.frame_id and bytes(frame.data) not in self.own \
                 and len(frame.data) > 1:
             self.last_counter = frame.data[1] & 0x0F
+            if self.secoc is not None and len(frame.data) > self.secoc.payload_length:
+                self.last_fv_wire = frame.data[self.secoc.payload_length]
+            if self.spec.kind == "replay" and (self.spec.start_s is None or sim_s is None
+                                               or sim_s < self.spec.start_s) and len(self.recorded) < 5000:
+                self.recorded.append(bytes(frame.data))
 
 
 def _pid(node: str, args, pids: dict[str, int]) -> int | None:
@@ -117,11 +155,13 @@ def _main(args, _wrap_bus=None) -> int:
     actions = sorted([parse_kill(t, "kill") for t in args.kill] + [parse_kill(t, "restart") for t in args.restart],
                      key=lambda k: k.at_s)
     pids = {k: int(v) for k, _, v in (p.partition("=") for p in args.pid)}
-    bus, desc = open_bus(args)
+    profile = get_profile(args.bus_profile)
+    db = profile.database()
+    bus, desc = open_bus(args, profile=profile)
     if args.rt:
         harden(PROG, fifo_priority=60, lock_memory=False, dma_latency=False)
-    senders = [_Sender(s, fault_rng(args.seed, i, s)) for i, s in enumerate(specs) if s.kind in NODE_KINDS]
-    time_msg = load_database().get_message_by_name("PLANT_Time")
+    senders = [_Sender(s, fault_rng(args.seed, i, s), db) for i, s in enumerate(specs) if s.kind in NODE_KINDS]
+    time_msg = db.get_message_by_name(carrier("SimTime", db))
     events: list[dict] = []
     print(f"{PROG}: bus {desc}; {len(senders)} injecting fault(s), {len(actions)} kill/restart action(s)",
           file=sys.stderr, flush=True)
@@ -144,7 +184,7 @@ def _main(args, _wrap_bus=None) -> int:
                     except Exception:
                         pass
                 for s in senders:
-                    s.heard(frame)
+                    s.heard(frame, sim)
             if sim is None:
                 continue
             t = sim + (now - base_wall) if actions else sim  # kills: realtime only, wall extrapolation
