@@ -1,0 +1,232 @@
+"""Bus profiles (classic-500k, fd-secoc): load per profile, SecOC, and end-to-end runs.
+
+Tolerances: the profiles' runs must track within 0.5 rad/s of classic-1m lockstep (which
+equals the offline simulation, tests/test_hil_run.py), with no E2E or SecOC rejection.
+Realtime runs may miss on this shared machine (VM pauses); each is tried three times.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from cantools.autosar.secoc import apply_authenticator
+from cantools.database.can.formats.arxml.message_specifics import AutosarMessageSpecifics
+
+from dbc.busload import bus_load
+from dbc.codec import Codec
+from dbc.netns import netns_command, netns_unavailable_reason
+from dbc.profiles import PROFILES, get_profile
+from dbc.secoc import (Authenticator, SecOCSender, SecOCStatus, SecOCVerifier, cantools_properties, load_key, new_key,
+                       secoc_spec_of, write_key)
+from hil_scripts.closed_loop import simulate
+from hil_scripts.metrics import summarize
+from plant_emulator import load_scenario
+from tcu.calibration import load_calibration
+
+ROOT = Path(__file__).resolve().parents[1]
+needs_netns = pytest.mark.skipif(netns_unavailable_reason() is not None,
+                                 reason=f"needs a private network namespace: {netns_unavailable_reason()}")
+FD = get_profile("fd-secoc")
+
+
+# --- bus load ------------------------------------------------------------------------------
+def test_each_profile_within_its_load_limit():
+    loads = {p.name: bus_load(p.database()).total_load(p.nominal_bitrate_bps, p.data_bitrate_bps)
+             for p in PROFILES.values()}
+    assert loads["classic-500k"] <= 0.70 and get_profile("classic-500k").nominal_bitrate_bps == 500_000
+    assert loads["fd-secoc"] <= 0.50 and FD.data_bitrate_bps == 2_000_000
+    assert loads["classic-1m"] == pytest.approx(0.662)
+
+
+def test_frame_times_counted_independently():
+    """One frame of each kind, field by field, written out here by hand."""
+    loads = {m.name: m for m in bus_load(FD.database()).messages}
+    # classic 8-byte frame, 11-bit ID: SOF 1, ID 11, RTR 1, IDE 1, r0 1, DLC 4, data 64, CRC 15
+    # = 98 stuffable bits -> at most (98 - 1) // 4 = 24 stuff bits; CRC del 1, ACK 2, EOF 7, IFS 3
+    classic = 98 + 24 + 1 + 2 + 7 + 3
+    assert loads["DIAG_TCU_Response"].frame_time_s(500_000, 2_000_000) == pytest.approx(classic / 500e3)
+    # FD 12 bytes with BRS: nominal SOF, ID 11, RRS, IDE, FDF, res, BRS = 17 (+4 stuff), then
+    # CRC del, ACK, ACK del, EOF 7, IFS 3 = 13; data ESI, DLC 4, 96 data bits = 101 (+26 stuff),
+    # stuff count 4, CRC-17, 6 fixed stuff bits
+    nominal, data = 17 + 4 + 13, 101 + 26 + 4 + 17 + 6
+    assert loads["PLANT_Speeds"].frame_time_s(500_000, 2_000_000) == pytest.approx(nominal / 500e3 + data / 2e6)
+    # FD 16 bytes: 128 data bits + 5 = 133 (+34 stuff), CRC-17 still
+    data16 = 133 + 34 + 4 + 17 + 6
+    assert loads["PLANT_Truth"].frame_time_s(500_000, 2_000_000) == pytest.approx(nominal / 500e3 + data16 / 2e6)
+
+
+def test_names_are_the_contract_in_every_profile():
+    base = {m.name: {s.name for s in m.signals} for m in get_profile("classic-1m").database().messages}
+    for p in PROFILES.values():
+        db = p.database()
+        sigs = {s.name for m in db.messages for s in m.signals if not s.name.endswith(("_CRC", "_Counter"))}
+        want = {s for ss in base.values() for s in ss if not s.endswith(("_CRC", "_Counter"))}
+        assert sigs == want, p.name  # every signal somewhere, under its name
+        for m in db.messages:
+            assert m.name in base, (p.name, m.name)
+
+
+# --- SecOC ---------------------------------------------------------------------------------
+def test_mac_layout_equals_cantools_helper():
+    key = new_key()
+    auth = Authenticator(key)
+    for m in FD.database().messages:
+        spec = secoc_spec_of(m)
+        if spec is None:
+            continue
+        payload = bytes(range(1, spec.payload_length + 1))
+        m2 = m.__class__(frame_id=m.frame_id, name=m.name, length=m.length, signals=[], is_fd=True)
+        m2.autosar = AutosarMessageSpecifics()
+        m2.autosar._secoc = cantools_properties(spec)
+        ref = apply_authenticator(payload + bytes(spec.trailer_bytes), m2,
+                                  lambda _m, data, _fv: auth.mac(data), 0x012345)
+        assert SecOCSender(spec, auth).secure(payload, 0x012345) == bytes(ref), m.name
+
+
+def _speeds(codec, fv):
+    return codec.frame("PLANT_Speeds", {"TurbineSpeed": 300.0, "ClutchBSlip": 40.0, "EngineSpeed": 310.0}, fv)
+
+
+def test_verifier_rejects_replay_other_key_and_resyncs_after_restarts():
+    db, key = FD.database(), new_key()
+    tx, rx = Codec(db, secoc_key=key), Codec(db, secoc_key=key, start_s=0.0)
+    frames = [_speeds(tx, k) for k in range(400)]
+    for k, f in enumerate(frames[:300]):
+        assert rx.decode_frame(f, k * 1e-3).valid
+    v = rx.secoc_verifiers["PLANT_Speeds"]
+    # a replay, recent or old: its freshness is rebuilt near now, never above the last accepted
+    # (stale), or to a value its MAC was not made for
+    assert rx.decode_frame(frames[290], 0.300).secoc is SecOCStatus.STALE
+    assert rx.decode_frame(frames[5], 0.300).secoc in (SecOCStatus.STALE, SecOCStatus.MAC_ERROR)
+    assert rx.decode_frame(frames[100], 0.300).secoc in (SecOCStatus.STALE, SecOCStatus.MAC_ERROR)
+    # another key, a freshness it guessed right
+    other = Codec(db, secoc_key=new_key())
+    assert rx.decode_frame(_speeds(other, 300), 0.300).secoc is SecOCStatus.MAC_ERROR
+    assert rx.decode_frame(frames[300], 0.300).valid  # the genuine sequence goes on
+    # the plant restarts with epoch 1: its steps begin at 0 again, and resynchronise
+    tx2 = Codec(db, secoc_key=key)
+    ok = [rx.decode_frame(_speeds(tx2, (1 << 24) | k), 0.301 + k * 1e-3).secoc is SecOCStatus.OK for k in range(6)]
+    assert ok[:3] == [False] * 3 and all(ok[3:])  # (E2E then drops one more: its counter restarted too)
+    assert v.counts["resyncs"] == 1
+    # a restarted receiver (no reference) takes the hint from SimTime; the MAC decides
+    rx2 = Codec(db, secoc_key=key, start_s=0.0)
+    rx2.secoc_verifiers["PLANT_Speeds"].hint = 5000
+    assert rx2.decode_frame(_speeds(tx, 5001), 5.001).valid
+
+
+def test_key_files(tmp_path):
+    key = new_key()
+    p = write_key(tmp_path / "k", key)
+    assert oct(p.stat().st_mode & 0o777) == "0o600" and load_key(p) == key
+    os.chmod(p, 0o644)
+    with pytest.raises(ValueError, match="expected mode 0600"):
+        load_key(p)
+    (tmp_path / "bad").write_text("xyz\n")
+    os.chmod(tmp_path / "bad", 0o600)
+    with pytest.raises(ValueError, match="expected 32 hex digits"):
+        load_key(tmp_path / "bad")
+    assert key.hex() not in repr(Authenticator(key))
+
+
+def test_codec_refuses_to_send_a_secured_frame_without_key():
+    with pytest.raises(ValueError, match="no key"):
+        _speeds(Codec(FD.database()), 1)
+
+
+# --- end to end ----------------------------------------------------------------------------
+def run(out: Path, *extra, mode="lockstep", scenario="nominal", check=True) -> dict:
+    argv = [sys.executable, "-m", "hil_scripts.cli", "run", "--scenario", scenario, "--mode", mode, "--out",
+            str(out), "--no-netns", "--no-plots", *extra]
+    done = subprocess.run(netns_command(argv), cwd=ROOT, capture_output=True, text=True, timeout=200)
+    if check:
+        assert done.returncode == 0, f"run failed ({done.returncode}):\n{done.stdout}\n{done.stderr}"
+    s = json.loads((out / "summary.json").read_text())
+    s["_stdout"] = done.stdout
+    return s
+
+
+def rejections(s: dict) -> int:
+    return sum(r.get("e2e_rejected", 0) + r.get("secoc_rejected", 0) for n, r in s["frames"].items()
+               if not n.startswith("_"))
+
+
+_REF: dict[str, float] = {}
+
+
+def reference(scenario: str) -> float:
+    if scenario not in _REF:
+        _REF[scenario] = summarize(simulate(load_scenario(scenario), load_calibration(), "ofb-int"))[
+            "max_abs_slip_error_rad_s"]
+    return _REF[scenario]
+
+
+@needs_netns
+@pytest.mark.parametrize("profile", ["classic-500k", "fd-secoc"])
+@pytest.mark.parametrize("scenario", ["nominal", "heavy", "light"])
+def test_lockstep_in_each_profile_tracks_classic_1m(tmp_path, profile, scenario):
+    s = run(tmp_path / "r", "--bus-profile", profile, scenario=scenario)
+    assert s["shift_completed"] and s["bus_profile"] == profile
+    assert abs(s["max_abs_slip_error_rad_s"] - reference(scenario)) <= 0.5
+    assert rejections(s) == 0 and s["faults"] == []
+
+
+@needs_netns
+@pytest.mark.parametrize("profile", ["classic-500k", "fd-secoc"])
+def test_realtime_in_each_profile(tmp_path, profile):
+    misses = []
+    for attempt in range(3):
+        s = run(tmp_path / f"r{attempt}", "--bus-profile", profile, mode="realtime", check=False)
+        timeouts = {n: r["timeouts"] for n, r in s["frames"].items() if not n.startswith("_") and r.get("timeouts")}
+        ok = s["shift_completed"] and not timeouts and rejections(s) == 0 and \
+            abs(s["max_abs_slip_error_rad_s"] - reference("nominal")) <= 0.5
+        if ok:
+            return
+        misses.append((s["shift_completed"], timeouts, rejections(s), s["max_abs_slip_error_rad_s"]))
+    pytest.fail(f"realtime {profile}: three misses: {misses}")
+
+
+@needs_netns
+def test_fd_secoc_attacks_never_move_a_valve_and_review_verifies_with_the_key(tmp_path):
+    key = write_key(tmp_path / "key", new_key())
+    out = tmp_path / "attacks"
+    s = run(out, "--bus-profile", "fd-secoc", "--secoc-key", str(key),
+            "--fault", "forge:TCU_ValveCmd@2.6s+0.2s", "--fault", "replay:TCU_ValveCmd@2.8s+0.2s",
+            "--fault", "wrongkey:TCU_ValveCmd@3.0s+0.2s")
+    injected = {i["fault"].split(":")[0]: i["frames"] for i in s["injected"]["by_injector"]}
+    assert min(injected.values()) >= 30
+    assert s["frames"]["TCU_ValveCmd"]["secoc_rejected"] == sum(injected.values())
+    assert s["frames"]["TCU_ValveCmd"]["e2e_rejected"] == 0 and s["shift_completed"]
+    tcu, plant = (np.load(out / "nodes" / f"{n}.npz") for n in ("tcu", "plant"))
+    sent = set(zip(np.round(tcu["valve_a_current_a"], 4), np.round(tcu["valve_b_current_a"], 4)))
+    applied = set(zip(np.round(plant["cmd_a_a"], 4), np.round(plant["cmd_b_a"], 4)))
+    assert applied <= sent | {(0.0, 0.0)}
+    # flagged on the bus, and counted at the plant
+    from hil_scripts.trace import decode_trace, read_trace
+    dec = decode_trace(read_trace(out / "trace.log"), FD.database())
+    assert max(dec.messages["PLANT_Truth"].signals["CommandSecOCFailed"]) == 1
+    assert key.read_text().strip() not in (out / "trace.log").read_text() + json.dumps(s)
+    # review: with the key every MAC is checked (the attacks' frames fail), without it says so
+    rv = subprocess.run([sys.executable, "-m", "hil_scripts.cli", "review", str(out / "trace.log"), "--out",
+                         str(tmp_path / "rv"), "--no-plots", "--secoc-key", str(key)], cwd=ROOT, capture_output=True,
+                        text=True, timeout=120)
+    r = json.loads((tmp_path / "rv" / "summary.json").read_text())["secoc"]
+    bad = sum(c["mac_errors"] + c["stale"] for c in r["by_message"].values())
+    assert r["verified"] and bad == sum(injected.values()), rv.stdout
+    assert r["by_message"]["PLANT_Speeds"]["verified"] == s["frames"]["PLANT_Speeds"]["sent"]
+    rv = subprocess.run([sys.executable, "-m", "hil_scripts.cli", "review", str(out / "trace.log"), "--out",
+                         str(tmp_path / "rv2"), "--no-plots"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert "SecOC: not verified" in rv.stdout
+
+
+@needs_netns
+def test_e2e_valid_forger_gets_through_in_classic_1m(tmp_path):
+    """Why fd-secoc exists: E2E alone cannot tell a forger that follows the counter."""
+    out = tmp_path / "forge"
+    run(out, "--fault", "forge:TCU_ValveCmd@2.6s+0.2s", check=False)
+    plant = np.load(out / "nodes" / "plant.npz")
+    assert (plant["cmd_b_a"] > 1.0 + 1e-9).sum() > 5  # forged 1.2 A applied; the TCU never sends above 1.0
