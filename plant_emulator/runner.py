@@ -103,10 +103,12 @@ class PlantProcess:
         frames = self.io.frames(y, step, deen, speeds_early=self.args.mode == "realtime")
         rest = None
         if self.args.mode == "realtime":
-            self.bus.send(next(frames))  # PLANT_Time
-            speeds = next(frames)
-            r[1] = time.time()  # wall time of this step's sensor frame: its send
-            self.bus.send(speeds)
+            for f in frames:  # PLANT_Time when it is due, then PLANT_Speeds
+                if f.arbitration_id == self.speeds_id:
+                    r[1] = time.time()  # wall time of this step's sensor frame: its send
+                self.bus.send(f)
+                if f.arbitration_id == self.speeds_id:
+                    break
             rest = frames
         else:
             r[1] = time.time()  # wall time of this step's frames
