@@ -15,8 +15,8 @@ nothing leaves the host; this overrides a python-can config value).
 The bus profile (dbc.profiles, ``--bus-profile``) decides CAN FD: for an FD profile the bus
 is opened with ``fd=True`` and, for interfaces that take them, ``data_bitrate`` (the
 profile's data phase) or, given ``--f-clock``, a ``can.BitTimingFd`` at the profile's two
-rates (80 % sample points), as python-can names these. A classic profile opens the bus
-with ``fd=False`` on interfaces that have the switch. A udp_multicast sender hears its own frames even with receive_own_messages=False:
+rates (80 % sample points), as python-can names these. A classic profile opens
+udp_multicast with ``fd=False`` and leaves other interfaces as configured. A udp_multicast sender hears its own frames even with receive_own_messages=False:
 pass ``node=`` to install filters for the IDs this node receives (``receive_filters``), or
 drop ``own_ids(node)`` yourself.
 """
@@ -237,7 +237,7 @@ def _fd_options(kwargs: dict[str, Any], prof, f_clock: int | None) -> None:
     """CAN FD on or off as the profile says (module doc)."""
     interface = kwargs.get("interface")
     if not prof.fd:
-        if interface in (UDP, "socketcan", "virtual") or "fd" in kwargs:
+        if interface == UDP:
             kwargs["fd"] = False
         return
     kwargs["fd"] = True

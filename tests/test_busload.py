@@ -46,11 +46,20 @@ def run_cli(argv):
 
 
 def test_cli_prints_table_and_totals(capsys):
-    assert run_cli([]) == 0
+    from dbc import DBC_PATH
+    assert run_cli(["--dbc", str(DBC_PATH)]) == 0
     out = capsys.readouterr().out
     for name in ("PLANT_Speeds", "TCU_Debug", "control set", "whole set", "@500k", "@1M"):
         assert name in out
     assert "55.4%" in out and "OK" in out
+
+
+def test_cli_every_profile_within_its_limit(capsys):
+    assert run_cli([]) == 0
+    out = capsys.readouterr().out
+    for text in ("profile classic-1m", "profile classic-500k", "profile fd-secoc", "limit 70% of the bus: OK (63.1%)",
+                 "limit 50% of the bus: OK (49.5%)", "2Mbit/s data phase"):
+        assert text in out
 
 
 def test_cli_bad_dbc(tmp_path):
