@@ -21,7 +21,7 @@ from dbc.busload import bus_load
 from dbc.codec import Codec
 from dbc.netns import netns_command, netns_unavailable_reason
 from dbc.profiles import PROFILES, get_profile
-from dbc.secoc import (Authenticator, SecOCSender, SecOCStatus, SecOCVerifier, cantools_properties, load_key, new_key,
+from dbc.secoc import (Authenticator, SecOCSender, SecOCStatus, cantools_properties, load_key, new_key,
                        secoc_spec_of, write_key)
 from hil_scripts.closed_loop import simulate
 from hil_scripts.metrics import summarize
