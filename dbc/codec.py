@@ -134,7 +134,8 @@ class Codec:
         return name in self._specs
 
     def secured(self, name: str) -> bool:
-        return self.message(name) is not None and self._specs[name].secoc is not None
+        self.message(name)  # the error naming the known messages
+        return self._specs[name].secoc is not None
 
     def encode(self, name: str, signals: Mapping[str, Any], freshness: int | None = None) -> bytes:
         """Payload for message `name` from physical values; E2E counter and CRC filled in;

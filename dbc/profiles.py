@@ -43,6 +43,17 @@ class BusProfile:
     def database(self) -> Database:
         return load_database(self.dbc_path)
 
+    @property
+    def secured(self) -> bool:
+        """Whether the profile's message set has SecOC-secured messages (nodes need a key)."""
+        from .secoc import secoc_spec_of
+        return any(secoc_spec_of(m) is not None for m in self.database().messages)
+
+    @property
+    def marker_is_command(self) -> bool:
+        """Lockstep: the TCU's step marker is its command (sent last in each step)."""
+        return self.step_marker == "TCU_ValveCmd"
+
     def can_bus_options(self) -> dict:
         """The FD settings to hand to ``can.Bus``, as python-can names them (interfaces that
         do not take a setting ignore it or refuse it with their own message)."""

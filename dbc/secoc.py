@@ -208,13 +208,10 @@ class SecOCVerifier:
             out.append(self._nearest(self.last_fv + max(ahead, 1), wire))
         if self.last_fv is None or self.in_a_row >= RESYNC_AFTER:
             base = self.hint if self.hint is not None else (self.last_fv if self.last_fv is not None else 0)
-            epoch_step = base & STEP_MASK
-            for epoch in (base >> EPOCH_SHIFT, (base >> EPOCH_SHIFT) + 1):
-                c = (epoch << EPOCH_SHIFT) | self._nearest(epoch_step, wire) & STEP_MASK
-                if epoch > base >> EPOCH_SHIFT:
-                    c = (epoch << EPOCH_SHIFT) | wire  # a restarted plant: its steps begin again at 0
-                if c not in out:
-                    out.append(c)
+            epoch = base >> EPOCH_SHIFT
+            same = (epoch << EPOCH_SHIFT) | (self._nearest(base & STEP_MASK, wire) & STEP_MASK)
+            restarted = ((epoch + 1) << EPOCH_SHIFT) | wire  # a restarted plant: its steps begin again at 0
+            out += [c for c in (same, restarted) if c not in out]
         return out
 
     def verify(self, data: bytes, now_s: float) -> tuple[SecOCStatus, int | None]:

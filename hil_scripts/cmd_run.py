@@ -47,7 +47,7 @@ import numpy as np
 from dbc.bus import UDP, VCAN0, _python_can_config, add_bus_arguments, choose_udp_group, open_bus, udp_env
 from dbc.netns import netns_command, netns_unavailable_reason
 from dbc.profiles import DEFAULT_PROFILE, get_profile, profile_names
-from dbc.secoc import load_key, new_key, secoc_spec_of, write_key
+from dbc.secoc import load_key, new_key, write_key
 from plant_emulator import load_scenario
 from tcu.calibration import load_calibration
 from tcu.phases import ControllerKind
@@ -365,7 +365,7 @@ class HilRun:
         """--secoc-key for the nodes: the user's key file, or a random key made for this run in
         the run's private working directory (mode 0600; never in the output folder)."""
         prof = get_profile(self.args.bus_profile)
-        if not any(secoc_spec_of(m) for m in prof.database().messages):
+        if not prof.secured:
             if self.args.secoc_key:
                 raise ValueError(f"--secoc-key: bus profile {prof.name} has no SecOC, expected no key")
             return []

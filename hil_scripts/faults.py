@@ -484,7 +484,7 @@ def faults_seen(record_or_frames, *, timeout_periods: int = 3, until_tcu_end: bo
     by_id = {m.frame_id: m for m in db.messages}
     time_msg = db.get_message_by_name(carrier("SimTime", db))
     monitors = {m.frame_id: E2EMonitor.for_message(m, timeout_periods) for m in db.messages if data_id_of(m) is not None}
-    secured = {m.frame_id: secoc_spec_of(m) for m in db.messages if secoc_spec_of(m) is not None}
+    secured = {m.frame_id: spec for m in db.messages if (spec := secoc_spec_of(m)) is not None}
     auth = Authenticator(secoc_key) if secoc_key is not None else None
     verifiers = {aid: SecOCVerifier(spec, auth) for aid, spec in secured.items()} if auth else {}
     entries: dict[tuple[str, str], _Entry] = {}

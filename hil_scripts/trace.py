@@ -518,8 +518,7 @@ def build_record(dec: Decoded, cal, meta: dict | None = None) -> RunRecord:
         # trajectory, zero outside the inertia phase; interpolate inside it, not hold
         ref = _interpolated(dec, "TCU_Debug", "SlipRef")
         held = c["slip_ref_rad_s"]
-        nxt = ref.copy()
-        c["slip_ref_rad_s"] = np.where((held != 0) & (nxt != 0), ref, held)
+        c["slip_ref_rad_s"] = np.where((held != 0) & (ref != 0), ref, held)
     c["slip_error_rad_s"] = H("TCU_Debug", "SlipError")
     c["pressure_b_est_kpa"] = H("TCU_Debug", "PressureB_Est")
     c["pressure_b_des_kpa"] = H("TCU_Debug", "PressureB_Des")

@@ -24,9 +24,7 @@ from dbc.secoc import EPOCH_SHIFT, STEP_MASK
 from .core import Y
 from .plant import PlantOutputs, ValveCommand
 
-__all__ = ["PlantCanIO", "plant_receives", "POWERTRAIN_PERIOD_STEPS"]
-
-POWERTRAIN_PERIOD_STEPS = period_ticks(POWERTRAIN)
+__all__ = ["PlantCanIO", "plant_receives"]
 
 
 def plant_receives(mode: str, marker: str = DEBUG) -> tuple[str, ...]:
@@ -48,12 +46,10 @@ class PlantCanIO:
         self.io = NodeIO("PLANT", (VALVE_CMD,), timeout_periods=timeout_periods, start_s=start_s, codec=codec)
         self.latest: ValveCommand | None = None
         self.last_rx_ts: float | None = None
-        self.debug_id = codec.frame_id(DEBUG)
         if not 0 <= secoc_epoch < 256:
             raise ValueError(f"SecOC epoch: expected 0..255, got {secoc_epoch}")
         self.epoch_base = secoc_epoch << EPOCH_SHIFT
         self.cmd_verifier = codec.secoc_verifiers.get(VALVE_CMD)
-        self.auth_failed_since_truth = False
         # what goes out each step, in order: (message, period in steps, signals, secured)
         self._plan = {}
         for name in (TIME, SPEEDS, POWERTRAIN, TRUTH):
@@ -71,10 +67,7 @@ class PlantCanIO:
 
     def receive(self, frame: can.Message, now_s: float) -> ValveCommand | None:
         """Take one received frame; return the command if it is a valid TCU_ValveCmd."""
-        rej = self.io.counters.secoc_rejected[VALVE_CMD]
         d = self.io.receive(frame, now_s)
-        if self.io.counters.secoc_rejected[VALVE_CMD] != rej:
-            self.auth_failed_since_truth = True
         if d is None or d.name != VALVE_CMD:
             return None
         cmd = ValveCommand(d.signals["ValveA_Current"], d.signals["ValveB_Current"])
@@ -124,9 +117,8 @@ class PlantCanIO:
             p = plan.get(name)
             if p is None or step % p[0]:
                 continue
-            if name == TRUTH:
-                values["CommandSecOCFailed"] = int(self.auth_failed_since_truth)
-                self.auth_failed_since_truth = False
+            if name == TRUTH:  # a rejected command since the last PLANT_Truth (dbc.node.io's flag)
+                values["CommandSecOCFailed"] = int(io.secoc_since_status.pop(VALVE_CMD, False))
             yield io.frame(name, {k: values[k] for k in p[1]}, fv if p[2] else None)
 
     def report(self) -> dict:

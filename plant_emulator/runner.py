@@ -87,8 +87,7 @@ class PlantProcess:
         self.log = TickLog(LOG_COLUMNS, self.n_max + 2)
         self.flag = StopFlag()
         self.marker_id = self.io.io.codec.frame_id(self.profile.step_marker)
-        self.marker_is_command = self.profile.step_marker == "TCU_ValveCmd"
-        self.marker_needs_auth = self.marker_is_command and self.io.cmd_verifier is not None
+        self.marker_needs_auth = self.profile.marker_is_command and self.io.cmd_verifier is not None
         self.speeds_id = self.io.io.codec.frame_id(SPEEDS)
         self.end_reason = "running"
         self._row = None

@@ -18,7 +18,7 @@ from __future__ import annotations
 import can
 import numpy as np
 
-from dbc.messages import SAMPLE_S, SPEEDS, VALVE_CMD
+from dbc.messages import SAMPLE_S, SPEEDS
 from dbc.profiles import get_profile
 from dbc.node.ticklog import TickLog, breakdown_us as _breakdown_us
 
@@ -65,7 +65,6 @@ class TcuNode:
         self.io = TcuCanIO(self.kind, timeout_periods=timeout_periods, start_s=start,
                            valve_max_a=cal.valve.current_max_a, valve_min_a=cal.valve.current_min_a,
                            db=self.profile.database(), secoc_key=secoc_key)
-        self.marker_is_command = self.profile.step_marker == VALVE_CMD
         self.n_max = int(round(max_duration_s / SAMPLE_S))
         self.n_after = None if after_shift_s < 0 else int(round(after_shift_s / SAMPLE_S))
         self.log = TickLog(LOG_COLUMNS, self.n_max + 2)
@@ -139,7 +138,7 @@ class TcuNode:
         io, o = self.io, self.logic.out[0]
         debug, status = io.debug_due(k), io.status_due(k)
         lockstep = self.mode == "lockstep"
-        if lockstep and self.marker_is_command:
+        if lockstep and self.profile.marker_is_command:
             if debug:
                 yield io.debug_frame(o)
             if status:

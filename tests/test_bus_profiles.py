@@ -19,7 +19,7 @@ from cantools.database.can.formats.arxml.message_specifics import AutosarMessage
 
 from dbc.busload import bus_load
 from dbc.codec import Codec
-from dbc.netns import netns_command, netns_unavailable_reason
+from dbc.netns import netns_unavailable_reason
 from dbc.profiles import PROFILES, get_profile
 from dbc.secoc import (Authenticator, SecOCSender, SecOCStatus, cantools_properties, load_key, new_key,
                        secoc_spec_of, write_key)
@@ -27,6 +27,8 @@ from hil_scripts.closed_loop import simulate
 from hil_scripts.metrics import summarize
 from plant_emulator import load_scenario
 from tcu.calibration import load_calibration
+
+from .test_hil_run import hil_run
 
 ROOT = Path(__file__).resolve().parents[1]
 needs_netns = pytest.mark.skipif(netns_unavailable_reason() is not None,
@@ -140,14 +142,7 @@ def test_codec_refuses_to_send_a_secured_frame_without_key():
 
 # --- end to end ----------------------------------------------------------------------------
 def run(out: Path, *extra, mode="lockstep", scenario="nominal", check=True) -> dict:
-    argv = [sys.executable, "-m", "hil_scripts.cli", "run", "--scenario", scenario, "--mode", mode, "--out",
-            str(out), "--no-netns", "--no-plots", *extra]
-    done = subprocess.run(netns_command(argv), cwd=ROOT, capture_output=True, text=True, timeout=200)
-    if check:
-        assert done.returncode == 0, f"run failed ({done.returncode}):\n{done.stdout}\n{done.stderr}"
-    s = json.loads((out / "summary.json").read_text())
-    s["_stdout"] = done.stdout
-    return s
+    return hil_run(out, mode=mode, scenario=scenario, extra=extra, check=check)
 
 
 def rejections(s: dict) -> int:

@@ -24,7 +24,7 @@ import can
 
 from ..bus import add_bus_arguments, open_bus
 from ..profiles import DEFAULT_PROFILE, get_profile, profile_names
-from ..secoc import load_key, secoc_spec_of
+from ..secoc import load_key
 from .hardening import enlarge_receive_buffer
 from .loop import format_stats
 
@@ -128,8 +128,7 @@ def add_profile_arguments(p: argparse.ArgumentParser, key_help: str | None = Non
 
 def node_secoc_key(args) -> bytes | None:
     """The node's SecOC key: required by a profile with secured messages, refused by one without."""
-    db = get_profile(args.bus_profile).database()
-    secured = any(secoc_spec_of(m) is not None for m in db.messages)
+    secured = get_profile(args.bus_profile).secured
     if args.secoc_key is None:
         if secured:
             raise ValueError(f"--secoc-key: bus profile {args.bus_profile} secures its control frames "
