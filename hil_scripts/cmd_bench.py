@@ -23,6 +23,7 @@ import numpy as np
 from dbc.bus import add_bus_arguments
 from dbc.node.hardening import allowed_cpu
 from dbc.netns import netns_command, netns_unavailable_reason
+from dbc.profiles import DEFAULT_PROFILE, profile_names
 
 from .cmd_run import HilRun, choose_bus, frame_timeouts
 
@@ -41,6 +42,8 @@ def add_parser(sub):
                          "response times are printed")
     lp.add_argument("--no-netns", action="store_true")
     lp.add_argument("--no-rt", action="store_true")
+    lp.add_argument("--bus-profile", default=DEFAULT_PROFILE, choices=profile_names(), metavar="NAME",
+                    help=f"message set and bus ({', '.join(profile_names())}; default {DEFAULT_PROFILE})")
     lp.add_argument("--inside-netns", action="store_true", help=argparse.SUPPRESS)
     add_bus_arguments(lp)
     lp.set_defaults(func=run)
@@ -54,6 +57,7 @@ def run(args) -> int:
             and netns_unavailable_reason() is None:
         argv = [sys.executable, "-m", "hil_scripts.cli", "bench", "loop", "--duration", str(args.duration),
                 "--out", str(args.out.resolve()), "--scenario", args.scenario, "--controller", args.controller,
+                "--bus-profile", args.bus_profile,
                 "--inside-netns"] + (["--no-cyclictest"] if args.no_cyclictest else []) + \
                (["--no-rt"] if args.no_rt else []) + \
                (["--tester-hz", str(args.tester_hz)] if args.tester_hz else [])
@@ -65,6 +69,7 @@ def run(args) -> int:
     ns = argparse.Namespace(**vars(args))
     ns.mode, ns.max_duration, ns.after_shift, ns.no_plots, ns.calibration = "realtime", args.duration, -1.0, True, None
     ns.nvm = None
+    ns.secoc_key = None  # a profile with SecOC: a random key for the run (cmd_run)
     tmp = None
     ns.diag = None
     if args.tester_hz:
