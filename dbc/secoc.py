@@ -142,6 +142,7 @@ class Authenticator:
         if len(key) != KEY_BYTES:
             raise ValueError(f"SecOC key: expected {KEY_BYTES} bytes, got {len(key)}")
         self._algo = algorithms.AES128(key)
+        self.mac(bytes(16))  # the first CMAC loads OpenSSL's cipher (~1.5 ms): never in a tick
 
     def mac(self, data: bytes) -> bytes:
         c = CMAC(self._algo)
