@@ -403,10 +403,13 @@ class HilRun:
             # time, and under TCG minutes). Nothing is sent before the TCU powers on: the plant
             # waits for its first command, the injector for SimTime, and the TCU for the go
             # file, created once every other node listens.
+            # The recorder runs at normal priority: it needs throughput, not latency (its 4 MB
+            # socket buffer holds the frames while it waits). At SCHED_FIFO 50 it took ~30 % of
+            # the plant's CPU, starved the tester (RR 40) there for seconds, and pushed the
+            # CPU into the kernel's RT throttling, which pauses the plant too.
             self._spawn("recorder", "hil_scripts.recorder",
                         ["--out", str(out / "trace.log"), "--counts", str(nodes / "recorder.json"),
-                         "--timestamps", "virtual" if lock else "wall", "--batch-s", "0.002", *prof,
-                         *([] if lock or a.no_rt else ["--rt"])])
+                         "--timestamps", "virtual" if lock else "wall", "--batch-s", "0.002", *prof])
             node_specs = [sp for sp in specs if sp.sender == "INJECTOR"]
             if node_specs or kill_specs:
                 self._spawn("injector", "hil_scripts.injector",
