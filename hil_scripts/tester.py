@@ -50,6 +50,10 @@ def client_config(request_timeout_s: float = 5.0) -> dict:
         "security_algo": lambda level, seed, params=None: key_for_seed(bytes(seed)),
         "dtc_snapshot_did_size": 2, "standard_version": 2013, "ignore_all_zero_dtc": True,
         "request_timeout": request_timeout_s, "p2_timeout": 1.0, "p2_star_timeout": 5.0,
+        # Keep these, not the server's P2 (50 ms) after a session change: in lockstep the TCU
+        # answers on virtual time, and a slow host (a TCG guest) takes longer than 50 ms of
+        # wall time (the guest test's writes timed out so, their answers arriving late).
+        "use_server_timing": False,
         "exception_on_negative_response": False,
     })
     return cfg
