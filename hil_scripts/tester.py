@@ -15,6 +15,7 @@ from udsoncan.connections import PythonIsoTpConnection
 
 from dbc.bus import open_bus, receive_filters
 from dbc.messages import DIAG_RESPONSE
+from dbc import udp_filter
 from dbc.node.hardening import enlarge_receive_buffer
 from tcu.diag.dids import BY_ID, BY_NAME, DIDS, Did
 from tcu.diag.dtc_memory import DTCS, j2012
@@ -71,6 +72,9 @@ def open_tester(bus_options=None, *, request_timeout_s: float = 5.0, padding: in
     # frames while a loaded machine leaves the tester no CPU.
     bus, desc = open_bus(bus_options)
     bus.set_filters(receive_filters("TESTER", receives=(DIAG_RESPONSE,)))
+    # udp_multicast: the same in the kernel, or the tester reads all 7000 frames/s in Python
+    # and on a loaded machine falls seconds behind (dbc/udp_filter.py)
+    udp_filter.attach(bus, (RESPONSE_ID,))
     enlarge_receive_buffer(bus)
     params = {"tx_padding": padding, "tx_data_min_length": 8 if padding is not None else None,
               "blocking_send": False, "rx_flowcontrol_timeout": 1000, "rx_consecutive_frame_timeout": 1000}

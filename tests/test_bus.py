@@ -222,3 +222,34 @@ def test_udp_multicast_between_two_buses_in_private_netns():
     assert out["plant_rx"][3] == pytest.approx(0.5, abs=1e-4)
     assert out["spy"] == [0xA0, 0xA1]
     assert not out["tcu_extra"] and not out["plant_extra"]
+
+
+def test_udp_kernel_filter_keeps_only_the_ids_asked_for():
+    """dbc.udp_filter: the tester's socket drops the 1 ms traffic in the kernel."""
+    import subprocess
+    import sys
+
+    from dbc import udp_filter
+    from dbc.netns import netns_command, netns_unavailable_reason
+    assert udp_filter.id_offset() == 35  # python-can's packing, as the filter knows it
+    if netns_unavailable_reason() is not None:
+        pytest.skip(f"needs a private network namespace: {netns_unavailable_reason()}")
+    code = """
+import time, can
+from dbc.bus import open_bus
+from dbc import udp_filter
+rx, _ = open_bus({"interface": "udp_multicast", "channel": "239.1.2.3", "udp_port": 45000})
+tx, _ = open_bus({"interface": "udp_multicast", "channel": "239.1.2.3", "udp_port": 45000})
+assert udp_filter.attach(rx, [0x7E9, 0x0A0])
+for aid in (0x7E9, 0x7E1, 0x0A0, 0x0A1, 0x5B0, 0x0FF, 0x7E9):
+    tx.send(can.Message(arbitration_id=aid, data=bytes(8), is_extended_id=False))
+time.sleep(0.1)
+got = []
+while (m := rx.recv(0.05)) is not None:
+    got.append(m.arbitration_id)
+rx.shutdown(); tx.shutdown()
+print(got)
+"""
+    done = subprocess.run(netns_command([sys.executable, "-c", code]), capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == str([0x7E9, 0x0A0, 0x7E9])
