@@ -29,7 +29,7 @@ from . import load_database
 from .e2e import E2EMonitor, E2EProtector, E2EStatus, data_id_of
 from .secoc import Authenticator, SecOCSender, SecOCSpec, SecOCStatus, SecOCVerifier, secoc_spec_of
 
-__all__ = ["Codec", "Decoded", "crc_signal", "counter_signal"]
+__all__ = ["Codec", "Decoded", "crc_signal", "counter_signal", "bitrate_switch_of"]
 
 
 def crc_signal(message_name: str) -> str:
@@ -105,7 +105,7 @@ class Codec:
                        for s in message.signals if s.choices}
             fields_ = tuple((n, lo, hi, choices.get(n)) for n, (lo, hi) in limits.items())
             sec = secoc_spec_of(message)
-            brs = _brs(message)
+            brs = bitrate_switch_of(message)
             spec = _Spec(message, data_id, limits, e2e, choices, fields_, frozenset(limits), sec, brs)
             if sec is not None:
                 self.secoc_verifiers[message.name] = SecOCVerifier(sec, auth)
@@ -276,7 +276,7 @@ class Codec:
         }
 
 
-def _brs(message: Message) -> bool:
+def bitrate_switch_of(message: Message) -> bool:
     """CAN FD bit-rate switch from the DBC attribute CANFD_BRS (default: on for FD frames)."""
     if not message.is_fd:
         return False

@@ -16,7 +16,7 @@ from cantools.database.can import Database
 
 from . import load_database
 
-__all__ = ["BusProfile", "PROFILES", "DEFAULT_PROFILE", "get_profile", "profile_names"]
+__all__ = ["BusProfile", "PROFILES", "DEFAULT_PROFILE", "get_profile", "profile_names", "add_profile_argument"]
 
 _HERE = Path(__file__).parent
 
@@ -75,6 +75,14 @@ DEFAULT_PROFILE = "classic-1m"
 
 def profile_names() -> tuple[str, ...]:
     return tuple(PROFILES)
+
+
+def add_profile_argument(parser, *, default: str | None = DEFAULT_PROFILE, none_means: str = "told from the input",
+                         extra_help: str = "") -> None:
+    """``--bus-profile NAME``, the same on every command (default None: `none_means`)."""
+    told = f"default {default}" if default else f"default: {none_means}"
+    parser.add_argument("--bus-profile", default=default, choices=profile_names(), metavar="NAME",
+                        help=f"message set and bus ({', '.join(profile_names())}; {told}){extra_help}")
 
 
 def get_profile(name: str | BusProfile | None = None) -> BusProfile:

@@ -23,7 +23,7 @@ import numpy as np
 from dbc.bus import add_bus_arguments
 from dbc.node.hardening import allowed_cpu
 from dbc.netns import netns_command, netns_unavailable_reason
-from dbc.profiles import DEFAULT_PROFILE, profile_names
+from dbc.profiles import add_profile_argument
 
 from .cmd_run import HilRun, choose_bus, frame_timeouts
 
@@ -42,8 +42,7 @@ def add_parser(sub):
                          "response times are printed")
     lp.add_argument("--no-netns", action="store_true")
     lp.add_argument("--no-rt", action="store_true")
-    lp.add_argument("--bus-profile", default=DEFAULT_PROFILE, choices=profile_names(), metavar="NAME",
-                    help=f"message set and bus ({', '.join(profile_names())}; default {DEFAULT_PROFILE})")
+    add_profile_argument(lp)
     lp.add_argument("--inside-netns", action="store_true", help=argparse.SUPPRESS)
     add_bus_arguments(lp)
     lp.set_defaults(func=run)

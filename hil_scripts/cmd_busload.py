@@ -6,7 +6,7 @@ import argparse
 
 from dbc import load_dbc
 from dbc.busload import BITRATES, CONTROL_LIMIT, CONTROL_LIMIT_BITRATE, bus_load
-from dbc.profiles import get_profile, profile_names
+from dbc.profiles import add_profile_argument, get_profile, profile_names
 
 DEFINITION = ("frame bits: worst-case stuffing incl. 3-bit inter-frame space (Davis et al. 2007); CAN FD: "
               "nominal-rate + data-rate bits, field by field (dbc/busload.py)")
@@ -20,8 +20,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
                     "worst-case bit stuffing, for each bus profile on its own bus (CAN FD: data phase at "
                     "its data bit rate). Exit code 1 if a profile exceeds its load limit, or, with --dbc, "
                     f"if the control set exceeds {CONTROL_LIMIT:.0%} of {CONTROL_LIMIT_BITRATE // 1000} kbit/s.")
-    p.add_argument("--bus-profile", choices=profile_names(), metavar="NAME",
-                   help=f"one profile ({', '.join(profile_names())}; default: all of them)")
+    add_profile_argument(p, default=None, none_means="all of them")
     p.add_argument("--dbc", metavar="FILE", help="any classic-CAN DBC file instead, at 500 kbit/s and 1 Mbit/s")
     p.set_defaults(func=run)
     return p

@@ -17,7 +17,7 @@ from tcu.calibration import load_calibration
 from tcu.phases import ShiftPhase
 
 from .metrics import DEFINITIONS, summarize
-from dbc.profiles import get_profile, profile_names
+from dbc.profiles import add_profile_argument, get_profile
 from dbc.secoc import load_key
 
 from .trace import detect_profile
@@ -45,9 +45,8 @@ def add_parser(sub):
                                          "friction energy (default: the shipped one)")
     p.add_argument("--out", type=Path, required=True, help="output directory")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
-    p.add_argument("--bus-profile", choices=profile_names(), metavar="NAME",
-                   help=f"the bus profile the trace was recorded on ({', '.join(profile_names())}; "
-                        "default: told from the trace)")
+    add_profile_argument(p, default=None, none_means="told from the trace",
+                         extra_help=": the one the trace was recorded on")
     p.add_argument("--secoc-key", type=Path, metavar="FILE",
                    help="SecOC key file: verify every MAC and freshness value in the trace (without it, "
                         "secured frames are E2E-checked only and the report says so)")

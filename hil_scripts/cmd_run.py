@@ -46,7 +46,7 @@ import numpy as np
 
 from dbc.bus import UDP, VCAN0, _python_can_config, add_bus_arguments, choose_udp_group, open_bus, udp_env
 from dbc.netns import netns_command, netns_unavailable_reason
-from dbc.profiles import DEFAULT_PROFILE, get_profile, profile_names
+from dbc.profiles import add_profile_argument, get_profile
 from dbc.secoc import load_key, new_key, write_key
 from plant_emulator import load_scenario
 from tcu.calibration import load_calibration
@@ -107,9 +107,7 @@ def add_run_arguments(p):
     p.add_argument("--nvm", type=Path, metavar="FILE",
                    help="the TCU's DTC memory (default: OUT/dtc_memory.json, kept from run to run as an "
                         "ECU keeps it from one ignition cycle to the next)")
-    p.add_argument("--bus-profile", default=DEFAULT_PROFILE, choices=profile_names(), metavar="NAME",
-                   help=f"message set and bus ({', '.join(profile_names())}; default {DEFAULT_PROFILE}; "
-                        "see tcu-hil busload)")
+    add_profile_argument(p, extra_help="; see tcu-hil busload")
     p.add_argument("--secoc-key", type=Path, metavar="FILE",
                    help="SecOC key file for profiles with SecOC (32 hex digits, mode 0600; default: a random "
                         "key made for this run and handed to the nodes in a private file)")
@@ -257,6 +255,7 @@ def clear_outputs(out: Path) -> None:
 class HilRun:
     def __init__(self, args, bus_argv: list[str], bus_desc: str) -> None:
         self.args, self.bus_argv, self.bus_desc = args, bus_argv, bus_desc
+        self.secoc_key: bytes | None = None  # the run's SecOC key, if its profile has SecOC
         self.out = Path(args.out)
         self.nodes = self.out / NODES_DIR
         self.work: Path | None = None  # ready/go/pid/restart files: a private temporary folder
@@ -370,11 +369,10 @@ class HilRun:
                 raise ValueError(f"--secoc-key: bus profile {prof.name} has no SecOC, expected no key")
             return []
         if self.args.secoc_key:
-            self.args.secoc_key_bytes = load_key(self.args.secoc_key)  # one clear error here, not in each node
+            self.secoc_key = load_key(self.args.secoc_key)  # one clear error here, not in each node
             return ["--secoc-key", str(Path(self.args.secoc_key).resolve())]
-        key = new_key()
-        self.args.secoc_key_bytes = key  # for the trace check in the summary; never written out
-        return ["--secoc-key", str(write_key(self.work / "secoc.key", key))]
+        self.secoc_key = new_key()  # for the trace check in the summary; never written out
+        return ["--secoc-key", str(write_key(self.work / "secoc.key", self.secoc_key))]
 
     def _execute(self) -> int:
         a, out, nodes, work = self.args, self.out, self.nodes, self.work
@@ -479,7 +477,7 @@ class HilRun:
             n, rc = next(iter(failed.items()))
             raise ProcessFailed(f"{n} failed with exit code {rc}: {self._tail(n)}")
         summary, rec = build_summary(out, a, self.bus_desc, wall, killed=sorted(self.killed),
-                                     restarted=sorted(self.restarted))
+                                     restarted=sorted(self.restarted), secoc_key=self.secoc_key)
         (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
         if not a.no_plots and rec is not None:
             from .plots import plot_shift
@@ -564,8 +562,8 @@ def sensor_to_command_us(tcu: dict, plant: dict) -> dict:
     return percentiles_us(lat, (50, 99, 99.9))
 
 
-def build_summary(out: Path, a, bus_desc: str, wall_s: float, *, killed=(), restarted=()
-                  ) -> tuple[dict, RunRecord | None]:
+def build_summary(out: Path, a, bus_desc: str, wall_s: float, *, killed=(), restarted=(),
+                  secoc_key: bytes | None = None) -> tuple[dict, RunRecord | None]:
     """The run summary. With a killed node (its npz/json never written) or a restarted plant
     (its steps count from 0 again) the per-sample metrics need both logs of one plant run: they
     are left out then (``metrics_unavailable``); `faults` and `frames` come from the trace and
@@ -629,7 +627,7 @@ def build_summary(out: Path, a, bus_desc: str, wall_s: float, *, killed=(), rest
         prof = get_profile(getattr(a, "bus_profile", None))
         summary["faults"] = faults_seen(out / "trace.log", until_tcu_end=tstats.get("end_reason") in
                                         ("shift completed", "max duration"), db=prof.database(),
-                                        secoc_key=getattr(a, "secoc_key_bytes", None))
+                                        secoc_key=secoc_key)
     except Exception as exc:  # a damaged trace must not lose the rest of the summary
         summary["faults"] = [{"kind": "trace-unreadable", "message": str(exc), "first_detected_s": None,
                               "flag": None, "recovered_s": None}]

@@ -22,8 +22,9 @@ import can
 
 from dbc.bus import add_bus_arguments, open_bus
 from dbc.e2e import data_id_of, profile2_crc
-from dbc.messages import carrier
-from dbc.profiles import DEFAULT_PROFILE, get_profile, profile_names
+from dbc.codec import bitrate_switch_of
+from dbc.messages import SAMPLE_S, carrier
+from dbc.profiles import add_profile_argument, get_profile
 from dbc.secoc import Authenticator, SecOCSender, new_key, secoc_spec_of
 from dbc.node.hardening import harden
 from dbc.node.shell import StopFlag, run_node
@@ -49,8 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ready-file", type=Path)
     p.add_argument("--rt", action="store_true", help="SCHED_FIFO 60 (realtime runs: the TCU and plant spin at 80/70)")
     p.add_argument("--debug", action="store_true")
-    p.add_argument("--bus-profile", default=DEFAULT_PROFILE, choices=profile_names(), metavar="NAME",
-                   help="the run's bus profile (the injector never has the SecOC key: it is the attacker)")
+    add_profile_argument(p, extra_help=": the run's (the injector never has the SecOC key: it is the attacker)")
     add_bus_arguments(p)
     return p
 
@@ -121,11 +121,11 @@ class _Sender:
     def _message(self, data: bytes) -> can.Message:
         m = self.msg
         return can.Message(arbitration_id=m.frame_id, data=data, is_extended_id=False, is_fd=m.is_fd,
-                           bitrate_switch=m.is_fd)
+                           bitrate_switch=bitrate_switch_of(m))
 
     def heard(self, frame: can.Message, sim_s: float | None) -> None:
         if sim_s is not None:
-            self.step = int(round(sim_s * 1000))
+            self.step = int(round(sim_s / SAMPLE_S))
         if self.msg is not None and frame.arbitration_id == self.msg.frame_id and bytes(frame.data) not in self.own \
                 and len(frame.data) > 1:
             self.last_counter = frame.data[1] & 0x0F

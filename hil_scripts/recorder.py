@@ -23,7 +23,7 @@ import can
 
 from dbc.bus import add_bus_arguments, open_bus
 from dbc.messages import carrier
-from dbc.profiles import DEFAULT_PROFILE, get_profile, profile_names
+from dbc.profiles import add_profile_argument, get_profile
 from dbc.node.hardening import enlarge_receive_buffer, harden
 from dbc.node.io import Drain
 from dbc.node.shell import StopFlag, run_node
@@ -42,7 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-s", type=float, default=0.0,
                    help="read the queue every this many seconds instead of on each frame (0: on each frame)")
     p.add_argument("--debug", action="store_true")
-    p.add_argument("--bus-profile", default=DEFAULT_PROFILE, choices=profile_names(), metavar="NAME")
+    add_profile_argument(p)
     add_bus_arguments(p)
     return p
 

@@ -257,6 +257,7 @@ def decode_trace(trace: Trace, db=None, timeout_periods: int = 3, secoc_key: byt
     db = db if db is not None else load_database()
     codec = Codec(db, timeout_periods=timeout_periods, start_s=None, secoc_key=secoc_key)
     fd_ids = {m.frame_id for m in db.messages if m.is_fd}
+    verifier_of = {codec.frame_id(n): v for n, v in codec.secoc_verifiers.items()}
     frames = trace.frames
     t0 = float(frames[0].timestamp or 0.0)
     try:
@@ -296,7 +297,8 @@ def decode_trace(trace: Trace, db=None, timeout_periods: int = 3, secoc_key: byt
         if kind is not None:
             other[kind] += 1
         elif msg.arbitration_id not in diag_ids:
-            for v in codec.secoc_verifiers.values():  # freshness is the plant's step (dbc.secoc)
+            v = verifier_of.get(msg.arbitration_id)
+            if v is not None:  # freshness is the plant's step (dbc.secoc)
                 v.expect = row - offset if last_step is not None else None
             d = codec.decode(msg.arbitration_id, bytes(msg.data), t)
             if d is None and msg.arbitration_id not in known_ids:

@@ -33,6 +33,7 @@ import can
 from .. import load_database
 from ..bus import own_ids
 from ..codec import Codec, Decoded
+from ..secoc import SecOCStatus
 
 __all__ = ["NodeIO", "FrameCounters", "Drain", "IdleWork", "recv_soon"]
 
@@ -100,7 +101,7 @@ class NodeIO:
         if d is None:
             return None
         self.counters.received[d.name] += 1
-        if d.secoc is not None and d.secoc.value != "ok":
+        if d.secoc is not None and d.secoc is not SecOCStatus.OK:
             self.counters.secoc_rejected[d.name] += 1
             self.secoc_since_status[d.name] = True
             return None
@@ -146,9 +147,6 @@ class NodeIO:
         self.counters.sent[name] += 1
         return self.codec.frame(name, signals, freshness)
 
-    def has(self, name: str) -> bool:
-        """Whether this profile's message set has message `name`."""
-        return self.codec.has(name)
 
     # --- report -------------------------------------------------------------------------
     def sync_timeouts(self) -> None:

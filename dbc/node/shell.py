@@ -23,7 +23,7 @@ from typing import Callable
 import can
 
 from ..bus import add_bus_arguments, open_bus
-from ..profiles import DEFAULT_PROFILE, get_profile, profile_names
+from ..profiles import add_profile_argument, get_profile
 from ..secoc import load_key
 from .hardening import enlarge_receive_buffer
 from .loop import format_stats
@@ -118,12 +118,11 @@ def add_node_arguments(p: argparse.ArgumentParser, *, max_duration_s: float, sta
     add_bus_arguments(p)
 
 
-def add_profile_arguments(p: argparse.ArgumentParser, key_help: str | None = None) -> None:
+def add_profile_arguments(p: argparse.ArgumentParser) -> None:
     """--bus-profile and --secoc-key (the key file: 32 hex digits, mode 0600)."""
-    p.add_argument("--bus-profile", default=DEFAULT_PROFILE, choices=profile_names(), metavar="NAME",
-                   help=f"message set and bus ({', '.join(profile_names())}; default {DEFAULT_PROFILE})")
+    add_profile_argument(p)
     p.add_argument("--secoc-key", type=Path, metavar="FILE",
-                   help=key_help or "SecOC key file (32 hex digits, mode 0600); needed by profiles with SecOC")
+                   help="SecOC key file (32 hex digits, mode 0600); needed by profiles with SecOC")
 
 
 def node_secoc_key(args) -> bytes | None:
