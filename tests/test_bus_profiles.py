@@ -171,7 +171,7 @@ def test_lockstep_in_each_profile_tracks_classic_1m(tmp_path, profile, scenario)
 
 
 @needs_netns
-@pytest.mark.parametrize("profile", ["classic-500k"])  # fd-secoc realtime: not yet reliable (issue 12 note)
+@pytest.mark.parametrize("profile", ["classic-500k", "fd-secoc"])
 def test_realtime_in_each_profile(tmp_path, profile):
     misses = []
     for attempt in range(3):
