@@ -6,6 +6,8 @@ DIR/replay.png (recorded vs replayed valve currents and their difference). A loc
 replayed with the calibration and controller it ran with gives identical commands; with
 --calibration FILE it shows how the commands would have differed (open loop: the plant
 frames stay the recorded ones). Exit code 0 when identical, 1 when the commands differ.
+The bus profile is told from the trace (or --bus-profile); an fd-secoc trace needs the run's
+--secoc-key, and then replays to the same bytes, MACs included.
 """
 from __future__ import annotations
 
@@ -13,12 +15,13 @@ import json
 from pathlib import Path
 
 
-from dbc import load_database
+from dbc.profiles import add_profile_argument, get_profile
+from dbc.secoc import load_key
 from tcu.calibration import load_calibration
 from tcu.phases import ControllerKind
 
 from .replay import replay
-from .trace import controller_of, decode_trace, read_trace
+from .trace import controller_of, decode_trace, detect_profile, read_trace
 
 CONTROLLERS = ("sf", "ofb", "ofb-int")
 
@@ -35,19 +38,29 @@ def add_parser(sub):
                    help="loop to reproduce (default: lockstep if timestamps are the plant's SimTime)")
     p.add_argument("--timeout-periods", type=int, default=3, help="E2E timeout in cycle times, as the TCU's (default 3)")
     p.add_argument("--no-plots", action="store_true")
+    add_profile_argument(p, default=None, none_means="told from the trace")
+    p.add_argument("--secoc-key", type=Path, metavar="FILE",
+                   help="the run's SecOC key file (profiles with SecOC: the TCU's MACs are made again)")
     p.set_defaults(func=run)
 
 
 def run_replay(trace_path: Path, out: Path, *, calibration=None, controller=None, mode="auto",
-               timeout_periods=3, plots=True) -> dict:
+               timeout_periods=3, plots=True, bus_profile=None, secoc_key=None) -> dict:
     cal = load_calibration(calibration)
-    db = load_database()
     trace = read_trace(trace_path)
+    profile = get_profile(bus_profile or detect_profile(trace))
+    db = profile.database()
+    key = load_key(secoc_key) if secoc_key is not None else None
+    if profile.secured and key is None:
+        raise ValueError(f"--secoc-key: trace {trace_path} is of bus profile {profile.name} (SecOC), expected "
+                         "the run's key file to replay the TCU's MACs, got none")
     if controller is None:
         controller = controller_of(decode_trace(trace, db)) or "ofb-int"
     kind = ControllerKind.parse(controller)
-    res = replay(trace, cal, kind, db, mode=mode, timeout_periods=timeout_periods)
+    res = replay(trace, cal, kind, db, mode=mode, timeout_periods=timeout_periods, profile=profile,
+                 secoc_key=key)
     rep = res.report()
+    rep["bus_profile"] = profile.name
     rep["trace"] = {"path": str(trace_path), "format": trace.format, "frames": len(trace.frames),
                     "damage": trace.damage.as_dict()}
     out.mkdir(parents=True, exist_ok=True)
@@ -91,7 +104,8 @@ def run(args) -> int:
     if args.timeout_periods < 1:
         raise ValueError(f"--timeout-periods: expected >= 1, got {args.timeout_periods}")
     rep = run_replay(args.trace, args.out, calibration=args.calibration, controller=args.controller,
-                     mode=args.mode, timeout_periods=args.timeout_periods, plots=not args.no_plots)
+                     mode=args.mode, timeout_periods=args.timeout_periods, plots=not args.no_plots,
+                     bus_profile=args.bus_profile, secoc_key=args.secoc_key)
     md = rep["max_abs_diff"]
     print(f"replay of {args.trace} ({rep['mode']}, {rep['controller']}): {rep['steps_replayed']} steps, "
           f"{rep['valve_cmd_frames_identical']}/{rep['valve_cmd_frames_compared']} TCU_ValveCmd frames identical")

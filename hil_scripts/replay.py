@@ -4,7 +4,10 @@ computes against the recorded TCU frames.
 The TCU here is the process's own node (tcu.node.TcuNode: receive path, E2E checks,
 timeouts, logic, frames); this module only feeds it the trace:
 
-* ``lockstep`` (trace with virtual timestamps = PLANT_Time.SimTime, as `tcu-hil run --mode
+Any bus profile: the node runs on the trace's message set, and with the SecOC key it makes
+the very MACs the process made (fd-secoc: byte-identical TCU_ValveCmd frames, MAC included).
+
+* ``lockstep`` (trace with virtual timestamps = SimTime, as `tcu-hil run --mode
   lockstep` records): the power-on command, then every frame not sent by the TCU into
   ``TcuNode.lockstep_steps``, and the steps it makes due, exactly as tcu.runner does. This
   reproduces the process bit for bit: replaying a lockstep trace with the calibration and
@@ -34,7 +37,7 @@ import can
 import numpy as np
 
 from dbc.bus import own_ids
-from dbc.messages import SAMPLE_S, SPEEDS, TIME, VALVE_CMD, diagnostic_ids
+from dbc.messages import SAMPLE_S, SPEEDS, VALVE_CMD, carrier, diagnostic_ids
 from tcu.calibration import Calibration
 from tcu.diag.transport import RESPONSE_ID
 from tcu.node import TcuNode
@@ -66,7 +69,7 @@ STATUS_SIGNALS = ("ShiftPhase", "CurrentGear", "TargetGear")
 
 def detect_mode(trace: Trace, db) -> str:
     """lockstep if the frame timestamps are the plant's SimTime (virtual clock), else realtime."""
-    tid = db.get_message_by_name("PLANT_Time")
+    tid = db.get_message_by_name(carrier("SimTime", db))
     for m in trace.frames[:200]:
         if m.arbitration_id == tid.frame_id and not m.is_extended_id and len(m.data) == tid.length:
             try:
@@ -166,7 +169,9 @@ class ReplayResult:
 
 
 def replay(trace: Trace, cal: Calibration, controller: ControllerKind, db, *, mode: str = "auto",
-           timeout_periods: int = 3) -> ReplayResult:
+           timeout_periods: int = 3, profile=None, secoc_key: bytes | None = None) -> ReplayResult:
+    """`db` is the message set of `profile` (default classic-1m); a profile with SecOC needs
+    the run's key."""
     if mode == "auto":
         mode = detect_mode(trace, db)
     speeds_id = db.get_message_by_name(SPEEDS).frame_id
@@ -174,14 +179,15 @@ def replay(trace: Trace, cal: Calibration, controller: ControllerKind, db, *, mo
     by_id = {m.frame_id: m for m in db.messages}
     frames = trace.frames
     n_speeds = sum(1 for m in frames if m.arbitration_id == speeds_id and not m.is_extended_id)
-    time_id = db.get_message_by_name(TIME).frame_id
+    time_id = db.get_message_by_name(carrier("SimTime", db)).frame_id
     n_steps = max(n_speeds, sum(1 for m in frames if m.arbitration_id == time_id and not m.is_extended_id))
     # a node that runs as long as the trace: no end of its own before it
     diag_ids = diagnostic_ids(db)
     has_diag = any(m.arbitration_id in diag_ids for m in frames)
     node = TcuNode(cal, controller, mode=mode, timeout_periods=timeout_periods,
                    max_duration_s=(max(n_steps, len(frames)) + 10) * SAMPLE_S, after_shift_s=-1.0,
-                   diagnostics=has_diag, diag_rng=RecordedSeeds(recorded_seeds(frames)) if has_diag else None)
+                   diagnostics=has_diag, diag_rng=RecordedSeeds(recorded_seeds(frames)) if has_diag else None,
+                   profile=profile, secoc_key=secoc_key)
     replies: list[can.Message] = []
     if mode == "lockstep":
         n = n_steps + 1  # slot 0: power-on command; slot k+1: step k

@@ -191,11 +191,17 @@ def test_fd_secoc_attacks_never_move_a_valve_and_review_verifies_with_the_key(tm
     out = tmp_path / "attacks"
     s = run(out, "--bus-profile", "fd-secoc", "--secoc-key", str(key),
             "--fault", "forge:TCU_ValveCmd@2.6s+0.2s", "--fault", "replay:TCU_ValveCmd@2.8s+0.2s",
-            "--fault", "wrongkey:TCU_ValveCmd@3.0s+0.2s")
-    injected = {i["fault"].split(":")[0]: i["frames"] for i in s["injected"]["by_injector"]}
+            "--fault", "wrongkey:TCU_ValveCmd@3.0s+0.2s", "--fault", "forge:PLANT_Speeds@3.3s+0.1s")
+    by_fault = {i["fault"]: i["frames"] for i in s["injected"]["by_injector"]}
+    speeds_forged = by_fault.pop("forge:PLANT_Speeds@3.3s+0.1s")
+    injected = {f.split(":")[0]: n for f, n in by_fault.items()}
     assert min(injected.values()) >= 30
     assert s["frames"]["TCU_ValveCmd"]["secoc_rejected"] == sum(injected.values())
     assert s["frames"]["TCU_ValveCmd"]["e2e_rejected"] == 0 and s["shift_completed"]
+    # forged speeds at the TCU: rejected, flagged in TCU_Status, and a DTC (U1300) confirmed
+    assert speeds_forged >= 15 and s["frames"]["PLANT_Speeds"]["secoc_rejected"] == speeds_forged
+    assert s["frames"]["PLANT_Speeds"]["e2e_rejected"] == 0
+    assert "U1300" in s["diagnostics"]["dtcs"] and s["diagnostics"]["dtcs"]["U1300"] & 0x08
     tcu, plant = (np.load(out / "nodes" / f"{n}.npz") for n in ("tcu", "plant"))
     sent = set(zip(np.round(tcu["valve_a_current_a"], 4), np.round(tcu["valve_b_current_a"], 4)))
     applied = set(zip(np.round(plant["cmd_a_a"], 4), np.round(plant["cmd_b_a"], 4)))
@@ -204,6 +210,7 @@ def test_fd_secoc_attacks_never_move_a_valve_and_review_verifies_with_the_key(tm
     from hil_scripts.trace import decode_trace, read_trace
     dec = decode_trace(read_trace(out / "trace.log"), FD.database())
     assert max(dec.messages["PLANT_Truth"].signals["CommandSecOCFailed"]) == 1
+    assert max(dec.messages["TCU_Status"].signals["Fault_SecOC"]) == 1
     assert key.read_text().strip() not in (out / "trace.log").read_text() + json.dumps(s)
     # review: with the key every MAC is checked (the attacks' frames fail), without it says so
     rv = subprocess.run([sys.executable, "-m", "hil_scripts.cli", "review", str(out / "trace.log"), "--out",
@@ -211,7 +218,7 @@ def test_fd_secoc_attacks_never_move_a_valve_and_review_verifies_with_the_key(tm
                         text=True, timeout=120)
     r = json.loads((tmp_path / "rv" / "summary.json").read_text())["secoc"]
     bad = sum(c["mac_errors"] + c["stale"] for c in r["by_message"].values())
-    assert r["verified"] and bad == sum(injected.values()), rv.stdout
+    assert r["verified"] and bad == sum(injected.values()) + speeds_forged, rv.stdout
     assert r["by_message"]["PLANT_Speeds"]["verified"] == s["frames"]["PLANT_Speeds"]["sent"]
     rv = subprocess.run([sys.executable, "-m", "hil_scripts.cli", "review", str(out / "trace.log"), "--out",
                          str(tmp_path / "rv2"), "--no-plots"], cwd=ROOT, capture_output=True, text=True, timeout=120)
@@ -225,3 +232,24 @@ def test_e2e_valid_forger_gets_through_in_classic_1m(tmp_path):
     run(out, "--fault", "forge:TCU_ValveCmd@2.6s+0.2s", check=False)
     plant = np.load(out / "nodes" / "plant.npz")
     assert (plant["cmd_b_a"] > 1.0 + 1e-9).sum() > 5  # forged 1.2 A applied; the TCU never sends above 1.0
+
+
+@needs_netns
+@pytest.mark.parametrize("profile", ["classic-500k", "fd-secoc"])
+def test_lockstep_trace_replays_byte_identical(tmp_path, profile):
+    """fd-secoc: given the key, the replayed TCU_ValveCmd frames equal the recorded ones, MACs
+    included; without it the replay says it needs it."""
+    key = write_key(tmp_path / "key", new_key())
+    out = tmp_path / "run"
+    run(out, "--bus-profile", profile, *(["--secoc-key", str(key)] if profile == "fd-secoc" else []))
+    from hil_scripts.cmd_replay import run_replay
+    rep = run_replay(out / "trace.log", tmp_path / "replay", plots=False,
+                     secoc_key=key if profile == "fd-secoc" else None)
+    assert rep["bus_profile"] == profile and rep["identical"]
+    assert rep["valve_cmd_frames_identical"] == rep["valve_cmd_frames_compared"] > 3000
+    if profile == "fd-secoc":
+        with pytest.raises(ValueError, match="expected the run's key file"):
+            run_replay(out / "trace.log", tmp_path / "replay2", plots=False)
+        other = write_key(tmp_path / "other", new_key())
+        rep = run_replay(out / "trace.log", tmp_path / "replay3", plots=False, secoc_key=other)
+        assert not rep["identical"]  # another key: the TCU's MACs do not verify, nothing matches

@@ -45,6 +45,8 @@ DTCS: tuple[DtcDef, ...] = (
     DtcDef(0xC40100, "powertrain_invalid", "Invalid data received from ECM/PCM A (PLANT_Powertrain frames rejected)"),
     DtcDef(0x078000, "shift_aborted", "Shift malfunction: the 1-2 upshift was aborted"),
     DtcDef(0x084000, "truth_timeout", "Transmission fluid pressure sensor A circuit (sf only: PLANT_Truth timed out)"),
+    DtcDef(0xD30000, "secoc_failed", "Message authentication failed (a PLANT_* frame failed SecOC: MAC or "
+                                     "freshness; bus profile fd-secoc)"),
 )
 
 

@@ -83,6 +83,7 @@ class Monitors:
     def __init__(self, node, memory, live: LiveData) -> None:
         self.node, self.memory, self.live = node, memory, live
         self._rejected = {SPEEDS: 0, POWERTRAIN: 0}
+        self._secoc_rejected = 0
         self._malformed = 0
         self._shift_judged = False
 
@@ -102,6 +103,9 @@ class Monitors:
         mem.report("speeds_invalid", bad_speeds, ff)
         mem.report("powertrain_timeout", nio.timed_out(POWERTRAIN, now_s), ff)
         mem.report("powertrain_invalid", self._rejected_since(POWERTRAIN), ff)
+        sec = sum(nio.counters.secoc_rejected.values())
+        mem.report("secoc_failed", sec > self._secoc_rejected, ff)  # same reaction as E2E: dropped, recorded
+        self._secoc_rejected = sec
         if self.node.kind is ControllerKind.SF:
             mem.report("truth_timeout", io.truth_timed_out, ff)
         live = self.live
