@@ -383,9 +383,9 @@ class HilRun:
         self.kills = {k.node: k for k in kill_specs if k.action == "kill"}
         self.restarts = {k.node: k for k in kill_specs if k.action == "restart"}
         fault_argv = [x for sp in specs if sp.sender in ("TCU", "PLANT") for x in ("--fault", sp.text)]
-        if fault_argv:
-            fault_argv += ["--fault-seed", str(a.fault_seed)]
         prof = ["--bus-profile", a.bus_profile]
+        if fault_argv:
+            fault_argv += ["--fault-seed", str(a.fault_seed), *prof]
         key = self.secoc_key_argv()
         t_wall = time.monotonic()
         interrupted = False

@@ -16,6 +16,8 @@ from collections import deque
 import can
 
 from dbc import load_database
+from dbc.messages import carrier
+from dbc.profiles import get_profile
 from dbc.e2e import data_id_of, profile2_crc
 from dbc.node.shell import WrappingBus
 
@@ -29,9 +31,9 @@ def fault_rng(seed: int, index: int, spec: FaultSpec) -> random.Random:
 
 
 class _WireFault:
-    def __init__(self, spec: FaultSpec, rng: random.Random) -> None:
+    def __init__(self, spec: FaultSpec, rng: random.Random, db=None) -> None:
         self.spec, self.rng = spec, rng
-        db = load_database()
+        db = db if db is not None else load_database()
         self.msg = db.get_message_by_name(spec.message)
         self.data_id = data_id_of(self.msg)
         self.done = False          # one-shot faults
@@ -98,22 +100,25 @@ class _WireFault:
             data = (data + bytearray(8))[:s.dlc]
             self._mark(t)
             self.done = s.one_shot
+        # (fd-secoc: a secured frame so altered fails its MAC at the receiver, as on a real bus)
         return [can.Message(arbitration_id=frame.arbitration_id, data=bytes(data), dlc=len(data),
-                            is_extended_id=frame.is_extended_id, is_fd=False)]
+                            is_extended_id=frame.is_extended_id, is_fd=frame.is_fd,
+                            bitrate_switch=frame.bitrate_switch)]
 
 
 class FaultBus(WrappingBus):
     """Wraps a node's bus; applies the wire faults of `node` ("PLANT"/"TCU") to sent frames."""
 
-    def __init__(self, bus: can.BusABC, specs: list[FaultSpec], node: str, seed: int = 0) -> None:
+    def __init__(self, bus: can.BusABC, specs: list[FaultSpec], node: str, seed: int = 0, db=None) -> None:
         super().__init__(bus)
         self.node = node
-        self._time_msg = load_database().get_message_by_name("PLANT_Time")
+        self.db = db = db if db is not None else load_database()  # the run's bus profile's
+        self._time_msg = db.get_message_by_name(carrier("SimTime", db))
         self.sim_s: float | None = None
         self.faults: dict[int, list[_WireFault]] = {}
         for i, s in enumerate(specs):
             if s.sender == node:
-                self.faults.setdefault(s.frame_id, []).append(_WireFault(s, fault_rng(seed, i, s)))
+                self.faults.setdefault(s.frame_id, []).append(_WireFault(s, fault_rng(seed, i, s), db))
         self.wire: dict[int, int] = {}
 
     def _clock(self, frame: can.Message) -> None:
@@ -148,18 +153,18 @@ class FaultBus(WrappingBus):
         return frame, True
 
     def injection_report(self) -> dict:
-        names = {m.frame_id: m.name for m in load_database().messages}
+        names = {m.frame_id: m.name for m in self.db.messages}
         return {"faults": [{"fault": f.spec.text, "injected": f.injected, "first_injected_s": f.first_s}
                            for fs in self.faults.values() for f in fs],
                 "on_wire": {names.get(i, f"0x{i:03X}"): n for i, n in sorted(self.wire.items())}}
 
 
-def fault_wrapper(fault_texts: list[str], seed: int = 0):
+def fault_wrapper(fault_texts: list[str], seed: int = 0, profile=None):
     """A ``wrap_bus`` for dbc.node.shell.run_node: the node's bus in a FaultBus when any of
     the faults is sent by that node, else the bus itself."""
     def wrap(bus: can.BusABC, node: str, mode: str) -> can.BusABC:
         specs = [parse_fault(t, mode) for t in fault_texts]
         if not any(s.sender == node for s in specs):
             return bus
-        return FaultBus(bus, specs, node, seed)
+        return FaultBus(bus, specs, node, seed, get_profile(profile).database())
     return wrap

@@ -12,6 +12,8 @@ import argparse
 import sys
 
 from .faultbus import fault_wrapper
+from dbc.profiles import add_profile_argument
+
 from .faults import parse_fault
 
 NODES = {"tcu": "tcu.runner", "plant-emulator": "plant_emulator.runner"}
@@ -26,6 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="with_faults", description=__doc__.splitlines()[0])
     p.add_argument("--fault", action="append", default=[], metavar="SPEC")
     p.add_argument("--fault-seed", type=int, default=0)
+    add_profile_argument(p, extra_help=": the node's (the faults' timing follows its SimTime)")
     a = p.parse_args(argv[:cut])
     node, node_argv = (argv[cut + 1:] or [""])[0], argv[cut + 2:]
     if node not in NODES:
@@ -38,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"with_faults: error: {exc}", file=sys.stderr)
         return 2
     import importlib
-    return importlib.import_module(NODES[node]).main(node_argv, wrap_bus=fault_wrapper(a.fault, a.fault_seed))
+    return importlib.import_module(NODES[node]).main(node_argv, wrap_bus=fault_wrapper(a.fault, a.fault_seed, a.bus_profile))
 
 
 if __name__ == "__main__":

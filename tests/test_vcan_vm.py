@@ -78,7 +78,12 @@ def _frames(path: Path) -> list[tuple[int, str]]:
     for line in path.read_text().splitlines():
         m = re.match(r"\(\s*[\d.]+\)\s+\S+\s+([0-9A-Fa-f]+)#(\S*)", line)
         if m:
-            out.append((int(m[1], 16), m[2].split()[0].upper() if m[2] else ""))
+            p = m[2].split()[0].upper() if m[2] else ""
+            if p.startswith("#") and len(p) > 1:
+                # CAN FD: "##<flags><data>"; candump sets CANFD_FDF (0x4) in the flags, which
+                # python-can's writer leaves out: compare BRS and ESI only
+                p = f"#{int(p[1], 16) & ~0x4:X}{p[2:]}"
+            out.append((int(m[1], 16), p))
     return out
 
 
@@ -181,12 +186,14 @@ def _fast_scenario(path: Path) -> Path:
 
 
 def test_tcu_hil_run_on_vcan0_in_guest_candump_equals_trace(vm_ready, tmp_path):
-    """The check (review figures use PLANT_Time.SimTime, so candump's wall-clock
-    timestamps do not matter for the shift figures): in the guest, `tcu-hil run --interface socketcan --channel vcan0
-    --mode lockstep` completes while can-utils' candump -L records the same run beside the
-    project's recorder; candump's frames == trace.log's frames, and (with `tcu-hil review`)
-    both traces review to the same figures. The same run carries the diagnostic exchange
-    (one boot for both: TCG minutes): see check_diagnostics."""
+    """The check (review figures use SimTime, so candump's wall-clock timestamps do not
+    matter for the shift figures): in the guest, on its FD-capable vcan0 (MTU 72), `tcu-hil
+    run --interface socketcan --channel vcan0 --mode lockstep --bus-profile fd-secoc`
+    completes while can-utils' candump -L records the same run beside the project's
+    recorder; candump's frames == trace.log's frames (CAN FD, MACs included), log2asc
+    converts the capture, and (with `tcu-hil review --secoc-key`) both traces review to the
+    same figures with every MAC verified. The same run carries the diagnostic exchange
+    (classic frames on the FD bus; one boot for both: TCG minutes): see check_diagnostics."""
     _need_candump()
     res = tmp_path / "res"
     scen = tmp_path / "fast.toml"
@@ -195,6 +202,8 @@ def test_tcu_hil_run_on_vcan0_in_guest_candump_equals_trace(vm_ready, tmp_path):
     cal = _fast_calibration(tmp_path / "fast_cal.toml")
     diag = tmp_path / "diag.txt"
     diag.write_text(DIAG_SCRIPT)
+    from dbc.secoc import new_key, write_key
+    key = write_key(tmp_path / "secoc.key", new_key())
     tcu_hil = PY.parent / "tcu-hil"
     script = tmp_path / "guest.sh"
     script.write_text(
@@ -214,11 +223,12 @@ def test_tcu_hil_run_on_vcan0_in_guest_candump_equals_trace(vm_ready, tmp_path):
             sleep 0.5
             {tcu_hil} run --interface socketcan --channel vcan0 --mode lockstep --no-plots \\
                 --scenario {scen} --calibration {cal} --after-shift 0.05 --out "$R/run" \\
-                --fault stop:PLANT_Speeds@0.1s+30ms --diag {diag}
+                --fault stop:PLANT_Speeds@0.1s+30ms --diag {diag} --bus-profile fd-secoc --secoc-key {key}
             rc=$?
             t2=$(up)
             sleep 0.5
             kill $CD
+            log2asc -I "$R/candump.log" -O "$R/candump.asc" vcan0
             echo "{{\\"warm_s\\": $(awk -v a=$t0 -v b=$t1 'BEGIN{{print b-a}}'), \\"run_s\\": $(awk -v a=$t1 -v b=$t2 'BEGIN{{print b-a}}')}}" > "$R/times.json"
             exit $rc
             """
@@ -242,14 +252,24 @@ def test_tcu_hil_run_on_vcan0_in_guest_candump_equals_trace(vm_ready, tmp_path):
     diag_ids = {0x7DF, 0x7E1, 0x7E9}
     assert len(theirs) == len(ours)
     assert [f for f in theirs if f[0] not in diag_ids] == [f for f in ours if f[0] not in diag_ids]
+    assert sum(p.startswith("#") for _, p in ours) > 1000  # CAN FD frames (candump's "##")
+    assert sum(r.get("secoc_rejected", 0) + r.get("e2e_rejected", 0) for n, r in summary["frames"].items()
+               if not n.startswith("_")) == 0
+    # log2asc converted the capture: python-can reads every frame of it back, FD ones as FD
+    import can
+    asc = list(can.ASCReader(str(res / "candump.asc")))
+    assert len(asc) == len(theirs) and sum(m.is_fd for m in asc) == sum(p.startswith("#") for _, p in theirs)
 
     figures = {}
     for name, trace in (("trace", res / "run" / "trace.log"), ("candump", res / "candump.log")):
         out = tmp_path / f"review-{name}"
-        r = subprocess.run([str(tcu_hil), "review", str(trace), "--out", str(out), "--no-plots"],
-                           capture_output=True, text=True, timeout=300)
+        r = subprocess.run([str(tcu_hil), "review", str(trace), "--out", str(out), "--no-plots",
+                            "--secoc-key", str(key)], capture_output=True, text=True, timeout=300)
         assert r.returncode == 0, r.stdout + r.stderr
         figures[name] = json.loads((out / "summary.json").read_text())
+        sec = figures[name]["secoc"]
+        assert figures[name]["trace"]["bus_profile"] == "fd-secoc" and sec["verified"]
+        assert all(c["mac_errors"] == c["stale"] == 0 and c["verified"] > 0 for c in sec["by_message"].values())
     a, b = figures["trace"], figures["candump"]
     assert len(a["shifts"]) == len(b["shifts"]) >= 1
     for sa, sb in zip(a["shifts"], b["shifts"]):
