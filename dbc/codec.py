@@ -19,6 +19,7 @@ Robustness rules for the 1 ms loop:
 from __future__ import annotations
 
 from collections import Counter
+from time import perf_counter_ns
 from dataclasses import dataclass, field
 from typing import Any, Mapping, NamedTuple
 
@@ -84,6 +85,8 @@ class Codec:
         self.secoc_verifiers: dict[str, SecOCVerifier] = {}
         auth = Authenticator(secoc_key) if secoc_key is not None else None
         self.has_key = auth is not None
+        self._auth = auth
+        self.spent_ns = 0  # time in encode() and decode(), SecOC included (bench loop's codec part)
         self.decode_choices = decode_choices
         self.unknown_frames = 0
         self.malformed_frames = 0
@@ -137,9 +140,21 @@ class Codec:
         self.message(name)  # the error naming the known messages
         return self._specs[name].secoc is not None
 
+    @property
+    def secoc_spent_ns(self) -> int:
+        """Time spent securing and verifying SecOC PDUs under this codec's key (0 without one)."""
+        return self._auth.spent_ns if self._auth is not None else 0
+
     def encode(self, name: str, signals: Mapping[str, Any], freshness: int | None = None) -> bytes:
         """Payload for message `name` from physical values; E2E counter and CRC filled in;
         SecOC (a secured message): freshness value `freshness`, MAC under the codec's key."""
+        t0 = perf_counter_ns()
+        try:
+            return self._encode(name, signals, freshness)
+        finally:
+            self.spent_ns += perf_counter_ns() - t0
+
+    def _encode(self, name: str, signals: Mapping[str, Any], freshness: int | None) -> bytes:
         spec = self._specs.get(name)
         if spec is None:
             self.message(name)  # the error naming the known messages
@@ -216,6 +231,13 @@ class Codec:
     # --- decode -------------------------------------------------------------------------
     def decode(self, arbitration_id: int, data: bytes, now_s: float) -> Decoded | None:
         """Decode one received 11-bit frame at time now_s; None if unknown or malformed."""
+        t0 = perf_counter_ns()
+        try:
+            return self._decode(arbitration_id, data, now_s)
+        finally:
+            self.spent_ns += perf_counter_ns() - t0
+
+    def _decode(self, arbitration_id: int, data: bytes, now_s: float) -> Decoded | None:
         spec = self._by_id.get(arbitration_id)
         if spec is None:
             self.unknown_frames += 1

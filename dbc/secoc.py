@@ -33,9 +33,10 @@ import secrets
 import stat
 from dataclasses import dataclass
 from pathlib import Path
+from time import perf_counter_ns
 
 from cantools.database.can import Message
-from cryptography.hazmat.primitives.ciphers import algorithms
+from cryptography.hazmat.primitives.ciphers import Cipher, algorithms, modes
 from cryptography.hazmat.primitives.cmac import CMAC
 
 KEY_BYTES = 16
@@ -135,27 +136,75 @@ def load_key(path: str | os.PathLike) -> bytes:
     return key
 
 
+def _double(x: int) -> int:
+    """Multiplication by x in GF(2^128), for CMAC's subkeys (RFC 4493, 2.3)."""
+    x <<= 1
+    return (x ^ 0x87) & _MASK128 if x >> 128 else x
+
+
+_MASK128 = (1 << 128) - 1
+
+
 class Authenticator:
-    """AES-128-CMAC under one key (cryptography's CMAC; the key object is made once)."""
+    """AES-128-CMAC under one key, from cryptography's AES and CMAC.
+
+    A message shorter than a block (every PDU here: data ID, payload and freshness value come
+    to 14 bytes) is CMAC's one-block case: AES of the padded block XOR the subkey K2 (RFC 4493,
+    2.4), one call to an AES-ECB encryptor. The CMAC object's copy/update/finalize cost three
+    calls: in the 1 ms loop, after its system calls, ~8 us a MAC against ~3 us. Longer
+    messages go through cryptography's CMAC; the tests hold both to it for every length."""
 
     def __init__(self, key: bytes) -> None:
         if len(key) != KEY_BYTES:
             raise ValueError(f"SecOC key: expected {KEY_BYTES} bytes, got {len(key)}")
-        self._algo = algorithms.AES128(key)
-        self.mac(bytes(16))  # the first CMAC loads OpenSSL's cipher (~1.5 ms): never in a tick
+        # Keyed once (the key schedule); made here, the first use also loads OpenSSL's cipher
+        # (~1.5 ms): never in a tick.
+        self._keyed = CMAC(algorithms.AES128(key))
+        self._ecb = Cipher(algorithms.AES128(key), modes.ECB()).encryptor()
+        k1 = _double(int.from_bytes(self._ecb.update(bytes(16)), "big"))
+        self._k1, self._k2 = k1, _double(k1)
+        self.mac(bytes(16))
+        self.mac(bytes(8))
+        self.spent_ns = 0  # time in secure() and verify() under this key (bench loop's SecOC part)
 
     def mac(self, data: bytes) -> bytes:
-        c = CMAC(self._algo)
+        n = len(data)
+        if n < 16:
+            return self.one_block(data + b"\x80" + bytes(15 - n))
+        if n == 16:
+            return self._ecb.update((int.from_bytes(data, "big") ^ self._k1).to_bytes(16, "big"))
+        c = self._keyed.copy()
         c.update(data)
         return c.finalize()
+
+    def one_block(self, padded: bytes) -> bytes:
+        """CMAC of a message shorter than a block, given it padded (10*) to 16 bytes."""
+        return self._ecb.update((int.from_bytes(padded, "big") ^ self._k2).to_bytes(16, "big"))
 
     def __repr__(self) -> str:  # never the key
         return "Authenticator(AES-128-CMAC)"
 
 
-def _auth_data(spec: SecOCSpec, payload: bytes, fv: int) -> bytes:
-    return spec.data_id.to_bytes(2, "big") + payload[:spec.payload_length] + \
-        (fv & ((1 << spec.freshness_bits) - 1)).to_bytes(spec.freshness_bits // 8, "big")
+class _PduMac:
+    """The truncated MAC of one PDU: over data ID, payload and the full freshness value
+    (what cantools' apply_authenticator computes); the constant parts made once."""
+
+    def __init__(self, spec: SecOCSpec, auth: Authenticator) -> None:
+        self._auth = auth
+        self._prefix = spec.data_id.to_bytes(2, "big")
+        self._fv_mask = (1 << spec.freshness_bits) - 1
+        self._fv_len = spec.freshness_bits // 8
+        self._mac_len = spec.auth_tx_bits // 8
+        n = 2 + spec.payload_length + self._fv_len
+        self._pad = b"\x80" + bytes(15 - n) if n < 16 else None  # CMAC's one-block case
+        self._ecb, self._k2 = auth._ecb, auth._k2
+
+    def __call__(self, payload: bytes, fv: int) -> bytes:
+        m = self._prefix + payload + (fv & self._fv_mask).to_bytes(self._fv_len, "big")
+        if self._pad is not None:  # Authenticator.one_block, written out (this runs every ms)
+            return self._ecb.update((int.from_bytes(m + self._pad, "big") ^ self._k2).to_bytes(16, "big"))[
+                :self._mac_len]
+        return self._auth.mac(m)[:self._mac_len]
 
 
 class SecOCSender:
@@ -163,18 +212,20 @@ class SecOCSender:
 
     def __init__(self, spec: SecOCSpec, auth: Authenticator) -> None:
         self.spec, self.auth = spec, auth
+        self._mac = _PduMac(spec, auth)
         self._fv_bytes = spec.freshness_tx_bits // 8
-        self._mac_bytes = spec.auth_tx_bits // 8
+        self._tx_mask = (1 << spec.freshness_tx_bits) - 1
         self.last_fv: int | None = None
 
     def secure(self, payload: bytes, fv: int) -> bytes:
+        t0 = perf_counter_ns()
         s = self.spec
         if len(payload) != s.payload_length:
             raise ValueError(f"SecOC {s.name}: expected a {s.payload_length}-byte payload, got {len(payload)}")
-        mac = self.auth.mac(_auth_data(s, payload, fv))
+        out = payload + (fv & self._tx_mask).to_bytes(self._fv_bytes, "big") + self._mac(payload, fv)
         self.last_fv = fv
-        return payload + (fv & ((1 << s.freshness_tx_bits) - 1)).to_bytes(self._fv_bytes, "big") + \
-            mac[:self._mac_bytes]
+        self.auth.spent_ns += perf_counter_ns() - t0
+        return out
 
 
 class SecOCVerifier:
@@ -183,6 +234,7 @@ class SecOCVerifier:
 
     def __init__(self, spec: SecOCSpec, auth: Authenticator | None, step_s: float = 0.001) -> None:
         self.spec, self.auth, self.step_s = spec, auth, step_s
+        self._mac = _PduMac(spec, auth) if auth is not None else None
         self.last_fv: int | None = None
         self.last_s: float | None = None
         self.expect: int | None = None   # set by the node before verify (the plant's own step)
@@ -200,13 +252,19 @@ class SecOCVerifier:
             d -= mod
         return around + d
 
-    def candidates(self, wire: int, now_s: float) -> list[int]:
-        out = []
+    def _primary(self, wire: int, now_s: float) -> int | None:
+        """The value the frame should carry: around ``expect``, or the last accepted value
+        moved on by the time since it came."""
         if self.expect is not None:
-            out.append(self._nearest(self.expect, wire))
-        elif self.last_fv is not None:
+            return self._nearest(self.expect, wire)
+        if self.last_fv is not None:
             ahead = int(round((now_s - self.last_s) / self.step_s)) if self.last_s is not None else 0
-            out.append(self._nearest(self.last_fv + max(ahead, 1), wire))
+            return self._nearest(self.last_fv + max(ahead, 1), wire)
+        return None
+
+    def candidates(self, wire: int, now_s: float) -> list[int]:
+        first = self._primary(wire, now_s)
+        out = [] if first is None else [first]
         if self.last_fv is None or self.in_a_row >= RESYNC_AFTER:
             base = self.hint if self.hint is not None else (self.last_fv if self.last_fv is not None else 0)
             epoch = base >> EPOCH_SHIFT
@@ -217,24 +275,61 @@ class SecOCVerifier:
 
     def verify(self, data: bytes, now_s: float) -> tuple[SecOCStatus, int | None]:
         """(verdict, the full freshness value if accepted). Only OK frames may be used."""
-        c = self.counts
-        if self.auth is None:
+        t0 = perf_counter_ns()
+        c, auth, last = self.counts, self.auth, self.last_fv
+        if auth is None:
             c["no_key"] += 1
             return SecOCStatus.NO_KEY, None
-        wire = int.from_bytes(data[self._p:self._fv_end], "big")
-        mac = bytes(data[self._fv_end:])
-        payload = bytes(data[:self._p])
+        if last is not None and self.in_a_row < RESYNC_AFTER:
+            # In sync, every frame but the few after a start or an attack: one candidate, one
+            # MAC. Written out flat (what _verify does in this case): this runs every ms, and
+            # in the loop each call costs ~1 us.
+            p, e, mod = self._p, self._fv_end, self._tx + 1
+            around = self.expect
+            if around is None:
+                around = last + max(int(round((now_s - self.last_s) / self.step_s)), 1)
+            d = (int.from_bytes(data[p:e], "big") - around) % mod
+            fv = around + (d - mod if d >= mod >> 1 else d)
+            if fv > last and self._mac(data[:p], fv) == data[e:]:
+                self.last_fv, self.last_s = fv, now_s
+                c["verified"] += 1
+                auth.spent_ns += perf_counter_ns() - t0
+                return SecOCStatus.OK, fv
+        try:
+            return self._verify(data, now_s, c)
+        finally:
+            auth.spent_ns += perf_counter_ns() - t0
+
+    def _verify(self, data: bytes, now_s: float, c: dict) -> tuple[SecOCStatus, int | None]:
+        p, e = self._p, self._fv_end
+        wire = int.from_bytes(data[p:e], "big")
+        mac, payload = data[e:], data[:p]
+        last = self.last_fv
+        if last is not None and self.in_a_row < RESYNC_AFTER:
+            # in sync (every frame but the first few after a start or an attack): one MAC
+            fv = self._primary(wire, now_s)
+            if fv <= last:
+                return self._reject(c, stale=True)
+            if self._mac(payload, fv) == mac:
+                return self._accept(c, fv, now_s, resync=False)
+            return self._reject(c, stale=False)
         stale = False
         for i, fv in enumerate(self.candidates(wire, now_s)):
-            if self.last_fv is not None and fv <= self.last_fv:
+            if last is not None and fv <= last:
                 stale = True
                 continue
-            if self.auth.mac(_auth_data(self.spec, payload, fv))[:len(mac)] == mac:
-                if i > 0:
-                    c["resyncs"] += 1
-                self.last_fv, self.last_s, self.in_a_row = fv, now_s, 0
-                c["verified"] += 1
-                return SecOCStatus.OK, fv
+            if self._mac(payload, fv) == mac:
+                return self._accept(c, fv, now_s, resync=i > 0)
+        return self._reject(c, stale)
+
+    def _accept(self, c: dict, fv: int, now_s: float, resync: bool) -> tuple[SecOCStatus, int]:
+        if resync:
+            c["resyncs"] += 1
+        self.last_fv, self.last_s, self.in_a_row = fv, now_s, 0
+        c["verified"] += 1
+        return SecOCStatus.OK, fv
+
+    def _reject(self, c: dict, stale: bool) -> tuple[SecOCStatus, None]:
         self.in_a_row += 1
         if stale:
             c["stale"] += 1

@@ -165,17 +165,22 @@ def report(loop: dict, cyc: dict | None) -> dict:
     elif cyc:
         print(f"  cyclictest: {cyc['error']}")
     plant = loop.get("plant") or {}
-    for name, lp, parts in (("TCU", loop, ("rx", "logic", "tx", "log", "idle", "busy")),
-                            ("plant", plant, ("rx", "model", "tx", "log", "idle", "busy"))):
+    within = ("codec", "secoc_tick", "secoc")
+    for name, lp, parts in (("TCU", loop, ("rx", "logic", "tx", "log", "idle", "busy") + within),
+                            ("plant", plant, ("rx", "model", "tx", "log", "idle", "busy") + within)):
         cp, bd = lp.get("compute_us") or {}, lp.get("breakdown_us") or {}
         print(f"  {name + ' compute per tick [us]':30s} p50 {_f(cp.get('p50'))} p99 {_f(cp.get('p99'))} "
               f"max {_f(cp.get('max'))}   overruns {lp.get('overruns')} of {lp.get('ticks')} ticks, "
               f"skipped {lp.get('skipped_deadlines')}")
         for part in parts:
+            if part in within and part not in bd:
+                continue  # no SecOC in this profile
             d = bd.get(part) or {}
             label = {"rx": "receive + decode", "logic": "logic", "model": "model", "tx": "encode + send",
                      "log": "logging", "idle": "(idle time: receive, review)",
-                     "busy": "(busy per ms: tick + idle)"}[part]
+                     "busy": "(busy per ms: tick + idle)",
+                     "codec": "(of which codec, per ms)", "secoc_tick": "(of which SecOC, in the tick)",
+                     "secoc": "(of which SecOC, per ms)"}[part]
             print(f"    {label:28s} p50 {_f(d.get('p50'))} p99 {_f(d.get('p99'))} max {_f(d.get('max'))}")
     sc = loop.get("sensor_to_command_us", {}) or {}
     print(f"  sensor->command [us]     p50 {_f(sc.get('p50'))} p99 {_f(sc.get('p99'))} max {_f(sc.get('max'))}")

@@ -45,10 +45,11 @@ PROG = "plant-emulator"
 # lockstep: the TCU answers within a step; poll this long before blocking (dbc.node.io.recv_soon)
 LOCKSTEP_SPIN_S = 0.002
 LOG_COLUMNS = ("step", "wall_s", "cmd_a_a", "cmd_b_a", "deenergized") + core.OUTPUT_FIELDS + (
-    "rx_us", "model_us", "tx_us", "log_us", "idle_us", "late_us")
+    "rx_us", "model_us", "tx_us", "log_us", "idle_us", "late_us", "codec_us", "secoc_us", "secoc_tick_us")
 _N0 = 5  # the outputs' first column in the log
-_RX, _MODEL, _TX, _LOG, _IDLE, _LATE = (LOG_COLUMNS.index(c) for c in ("rx_us", "model_us", "tx_us", "log_us",
-                                                                        "idle_us", "late_us"))
+_RX, _MODEL, _TX, _LOG, _IDLE, _LATE, _CODEC, _SECOC, _SECOC_TICK = (
+    LOG_COLUMNS.index(c) for c in ("rx_us", "model_us", "tx_us", "log_us", "idle_us", "late_us", "codec_us",
+                                   "secoc_us", "secoc_tick_us"))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -210,10 +211,12 @@ class PlantProcess:
 
         drain = Drain(bus)
         idle = IdleWork(bus, drain, receive_now)  # and this step's frames after PLANT_Speeds
+        codec = io.io.codec
+        codec_ns, secoc_ns = codec.spent_ns, codec.secoc_spent_ns  # per ms: since the last row
 
         while not self.flag.stop and step < self.n_max:
             k = loop.wait(idle, drain.fd)
-            t0 = pc()
+            t0, secoc_t0 = pc(), codec.secoc_spent_ns
             idle.flush()  # what the idle time had no room for (rare)
             tf = pc()
             # commands arrive between ticks (idle); take what came since the last look
@@ -231,7 +234,7 @@ class PlantProcess:
             plant.step_raw(applied.valve_a_current_a, applied.valve_b_current_a, SAMPLE_S)
             step += 1
             io.expect_step(step)
-            t4 = pc()
+            t4, secoc_t1 = pc(), codec.secoc_spent_ns
             r = self._row
             r[_RX] = (t1 - tf) / 1e3
             r[_MODEL] = ((t2 - t1) + (t4 - t3)) / 1e3
@@ -239,6 +242,10 @@ class PlantProcess:
             r[_LOG] = (pc() - t4) / 1e3
             r[_IDLE] = loop.idle_ns / 1e3
             r[_LATE] = loop.late_ns / 1e3
+            r[_CODEC] = (codec.spent_ns - codec_ns) / 1e3
+            r[_SECOC] = (codec.secoc_spent_ns - secoc_ns) / 1e3
+            r[_SECOC_TICK] = (secoc_t1 - secoc_t0) / 1e3
+            codec_ns, secoc_ns = codec.spent_ns, codec.secoc_spent_ns
             loop.done()
         idle.flush()  # the last step's frames: every step complete on the wire
         self.end_reason = f"signal {self.flag.signal}" if self.flag.stop else "max duration"
@@ -259,7 +266,7 @@ class PlantProcess:
 
 def breakdown(log: TickLog) -> dict:
     """Where the ticks' time went (see dbc.node.ticklog.breakdown_us)."""
-    return breakdown_us(log, ("rx", "model", "tx", "log"))
+    return breakdown_us(log, ("rx", "model", "tx", "log"), within=("codec", "secoc", "secoc_tick"))
 
 
 def main(argv: list[str] | None = None, wrap_bus=None) -> int:

@@ -37,7 +37,8 @@ _O = core.O
 LOG_COLUMNS = ("t_s", "sample_step", "cmd_wall_s", "valve_a_current_a", "valve_b_current_a", "phase", "gear",
                "target_gear", "slip_ref_rad_s", "slip_error_rad_s", "pressure_b_est_kpa", "pressure_b_des_kpa",
                "integral_state", "speeds_valid", "in_slip_rad_s", "in_turbine_speed_rad_s",
-               "rx_us", "logic_us", "tx_us", "log_us", "idle_us", "late_us")
+               "rx_us", "logic_us", "tx_us", "log_us", "idle_us", "late_us", "codec_us", "secoc_us",
+               "secoc_tick_us")
 _OUT_TO_LOG = np.array([(LOG_COLUMNS.index(c), getattr(_O, f)) for c, f in (
     ("valve_a_current_a", "valve_a_current_a"), ("valve_b_current_a", "valve_b_current_a"),
     ("phase", "shift_phase"), ("gear", "current_gear"), ("target_gear", "target_gear"),
@@ -205,5 +206,5 @@ class TcuNode:
 
 def breakdown_us(log: TickLog) -> dict:
     """Where the ticks' time went (see dbc.node.ticklog.breakdown_us)."""
-    return _breakdown_us(log, ("rx", "logic", "tx", "log"))
+    return _breakdown_us(log, ("rx", "logic", "tx", "log"), within=("codec", "secoc", "secoc_tick"))
 

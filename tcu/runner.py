@@ -167,6 +167,8 @@ class TcuProcess:
             node.receive(f, clock.now(mono()))
 
         drain = Drain(bus)
+        codec = node.io.io.codec
+        codec_ns, secoc_ns = codec.spent_ns, codec.secoc_spent_ns  # per ms: since the last row
         # The tick sends the command; this step's review frames (TCU_Debug, TCU_Status) go
         # out in the idle time right after it, so that they never delay the command or the
         # next tick.
@@ -179,7 +181,7 @@ class TcuProcess:
             k = loop.wait(idle, drain.fd)
             now = clock.now(mono())  # what is left in the queue, and the timeouts, judged now
             woke_wall = time.time()
-            t0 = pc()
+            t0, secoc_t0 = pc(), codec.secoc_spent_ns
             idle.flush()  # what the idle time had no room for (rare): before this step's
             tf = pc()
             drain(lambda f: node.receive(f, now))
@@ -222,13 +224,17 @@ class TcuProcess:
                 node.note("cmd_wall_s", time.time())
                 if io.status_due(k):
                     self._tmax_ns = 0  # LoopTimeMax: the longest tick since the last TCU_Status
-            t3 = pc()
+            t3, secoc_t1 = pc(), codec.secoc_spent_ns
             node.note("rx_us", (t1 - tf) / 1e3)
             node.note("idle_us", loop.idle_ns / 1e3)
             node.note("late_us", loop.late_ns / 1e3)
             node.note("logic_us", (t2 - t1) / 1e3)
             node.note("tx_us", ((t3 - t2) + (tf - t0)) / 1e3)
             node.note("log_us", (pc() - t3) / 1e3)
+            node.note("codec_us", (codec.spent_ns - codec_ns) / 1e3)
+            node.note("secoc_us", (codec.secoc_spent_ns - secoc_ns) / 1e3)
+            node.note("secoc_tick_us", (secoc_t1 - secoc_t0) / 1e3)
+            codec_ns, secoc_ns = codec.spent_ns, codec.secoc_spent_ns
             self._tmax_ns = max(self._tmax_ns, loop.done())
             if not going:
                 break

@@ -16,6 +16,8 @@ import numpy as np
 import pytest
 from cantools.autosar.secoc import apply_authenticator
 from cantools.database.can.formats.arxml.message_specifics import AutosarMessageSpecifics
+from cryptography.hazmat.primitives.ciphers import algorithms
+from cryptography.hazmat.primitives.cmac import CMAC
 
 from dbc.busload import bus_load
 from dbc.codec import Codec
@@ -86,8 +88,29 @@ def test_mac_layout_equals_cantools_helper():
         m2.autosar = AutosarMessageSpecifics()
         m2.autosar._secoc = cantools_properties(spec)
         ref = apply_authenticator(payload + bytes(spec.trailer_bytes), m2,
-                                  lambda _m, data, _fv: auth.mac(data), 0x012345)
+                                  lambda _m, data, _fv: _library_cmac(key, data), 0x012345)
         assert SecOCSender(spec, auth).secure(payload, 0x012345) == bytes(ref), m.name
+
+
+def _library_cmac(key: bytes, data: bytes) -> bytes:
+    c = CMAC(algorithms.AES128(key))
+    c.update(data)
+    return c.finalize()
+
+
+def test_cmac_equals_the_library_and_rfc_4493():
+    """Authenticator's one-block CMAC (AES-ECB and the subkeys) against cryptography's CMAC for
+    every length up to 40 bytes, and RFC 4493's examples 1 and 2 (0 and 16 bytes)."""
+    rfc = Authenticator(bytes.fromhex("2b7e151628aed2a6abf7158809cf4f3c"))
+    assert rfc.mac(b"").hex() == "bb1d6929e95937287fa37d129b756746"
+    assert rfc.mac(bytes.fromhex("6bc1bee22e409f96e93d7e117393172a")).hex() == "070a16b46b4d4144f79bdd9dd04a287c"
+    rng = np.random.default_rng(4493)
+    for _ in range(50):
+        key = rng.bytes(16)
+        auth = Authenticator(key)
+        for n in range(41):
+            data = rng.bytes(n)
+            assert auth.mac(data) == _library_cmac(key, data), n
 
 
 def _speeds(codec, fv):
@@ -180,9 +203,18 @@ def test_realtime_in_each_profile(tmp_path, profile):
         ok = s["shift_completed"] and not timeouts and rejections(s) == 0 and \
             abs(s["max_abs_slip_error_rad_s"] - reference("nominal")) <= 0.5
         if ok:
-            return
+            break
         misses.append((s["shift_completed"], timeouts, rejections(s), s["max_abs_slip_error_rad_s"]))
-    pytest.fail(f"realtime {profile}: three misses: {misses}")
+    else:
+        pytest.fail(f"realtime {profile}: three misses: {misses}")
+    # bench loop's SecOC part: measured in both nodes where the profile has SecOC (each secures
+    # or verifies a PDU every ms), a share of the codec's time; none in a classic profile
+    for node in (s["loop"], s["loop"]["plant"]):
+        bd = node["breakdown_us"]
+        if get_profile(profile).secured:
+            assert 0 < bd["secoc_tick"]["p50"] <= bd["secoc"]["p50"] < bd["codec"]["p50"], bd
+        else:
+            assert "secoc" not in bd and "secoc_tick" not in bd and bd["codec"]["p50"] > 0, bd
 
 
 @needs_netns

@@ -189,5 +189,6 @@ def test_realtime_completes_shift(tmp_path, scenario):
     _check_frames(s, out)
     lp = s["loop"]
     assert lp["ticks"] > 1000 and lp["wake_lateness_us"]["p50"] is not None
-    assert set(lp["breakdown_us"]) == {"rx", "logic", "tx", "log", "idle", "busy"}
-    assert set(lp["plant"]["breakdown_us"]) == {"rx", "model", "tx", "log", "idle", "busy"}
+    # the codec's share is reported (not added to busy); no SecOC part in classic-1m
+    assert set(lp["breakdown_us"]) == {"rx", "logic", "tx", "log", "idle", "busy", "codec"}
+    assert set(lp["plant"]["breakdown_us"]) == {"rx", "model", "tx", "log", "idle", "busy", "codec"}

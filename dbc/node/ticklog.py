@@ -39,13 +39,16 @@ class TickLog:
         np.savez(path, **{c: self.data[:self.n, j] for j, c in enumerate(self.columns)})
 
 
-def breakdown_us(log: TickLog, parts: tuple[str, ...]) -> dict:
+def breakdown_us(log: TickLog, parts: tuple[str, ...], within: tuple[str, ...] = ()) -> dict:
     """Where a node's time went, from its log's ``<part>_us`` columns: p50/p99/max per part
     (µs), plus ``busy``: the tick's parts and the idle-time work (``idle_us``) together, what
-    the node took of each millisecond."""
+    the node took of each millisecond. ``within``: figures that are part of those (the codec,
+    SecOC), reported alike but not added to ``busy``; one left out where the column is all 0."""
     out = {}
     cols = {p: log.column(p + "_us") for p in parts + ("idle",) if p + "_us" in log.index}
-    for part, v in cols.items():
+    inner = {p: log.column(p + "_us") for p in within if p + "_us" in log.index}
+    inner = {p: v for p, v in inner.items() if np.nanmax(v, initial=0.0) > 0}
+    for part, v in (cols | inner).items():
         v = v[np.isfinite(v)]
         if len(v):
             out[part] = {"p50": round(float(np.percentile(v, 50)), 1),
