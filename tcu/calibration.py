@@ -107,18 +107,23 @@ class SlipControllerCal:
     # guard's and of the adaptation's are the output of `tcu-hil tune` (default.toml's
     # header has the command; docs/tuning/tune.md the search).
     kappa1_per_s: float = 29.2
-    kappa2_per_s: float = 258.0
+    kappa2_per_s: float = 330.0
     h_per_s2: float = 561.0
     # sf and ofb have no integral: with kappa1 = 28 alone they cannot hold the slip against
     # the feedforward mismatch (sf light ended its inertia phase at 0.32 s), so they run a
     # higher proportional gain (the paper's 82 left sf light at the edge of 0.40 +- 0.05 s).
     kappa1_without_integral_per_s: float = 100.0
-    tau2_s: float = 0.003  # dynamic-surface filter (eq. 15)
+    tau2_s: float = 0.002  # dynamic-surface filter (eq. 15)
     mu_min: float = 0.05  # floor in the division of eq. (9)
     pressure_des_max_kpa: float = 1500.0
     # Control the state the command will meet: predict slip and pressure over the known
     # bus delay (timing.actuation_delay_samples) with the design model before the law.
     predict_bus_delay: bool = True
+    # The valve dead time ofb-int assumes (none in the paper's model, 0-6 ms in the plant's
+    # envelope), in samples: the observer takes the current sent this much earlier, and the
+    # prediction above runs over it as well (a Smith predictor on the nominal valve model).
+    # 0: the paper's model; sf and ofb always run with 0.
+    predict_valve_dead_time_samples: int = 2
     # Limit-cycle guard. The valve's dead time is unknown to the controller (its model has
     # none) and with a fast, strong valve 4-6 ms of it make the pressure loop ring at
     # ~200-250 rad/s. The guard high-passes the commanded current twice (a ramp passes
@@ -132,6 +137,11 @@ class SlipControllerCal:
     oscillation_blank_s: float = 0.01
     oscillation_highpass_rad_s: float = 60.0
     oscillation_envelope_rad_s: float = 50.0
+    # Detune only once the high-passed current has crossed the threshold with alternating
+    # signs this many times: a ring. The step into the inertia phase (the torque phase's
+    # current to the law's) crosses once, and with a slow, weak valve it alone set the guard
+    # off. 0: the envelope alone decides; sf and ofb always run with 0.
+    oscillation_reversals: int = 2
     detune_rate_per_s: float = 27.8
     detune_min: float = 0.506
     # sf and ofb (kappa1 100, no integral) keep their own floor: with ofb-int's 0.55 of
@@ -300,6 +310,9 @@ def _coerce(default, val, where):
 # own gains next to the tuned ones). Tables: values in TABLE_BOUNDS.
 ENVELOPE_FACTOR = 20.0
 BOUNDS = {"valve.current_min_a": (0.0, 10.0), "timing.actuation_delay_samples": (0, 20),
+          "slip_controller.predict_valve_dead_time_samples": (0, 20), "slip_controller.oscillation_reversals": (0, 20),
+          # the paper's kappa2 = 15 (paper_gains.toml) next to the tuned ones
+          "slip_controller.kappa2_per_s": (1.0, 5000.0),
           "slip_controller.mu_min": (0.001, 1.0),
           # the guard and the flare adder: 0 switches them off
           "slip_controller.oscillation_threshold_a": (0.0, 1.0), "slip_controller.detune_min": (0.05, 1.0),

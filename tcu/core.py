@@ -69,7 +69,8 @@ _CONST_FLOATS = (
     "mu_a_static", "osc_threshold", "osc_blank", "osc_a_hp", "osc_a_env", "detune_rate", "detune_floor",
     "adapt_forget", "adapt_min", "adapt_max", "adapt_blank", "adapt_prior",
 )
-_CONST_INTS = ("adapt", "kind", "integral", "delay", "window", "predict", "without_flare", "handover_engine")
+_CONST_INTS = ("adapt", "kind", "integral", "delay", "window", "predict", "without_flare", "handover_engine",
+               "osc_reversals")
 CONST_DTYPE = np.dtype([(n, np.float64) for n in _CONST_FLOATS] + [(n, np.int64) for n in _CONST_INTS])
 
 _STATE_FLOATS = (
@@ -80,7 +81,7 @@ _STATE_FLOATS = (
     "chi", "x2d", "e1", "e2", "x2_bar", "x2d_t", "x2d_dot", "chi_t", "u_raw", "u_t",
 )
 _STATE_INTS = ("gear", "target_gear", "phase", "shift_aborted", "lock_count", "engaged", "has_prev",
-               "initialized", "frozen", "saturated", "uh_pos", "sh_start", "sh_count")
+               "initialized", "frozen", "saturated", "uh_pos", "sh_start", "sh_count", "osc_sign", "osc_rev")
 STATE_DTYPE = np.dtype([(n, np.float64) for n in _STATE_FLOATS] + [(n, np.int64) for n in _STATE_INTS])
 
 
@@ -135,9 +136,12 @@ def constants(cal: Calibration, kind: ControllerKind) -> dict:
         adapt_forget=math.exp(-T / sc.gain_adaptation_time_s), adapt_min=sc.gain_adaptation_min,
         adapt_max=sc.gain_adaptation_max, adapt_blank=sc.gain_adaptation_blank_s,
         adapt_prior=sc.gain_adaptation_prior_s / T,
-        kind=int(kind), integral=int(integral), delay=cal.timing.actuation_delay_samples,
+        # the commands in flight: the bus delay, plus (ofb-int) the valve dead time it assumes
+        kind=int(kind), integral=int(integral),
+        delay=cal.timing.actuation_delay_samples + (sc.predict_valve_dead_time_samples if integral else 0),
         window=max(1, round(cal.reference.start_rate_window_s / T)), predict=int(sc.predict_bus_delay),
         without_flare=int(cal.reference.start_rate_without_flare), handover_engine=int(sh.handover_uses_engine_torque),
+        osc_reversals=sc.oscillation_reversals if integral else 0,
     )
 
 
@@ -226,6 +230,8 @@ def power_on(C, S, UH, SH, i):
     s.osc_lp = 0.0
     s.osc_lp2 = 0.0
     s.osc_env = 0.0
+    s.osc_sign = 0
+    s.osc_rev = 0
     s.gain_scale = 1.0
     s.theta = 1.0
     s.zm = 0.0
@@ -379,6 +385,8 @@ def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
             s.osc_lp = s.u_b
             s.osc_lp2 = 0.0
             s.osc_env = 0.0
+            s.osc_sign = 0
+            s.osc_rev = 0
             s.gain_scale = 1.0
             s.theta = 1.0        # input-gain estimate: starts at the design model's
             s.zm = z_hat
@@ -430,7 +438,14 @@ def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
             hp = hp1 - s.osc_lp2
             s.osc_lp2 = s.osc_lp2 + c.osc_a_hp * hp
             s.osc_env = s.osc_env + c.osc_a_env * (abs(hp) - s.osc_env)
-            if t_in >= c.osc_blank and s.osc_env > c.osc_threshold:
+            # a ring, not the step into the phase: hp past the threshold with alternating
+            # signs, osc_reversals times (0: the envelope alone decides)
+            sg = 1 if hp > c.osc_threshold else (-1 if hp < -c.osc_threshold else 0)
+            if sg != 0 and sg != s.osc_sign:
+                if s.osc_sign != 0:
+                    s.osc_rev += 1
+                s.osc_sign = sg
+            if t_in >= c.osc_blank and s.osc_env > c.osc_threshold and s.osc_rev >= c.osc_reversals:
                 s.gain_scale = _max(s.gain_scale - c.detune_rate * T, c.detune_floor)
         u_i = slip_controller.law(c, s, x1c, ref_c, ref_dot_c, mu, f2, x2c, s.gain_scale, s.theta)
         x2d = s.x2d_t
