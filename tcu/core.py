@@ -105,6 +105,7 @@ def constants(cal: Calibration, kind: ControllerKind) -> dict:
     sc, sh, v = cal.slip_controller, cal.shift, cal.valve
     T = cal.timing.sample_s
     integral = kind is ControllerKind.OFB_INT
+    tau2 = sc.tau2_s if integral else sc.tau2_without_integral_s
     cb, ca = cal.clutch_b, cal.brake_a
     return dict(
         T=T, gamma=cal.design_model.gamma, one_plus_gamma=1.0 + cal.design_model.gamma,
@@ -115,8 +116,9 @@ def constants(cal: Calibration, kind: ControllerKind) -> dict:
         # turn C pow() into w*w, which differs from it in the last bit now and then
         pump_exponent=2.0,
         l1=cal.observer.l1, l2=cal.observer.l2,
-        k1=sc.kappa1_per_s if integral else sc.kappa1_without_integral_per_s, k2=sc.kappa2_per_s,
-        h=sc.h_per_s2 if integral else 0.0, tau2=sc.tau2_s, alpha=1.0 - math.exp(-T / sc.tau2_s),
+        k1=sc.kappa1_per_s if integral else sc.kappa1_without_integral_per_s,
+        k2=sc.kappa2_per_s if integral else sc.kappa2_without_integral_per_s,
+        h=sc.h_per_s2 if integral else 0.0, tau2=tau2, alpha=1.0 - math.exp(-T / tau2),
         u_min=v.current_min_a, u_max=v.current_max_a, x2_max=min(sc.pressure_des_max_kpa, v.line_pressure_kpa),
         ref_duration=cal.reference.duration_s,
         hold_a=sh.hold_a_current_a, fast_fill_current=sh.fast_fill_current_a, fast_fill_s=sh.fast_fill_s,
