@@ -3,21 +3,26 @@
 off by calibration, the same case tracks worse or fails. Simulated time only, deterministic.
 
 - closed-loop torque phase (flare adder): weak valve x0.89, spring x1.28, 5 ms dead time ->
-  clutch B under-filled at the hand-over, the engine flares as brake A lets go (8.1 rad/s
-  with the adder, 16.0 without);
+  clutch B under-filled at the hand-over, the engine flares as brake A lets go (5.7 rad/s
+  with the adder, 14.9 without);
 - start slip rate without the flare: slow valve (tau 34 ms, 5.9 ms dead time), mu x0.85,
   turbine inertia 0.103 -> B lags, A slips backwards at the end of the torque phase and its
-  rebound would set the cubic's start rate (14.5 rad/s with the flare taken out, 20.7 without);
+  rebound would set the cubic's start rate (12.5 rad/s with the flare taken out, 18.5 without);
 - limit-cycle guard: fast strong valve (tau 19 ms, gain x1.15) with 5.2 ms dead time -> the
-  pressure loop rings unless kappa2 is lowered (12.4 rad/s with the guard, 38.0 without);
+  pressure loop rings unless kappa2 is lowered (7.0 rad/s with the guard, 27.2 without);
 - the guard's floor: fast strong valve (tau 19 ms, gain x1.14) with 5.0 ms dead time: the guard
-  detunes to its floor 0.506; a floor of 0.3 leaves the pressure loop too slow to take back
-  the overshoot, 0.7 too fast to stop the ring (12.4 rad/s, against 15.4 and 16.5);
+  detunes to its floor (0.466); with the dead-time prediction any floor from 0.3 to 0.7 holds
+  it (8.7 rad/s), one of 0.85 does not (19.8). Before the prediction, 0.3 and 0.7 failed too;
+- the guard's ring test: weak, slow valve (gain x0.87, tau 33 ms), 3.1 ms dead time: the step
+  into the inertia phase alone set the guard off (18.0 rad/s; 14.3 with the test);
+- the dead-time prediction: fast valve (tau 17 ms), mu x1.09, 5.9 ms dead time (13.7 rad/s
+  with it, the paper's model rings: 32.2);
 - input-gain adaptation: weak, slow valve (gain x0.87, tau 35 ms) with mu x0.94 -> the torque
   per ampere is ~0.81 of the design model's, the pressure loop lags its demand and the outer
-  loop rings slowly; dividing the current by the estimated gain takes it out (12.8 rad/s
-  with it, 26.0 without).
-Every case is from the held-out seed 101 of the calibration search (the tuner never ran it).
+  loop rings slowly; dividing the current by the estimated gain takes it out (9.4 rad/s
+  with it, 19.7 without).
+Every case is from the held-out seed 101 of the calibration search (the tuner never ran it),
+or from seed 7 (the benchmark sweep's), which no search ran either.
 """
 from __future__ import annotations
 
@@ -61,16 +66,19 @@ def test_guard_stops_the_dead_time_limit_cycle():
     assert verdict(off) != [] and off["max_abs_slip_error_rad_s"] > 2.0 * on["max_abs_slip_error_rad_s"], (on, off)
 
 
-def test_guard_floor_is_neither_too_deep_nor_too_shallow():
+def test_guard_floor_must_be_deep_enough():
     case = "sweep_guard_floor_seed101.toml"
     assert min_gain_scale(load_scenario(DATA / case)) == pytest.approx(load_calibration().slip_controller.detune_min)
     # sf and ofb (no integral) keep their own floor
     assert min_gain_scale(load_scenario(DATA / case), "ofb") == pytest.approx(0.4)
     on = run(case)
     assert verdict(on) == [], on
+    # With the dead-time prediction any floor from 0.3 to 0.7 holds this case (8.7 rad/s);
+    # one that barely detunes does not
     for floor in (0.3, 0.7):
-        other = run(case, slip_controller={"detune_min": floor})
-        assert verdict(other) != [] and other["max_abs_slip_error_rad_s"] > on["max_abs_slip_error_rad_s"] + 1.5, (floor, other)
+        assert verdict(run(case, slip_controller={"detune_min": floor})) == [], floor
+    shallow = run(case, slip_controller={"detune_min": 0.85})
+    assert verdict(shallow) != [] and shallow["max_abs_slip_error_rad_s"] > on["max_abs_slip_error_rad_s"] + 5.0, shallow
 
 
 def test_input_gain_adaptation_takes_out_a_weak_slow_valve():
@@ -92,3 +100,27 @@ def min_gain_scale(params, controller="ofb-int") -> float:
 def test_guard_fires_only_on_a_limit_cycle(scenario, fires):
     s = min_gain_scale(load_scenario(scenario))
     assert (s < 0.95) is fires, s
+
+
+def test_guard_ring_test_ignores_the_step_into_the_inertia_phase():
+    """Weak, slow valve (gain x0.87, tau 33 ms, 3.1 ms dead time), mu x0.92: at the start of the
+    inertia phase the current steps from the torque phase's to the law's. Its high-pass
+    crosses the threshold once; without the ring test that step alone sets the guard off, and
+    the detuned pressure loop cannot follow the slow valve."""
+    case = "sweep_ring_test_weak_slow_valve_seed7.toml"
+    assert min_gain_scale(load_scenario(DATA / case)) == pytest.approx(1.0)  # the guard stays off
+    on = run(case)
+    off = run(case, slip_controller={"oscillation_reversals": 0})
+    assert verdict(on) == [], on  # 14.3 rad/s
+    assert verdict(off) != [] and off["max_abs_slip_error_rad_s"] > on["max_abs_slip_error_rad_s"] + 3.0, (on, off)
+
+
+def test_dead_time_prediction_holds_a_fast_valve_with_long_dead_time():
+    """Fast valve (tau 17 ms, gain x1.07), mu x1.09, 5.9 ms dead time: with the 2-sample dead
+    time the controller assumes, the observer and the prediction see the current that acts;
+    without it (the paper's model) the loop rings."""
+    case = "sweep_dead_time_fast_valve_seed7.toml"
+    on = run(case)
+    off = run(case, slip_controller={"predict_valve_dead_time_samples": 0})
+    assert verdict(on) == [], on
+    assert verdict(off) != [] and off["max_abs_slip_error_rad_s"] > 2.0 * on["max_abs_slip_error_rad_s"], (on, off)
