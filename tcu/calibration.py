@@ -137,7 +137,8 @@ class SlipControllerCal:
     # detune_min), for the rest of the shift. It starts oscillation_blank_s into the phase.
     # oscillation_threshold_a = 0 disables it. With the hand-tuned gains before the search
     # (kappa2 250, no adaptation) a floor of 0.4 was too deep (sweep seed 1: 0.4 -> 99.1 %,
-    # 0.55 -> 99.2 %); the search settled at 0.506.
+    # 0.55 -> 99.2 %); the second search settled at 0.506, the fourth (with the dead-time
+    # prediction) at 0.466.
     oscillation_threshold_a: float = 0.0464
     oscillation_blank_s: float = 0.01
     oscillation_highpass_rad_s: float = 60.0
