@@ -197,13 +197,11 @@ class _PduMac:
         self._mac_len = spec.auth_tx_bits // 8
         n = 2 + spec.payload_length + self._fv_len
         self._pad = b"\x80" + bytes(15 - n) if n < 16 else None  # CMAC's one-block case
-        self._ecb, self._k2 = auth._ecb, auth._k2
 
     def __call__(self, payload: bytes, fv: int) -> bytes:
         m = self._prefix + payload + (fv & self._fv_mask).to_bytes(self._fv_len, "big")
-        if self._pad is not None:  # Authenticator.one_block, written out (this runs every ms)
-            return self._ecb.update((int.from_bytes(m + self._pad, "big") ^ self._k2).to_bytes(16, "big"))[
-                :self._mac_len]
+        if self._pad is not None:
+            return self._auth.one_block(m + self._pad)[:self._mac_len]
         return self._auth.mac(m)[:self._mac_len]
 
 
@@ -280,39 +278,34 @@ class SecOCVerifier:
         if auth is None:
             c["no_key"] += 1
             return SecOCStatus.NO_KEY, None
-        if last is not None and self.in_a_row < RESYNC_AFTER:
-            # In sync, every frame but the few after a start or an attack: one candidate, one
-            # MAC. Written out flat (what _verify does in this case): this runs every ms, and
-            # in the loop each call costs ~1 us.
-            p, e, mod = self._p, self._fv_end, self._tx + 1
-            around = self.expect
-            if around is None:
-                around = last + max(int(round((now_s - self.last_s) / self.step_s)), 1)
-            d = (int.from_bytes(data[p:e], "big") - around) % mod
-            fv = around + (d - mod if d >= mod >> 1 else d)
-            if fv > last and self._mac(data[:p], fv) == data[e:]:
-                self.last_fv, self.last_s = fv, now_s
-                c["verified"] += 1
+        if last is None or self.in_a_row >= RESYNC_AFTER:
+            try:
+                return self._verify_resync(data, now_s, c)
+            finally:
                 auth.spent_ns += perf_counter_ns() - t0
-                return SecOCStatus.OK, fv
-        try:
-            return self._verify(data, now_s, c)
-        finally:
-            auth.spent_ns += perf_counter_ns() - t0
+        # In sync (every frame but the few after a start or an attack): one candidate, one MAC,
+        # written out flat, since this runs every millisecond
+        p, e, mod = self._p, self._fv_end, self._tx + 1
+        around = self.expect
+        if around is None:
+            around = last + max(int(round((now_s - self.last_s) / self.step_s)), 1)
+        d = (int.from_bytes(data[p:e], "big") - around) % mod
+        fv = around + (d - mod if d >= mod >> 1 else d)
+        if fv <= last:
+            verdict = self._reject(c, stale=True)
+        elif self._mac(data[:p], fv) == data[e:]:
+            verdict = self._accept(c, fv, now_s, resync=False)
+        else:
+            verdict = self._reject(c, stale=False)
+        auth.spent_ns += perf_counter_ns() - t0
+        return verdict
 
-    def _verify(self, data: bytes, now_s: float, c: dict) -> tuple[SecOCStatus, int | None]:
+    def _verify_resync(self, data: bytes, now_s: float, c: dict) -> tuple[SecOCStatus, int | None]:
+        """No value accepted yet, or RESYNC_AFTER rejections in a row: every candidate."""
         p, e = self._p, self._fv_end
         wire = int.from_bytes(data[p:e], "big")
         mac, payload = data[e:], data[:p]
         last = self.last_fv
-        if last is not None and self.in_a_row < RESYNC_AFTER:
-            # in sync (every frame but the first few after a start or an attack): one MAC
-            fv = self._primary(wire, now_s)
-            if fv <= last:
-                return self._reject(c, stale=True)
-            if self._mac(payload, fv) == mac:
-                return self._accept(c, fv, now_s, resync=False)
-            return self._reject(c, stale=False)
         stale = False
         for i, fv in enumerate(self.candidates(wire, now_s)):
             if last is not None and fv <= last:
