@@ -15,8 +15,8 @@ from plant_emulator import load_scenario
 from tcu.calibration import DEFAULT_CALIBRATION_PATH, load_calibration
 
 from . import cluster
-from .tune import (TUNED_CONTROLLER, TuneError, TuneSettings, best_values, load_space, open_study, run_search,
-                   study_attrs, validate, with_values)
+from .tune import (TUNED_CONTROLLER, TuneError, TuneSettings, best_values, check_base_in_space, load_space, open_study,
+                   run_search, study_attrs, validate, with_values)
 from .tune_report import calibration_text, plot_history, tune_markdown
 
 DEFAULT_HOLDOUT_SEEDS = "101,102,103"
@@ -71,6 +71,7 @@ def run(args) -> int:
     space = load_space(args.space)
     base_path = Path(args.calibration) if args.calibration else DEFAULT_CALIBRATION_PATH
     cal, base = load_calibration(base_path), load_scenario(args.scenario)
+    check_base_in_space(space, cal, str(base_path))
     command = command_line()
     study = open_study(args.out, study_attrs(settings, space, base, cal), args.resume)
     t0 = time.perf_counter()

@@ -189,6 +189,17 @@ def open_study(out: Path, attrs: dict, resume: bool):
     return study
 
 
+def check_base_in_space(space: SearchSpace, cal: Calibration, source: str) -> None:
+    """The first trial is the base calibration itself, so each of its values must lie within
+    its key's bounds (optuna would take it and fail later, far from the cause)."""
+    for k in space:
+        v = _get(cal, k.key)
+        if not k.low <= v <= k.high:
+            raise TuneError(f"search space: key {k.key}: expected the base calibration's value within "
+                            f"[{k.low:g}, {k.high:g}], got {v:g} ({source}); widen the bounds or pick "
+                            "another --calibration")
+
+
 def run_search(client, study, space: SearchSpace, base: PlantParams, cal: Calibration,
                settings: TuneSettings, on_trial=None) -> None:
     """Trials until the study holds settings.trials finished ones. The first trial of a new

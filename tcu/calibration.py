@@ -106,9 +106,9 @@ class SlipControllerCal:
     # of reach (paper_gains.toml reproduces those runs). The values of these gains, of the
     # guard's and of the adaptation's are the output of `tcu-hil tune` (default.toml's
     # header has the command; docs/tuning/tune.md the search).
-    kappa1_per_s: float = 25.0
-    kappa2_per_s: float = 400.0
-    h_per_s2: float = 511.0
+    kappa1_per_s: float = 22.7
+    kappa2_per_s: float = 433.0
+    h_per_s2: float = 454.0
     # sf and ofb have no integral: with kappa1 = 28 alone they cannot hold the slip against
     # the feedforward mismatch (sf light ended its inertia phase at 0.32 s), so they run a
     # higher proportional gain (the paper's 82 left sf light at the edge of 0.40 +- 0.05 s).
@@ -118,7 +118,7 @@ class SlipControllerCal:
     # on the scenarios: the comparison would measure the gains, not the structures).
     kappa2_without_integral_per_s: float = 258.0
     tau2_without_integral_s: float = 0.003
-    tau2_s: float = 0.00166  # dynamic-surface filter (eq. 15)
+    tau2_s: float = 0.00153  # dynamic-surface filter (eq. 15)
     mu_min: float = 0.05  # floor in the division of eq. (9)
     pressure_des_max_kpa: float = 1500.0
     # Control the state the command will meet: predict slip and pressure over the known
@@ -137,9 +137,9 @@ class SlipControllerCal:
     # detune_min), for the rest of the shift. It starts oscillation_blank_s into the phase.
     # oscillation_threshold_a = 0 disables it. With the hand-tuned gains before the search
     # (kappa2 250, no adaptation) a floor of 0.4 was too deep (sweep seed 1: 0.4 -> 99.1 %,
-    # 0.55 -> 99.2 %); the second search settled at 0.506, the fourth (with the dead-time
-    # prediction) at 0.466.
-    oscillation_threshold_a: float = 0.0464
+    # 0.55 -> 99.2 %); the second search settled at 0.506, the fifth (with the dead-time
+    # prediction) at 0.483.
+    oscillation_threshold_a: float = 0.0495
     oscillation_blank_s: float = 0.01
     oscillation_highpass_rad_s: float = 60.0
     oscillation_envelope_rad_s: float = 50.0
@@ -148,8 +148,8 @@ class SlipControllerCal:
     # current to the law's) crosses once, and with a slow, weak valve it alone set the guard
     # off. 0: the envelope alone decides; sf and ofb always run with 0.
     oscillation_reversals: int = 2
-    detune_rate_per_s: float = 36.9
-    detune_min: float = 0.466
+    detune_rate_per_s: float = 38.1
+    detune_min: float = 0.483
     # sf and ofb (kappa1 100, no integral) keep their own floor: with ofb-int's 0.55 of
     # before they passed fewer sweep cases (seed 1: sf 41.4 -> 36.5 %, ofb 59.1 -> 52.6 %)
     detune_min_without_integral: float = 0.4
@@ -160,11 +160,11 @@ class SlipControllerCal:
     # time, a prior of theta = 1 worth gain_adaptation_prior_s of samples, clamped), and
     # the pressure law divides the current by it.
     gain_adaptation: bool = True
-    gain_adaptation_time_s: float = 0.057
+    gain_adaptation_time_s: float = 0.062
     gain_adaptation_blank_s: float = 0.02
     gain_adaptation_prior_s: float = 0.02
-    gain_adaptation_min: float = 0.758
-    gain_adaptation_max: float = 1.2
+    gain_adaptation_min: float = 0.718
+    gain_adaptation_max: float = 1.31
 
 
 @dataclass(frozen=True)

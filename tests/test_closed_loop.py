@@ -52,8 +52,8 @@ def test_ofb_int_meets_the_paper_figures(comparison):
 
 
 def test_ofb_int_meets_the_robustness_targets_on_the_shipped_scenarios(comparison):
-    """With the mismatch on: nominal <= 3.6, heavy <= 5.0, light <= 3.0 rad/s (2.89 / 4.89 /
-    2.96 with the shipped calibration; 2.92 / 4.46 / 2.73 with the one before the dead-time
+    """With the mismatch on: nominal <= 3.6, heavy <= 5.0, light <= 3.0 rad/s (2.86 / 4.93 /
+    2.94 with the shipped calibration; 2.92 / 4.46 / 2.73 with the one before the dead-time
     prediction; before the input-gain adaptation and the search: 3.78 / 6.06 / 2.77)."""
     _, rows, _ = comparison
     for scenario, limit in (("nominal", 3.6), ("heavy", 5.0), ("light", 3.0)):

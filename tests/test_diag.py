@@ -108,8 +108,8 @@ def test_security_access_attempts_lockout_and_write():
     SecurityAccess.interpret_response(resp, mode=SecurityAccess.Mode.SendKey)
     assert resp.positive
     assert nrc(rig.request(b"\x2E\x02\x00" + struct.pack(">f", float("nan")))) == 0x31
-    assert nrc(rig.request(b"\x2E\x02\x00" + struct.pack(">f", 9999.0))) == 0x31  # outside 1.25..500 (the default 25 /20 .. x20)
-    assert nrc(rig.request(b"\x2E\x02\x02" + struct.pack(">f", 0.0))) == 0x31  # h: the envelope is 25.55..10220
+    assert nrc(rig.request(b"\x2E\x02\x00" + struct.pack(">f", 9999.0))) == 0x31  # outside 1.135..454 (the default 22.7 /20 .. x20)
+    assert nrc(rig.request(b"\x2E\x02\x02" + struct.pack(">f", 0.0))) == 0x31  # h: the envelope is 22.7..9080
     assert nrc(rig.request(b"\x2E\x02\x00\x00")) == 0x13
     assert nrc(rig.request(b"\x2E\x01\x04" + struct.pack(">h", 5))) == 0x31  # live data: not writable
     assert rig.request(b"\x2E\x02\x00" + struct.pack(">f", 20.0)) == b"\x6E\x02\x00"

@@ -105,7 +105,9 @@ def test_calibration_text_rewrites_in_place_and_adds_missing_keys():
 @pytest.mark.parametrize("space, message", [
     ('[keys."slip_controller.nope"]\nlow = 1.0\nhigh = 2.0\n', "'slip_controller.nope': expected a numeric"),
     ('[keys."slip_controller.kappa1_per_s"]\nlow = 5.0\nhigh = 2.0\n', "expected finite low < high"),
-    ('[keys."slip_controller.kappa1_per_s"]\nlow = 1.0\nhigh = 2000.0\n', "leave the accepted range [1.25, 500]"),
+    ('[keys."slip_controller.kappa1_per_s"]\nlow = 1.0\nhigh = 2000.0\n', "leave the accepted range [1.135, 454]"),
+    ('[keys."slip_controller.kappa2_per_s"]\nlow = 120.0\nhigh = 300.0\n',
+     "key slip_controller.kappa2_per_s: expected the base calibration's value within [120, 300], got 433"),
     ('[keys."slip_controller.kappa1_per_s"]\nlow = 1.0\n', "expected low, high and optionally log"),
     ('[keys."slip_controller.kappa1_per_s"]\nlow = 10.0\nhigh = 20.0\n[targets]\nnowhere = 3.0\n',
      "target 'nowhere': not a scenario"),
