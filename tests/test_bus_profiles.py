@@ -2,7 +2,7 @@
 
 Tolerances: the profiles' runs must track within 0.5 rad/s of classic-1m lockstep (which
 equals the offline simulation, tests/test_hil_run.py), with no E2E or SecOC rejection.
-Realtime runs may miss on this shared machine (VM pauses); each is tried three times.
+Realtime runs may miss on this shared machine (VM pauses); each is tried REALTIME_TRIES times.
 """
 from __future__ import annotations
 
@@ -30,7 +30,7 @@ from hil_scripts.metrics import summarize
 from plant_emulator import load_scenario
 from tcu.calibration import load_calibration
 
-from .test_hil_run import hil_run
+from .test_hil_run import REALTIME_TRIES, hil_run
 
 ROOT = Path(__file__).resolve().parents[1]
 needs_netns = pytest.mark.skipif(netns_unavailable_reason() is not None,
@@ -197,7 +197,7 @@ def test_lockstep_in_each_profile_tracks_classic_1m(tmp_path, profile, scenario)
 @pytest.mark.parametrize("profile", ["classic-500k", "fd-secoc"])
 def test_realtime_in_each_profile(tmp_path, profile):
     misses = []
-    for attempt in range(3):
+    for attempt in range(REALTIME_TRIES):
         s = run(tmp_path / f"r{attempt}", "--bus-profile", profile, mode="realtime", check=False)
         timeouts = {n: r["timeouts"] for n, r in s["frames"].items() if not n.startswith("_") and r.get("timeouts")}
         ok = s["shift_completed"] and not timeouts and rejections(s) == 0 and \
@@ -206,7 +206,7 @@ def test_realtime_in_each_profile(tmp_path, profile):
             break
         misses.append((s["shift_completed"], timeouts, rejections(s), s["max_abs_slip_error_rad_s"]))
     else:
-        pytest.fail(f"realtime {profile}: three misses: {misses}")
+        pytest.fail(f"realtime {profile}: {REALTIME_TRIES} misses: {misses}")
     # bench loop's SecOC part: measured in both nodes where the profile has SecOC (each secures
     # or verifies a PDU every ms), a share of the codec's time; none in a classic profile
     for node in (s["loop"], s["loop"]["plant"]):

@@ -1,7 +1,7 @@
 """Diagnostics beside a running HIL: udsoncan's own Client, over can-isotp on the run's bus,
 in a third process (`tcu-hil run --diag SCRIPT` starts hil_scripts.diag_script), against the
 TCU process in realtime, with a fault injected on the wire; and the DTC memory across a
-killed and restarted TCU. Realtime runs are tried three times (the machine is shared), as in
+killed and restarted TCU. Realtime runs are tried REALTIME_TRIES times (the machine is shared), as in
 test_hil_run; the last miss fails."""
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from hil_scripts.metrics import summarize
 from plant_emulator import load_scenario
 from tcu.calibration import load_calibration
 
-from .test_hil_run import hil_run, netns_unavailable_reason
+from .test_hil_run import REALTIME_TRIES, hil_run, netns_unavailable_reason
 
 pytestmark = pytest.mark.skipif(netns_unavailable_reason() is not None,
                                 reason=f"needs a private network namespace: {netns_unavailable_reason()}")
@@ -62,7 +62,7 @@ def test_tester_beside_a_realtime_run_reads_clears_and_writes(tmp_path):
         "max_abs_slip_error_rad_s"]
     assert ref_new - ref_default > 1.5  # the new gain is one the shift shows
     misses = []
-    for attempt in (1, 2, 3):
+    for attempt in range(1, REALTIME_TRIES + 1):
         out = tmp_path / f"try{attempt}"
         s = hil_run(out, mode="realtime", extra=("--fault", "stop:PLANT_Speeds@0.5s+100ms", "--diag", str(script)),
                     check=False)
@@ -71,7 +71,7 @@ def test_tester_beside_a_realtime_run_reads_clears_and_writes(tmp_path):
             break
         misses.append(f"try {attempt}: {'; '.join(why)}")
     else:
-        pytest.fail("missed three times:\n" + "\n".join(misses))
+        pytest.fail(f"missed {REALTIME_TRIES} times:\n" + "\n".join(misses))
     r = by_line(s)
     dtcs = {d["code"]: d for d in r[2]["dtcs"]}
     p0717 = dtcs["P0717"]
@@ -116,7 +116,7 @@ def test_dtc_survives_a_killed_and_restarted_tcu(tmp_path):
     script = tmp_path / "diag.txt"
     script.write_text(KILL_SCRIPT)
     misses = []
-    for attempt in (1, 2, 3):
+    for attempt in range(1, REALTIME_TRIES + 1):
         out = tmp_path / f"try{attempt}"
         s = hil_run(out, mode="realtime", extra=("--fault", "stop:PLANT_Speeds@0.5s+100ms", "--diag", str(script),
                                                  "--kill", "tcu@1.6", "--restart", "tcu@1.8"), check=False)
@@ -125,7 +125,7 @@ def test_dtc_survives_a_killed_and_restarted_tcu(tmp_path):
             break
         misses.append(f"try {attempt}: script results {r}")
     else:
-        pytest.fail("missed three times:\n" + "\n".join(misses))
+        pytest.fail(f"missed {REALTIME_TRIES} times:\n" + "\n".join(misses))
     before = {d["code"]: d for d in r[2]["dtcs"]}["P0717"]
     after = {d["code"]: d for d in r[4]["dtcs"]}["P0717"]
     assert "confirmedDTC" in before["status_bits"] and "confirmedDTC" in after["status_bits"]

@@ -88,7 +88,8 @@ def test_results_do_not_depend_on_threads_or_chunks():
 
 def test_pass_rate_on_a_seed_the_gains_were_not_tuned_on(tmp_path):
     """The envelope pass rate itself, on 200 cases of seed 11 (the shipped gains were chosen on
-    seed 1): ofb-int passes at least 98 % (3 of 200 fail today: 98.5 %), and beats ofb and sf."""
+    seed 1): ofb-int passes at least 98 % (none of 200 fails today; 3 did with the calibration
+    before the dead-time prediction), and beats ofb and sf."""
     from hil_scripts.sweep import run_sweep
     from tcu.calibration import load_calibration
     rep = run_sweep(load_scenario("nominal"), load_calibration(), 200, 11, tmp_path)
