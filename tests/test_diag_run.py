@@ -22,7 +22,7 @@ pytestmark = pytest.mark.skipif(netns_unavailable_reason() is not None,
 def exchange_script(wait_s: float) -> str:
     """The exchange of the issue: after the fault, read the DTCs, clear, read again, a write
     refused without unlock, a write, a read back (7 lines: results on lines 1-7)."""
-    return (f"wait {wait_s:g}\ndtc\nclear\ndtc\nwrite --no-unlock kappa1 10\nwrite kappa1 10\n"
+    return (f"wait {wait_s:g}\ndtc\nclear\ndtc\nwrite --no-unlock kappa1 5\nwrite kappa1 5\n"
             "read kappa1\n")
 
 
@@ -56,7 +56,8 @@ def script_misses(s, ref_new, ref_default):
 def test_tester_beside_a_realtime_run_reads_clears_and_writes(tmp_path):
     script = tmp_path / "diag.txt"
     script.write_text(SCRIPT)
-    cal_new = load_calibration().replace(slip_controller={"kappa1_per_s": 10.0})
+    # kappa1 5: 4.96 rad/s against 2.86 (10 gave 4.10 with the fifth search's calibration, too close)
+    cal_new = load_calibration().replace(slip_controller={"kappa1_per_s": 5.0})
     ref_new = summarize(simulate(load_scenario("nominal"), cal_new, "ofb-int"))["max_abs_slip_error_rad_s"]
     ref_default = summarize(simulate(load_scenario("nominal"), load_calibration(), "ofb-int"))[
         "max_abs_slip_error_rad_s"]
@@ -79,7 +80,7 @@ def test_tester_beside_a_realtime_run_reads_clears_and_writes(tmp_path):
     assert 0.50 <= p0717["snapshot"]["sim_time"] <= 0.52 and p0717["snapshot"]["shift_phase"] == "fault"
     assert r[3]["ok"] and r[4]["dtcs"] == []
     assert not r[5]["ok"] and r[5]["nrc"] == 0x33
-    assert r[6]["ok"] and r[7]["values"]["kappa1"] == 10.0
+    assert r[6]["ok"] and r[7]["values"]["kappa1"] == 5.0
     w = s["diagnostics"]["calibration_writes"][0]
     assert w["applied_s"] is not None and w["applied_s"] < s["shifts"][0]["shift_start_s"]
     mem = json.loads((out / "dtc_memory.json").read_text())
@@ -97,10 +98,10 @@ def test_tester_beside_a_realtime_run_reads_clears_and_writes(tmp_path):
     assert any(e["service"].startswith("0x14") and e["detail"] == "all DTCs" for e in ex)
     writes = [e for e in ex if e["service"].startswith("0x2E")]
     assert [w["outcome"] for w in writes] == ["NRC 0x33 SecurityAccessDenied", "positive (3 bytes)"]
-    assert writes[0]["detail"] == "0x0200 kappa1 = 10"
+    assert writes[0]["detail"] == "0x0200 kappa1 = 5"
     assert all(0 <= e["response_ms"] < 1000 for e in ex)
     md = (tmp_path / "review" / "report.md").read_text()
-    assert "## Diagnostic exchanges" in md and "| 0x2E WriteDataByIdentifier | 0x0200 kappa1 = 10 |" in md
+    assert "## Diagnostic exchanges" in md and "| 0x2E WriteDataByIdentifier | 0x0200 kappa1 = 5 |" in md
 
 
 KILL_SCRIPT = """\
