@@ -19,10 +19,16 @@ from .test_hil_run import REALTIME_TRIES, hil_run, netns_unavailable_reason
 pytestmark = pytest.mark.skipif(netns_unavailable_reason() is not None,
                                 reason=f"needs a private network namespace: {netns_unavailable_reason()}")
 
+# the gain the exchange writes: one the shift shows with the shipped calibration (10 moved the
+# max slip error by only 1.24 rad/s with the fifth search's gains; 5 moves it by 2.1)
+KAPPA1_WRITTEN = 5.0
+
+
 def exchange_script(wait_s: float) -> str:
     """The exchange of the issue: after the fault, read the DTCs, clear, read again, a write
     refused without unlock, a write, a read back (7 lines: results on lines 1-7)."""
-    return (f"wait {wait_s:g}\ndtc\nclear\ndtc\nwrite --no-unlock kappa1 5\nwrite kappa1 5\n"
+    k = f"{KAPPA1_WRITTEN:g}"
+    return (f"wait {wait_s:g}\ndtc\nclear\ndtc\nwrite --no-unlock kappa1 {k}\nwrite kappa1 {k}\n"
             "read kappa1\n")
 
 

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import pytest
 
-from .test_diag_run import exchange_script
+from .test_diag_run import KAPPA1_WRITTEN, exchange_script
 
 ROOT = Path(__file__).resolve().parents[1]
 VCAN_VM = ROOT / "hil_scripts" / "vcan-vm"
@@ -307,15 +307,15 @@ def check_diagnostics(s, res, scen, cal, reviews):
     assert 0.10 <= p0717["snapshot"]["sim_time"] <= 0.12
     assert r[3]["ok"] and r[4]["dtcs"] == []
     assert not r[5]["ok"] and r[5]["nrc"] == 0x33
-    assert r[6]["ok"] and r[7]["values"]["kappa1"] == 10.0
+    assert r[6]["ok"] and r[7]["values"]["kappa1"] == KAPPA1_WRITTEN
     w = s["diagnostics"]["calibration_writes"][0]
     assert w["applied_s"] < s["shifts"][0]["shift_start_s"], (w, s["shifts"][0]["shift_start_s"])
     base = load_calibration(cal)
     # the RMS tracking error shows the gain on this short shift (the max error hardly moves)
-    ref = summarize(simulate(load_scenario(scen), base.replace(slip_controller={"kappa1_per_s": 10.0}),
+    ref = summarize(simulate(load_scenario(scen), base.replace(slip_controller={"kappa1_per_s": KAPPA1_WRITTEN}),
                              "ofb-int"))["rms_slip_error_rad_s"]
     ref_default = summarize(simulate(load_scenario(scen), base, "ofb-int"))["rms_slip_error_rad_s"]
-    print(f"RMS slip error {s['rms_slip_error_rad_s']:.3f} rad/s; offline kappa1 10: {ref:.3f}, "
+    print(f"RMS slip error {s['rms_slip_error_rad_s']:.3f} rad/s; offline kappa1 {KAPPA1_WRITTEN:g}: {ref:.3f}, "
           f"default: {ref_default:.3f}")
     assert s["rms_slip_error_rad_s"] == pytest.approx(ref, abs=0.1)
     assert abs(ref - ref_default) > 0.5
