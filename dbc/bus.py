@@ -17,8 +17,9 @@ is opened with ``fd=True`` and, for interfaces that take them, ``data_bitrate`` 
 profile's data phase) or, given ``--f-clock``, a ``can.BitTimingFd`` at the profile's two
 rates (80 % sample points), as python-can names these. A classic profile opens
 udp_multicast with ``fd=False`` and leaves other interfaces as configured. A udp_multicast sender hears its own frames even with receive_own_messages=False:
-pass ``node=`` to install filters for the IDs this node receives (``receive_filters``), or
-drop ``own_ids(node)`` yourself.
+pass ``node=`` to install filters for the IDs this node receives (``receive_filters``): in
+the kernel or the controller where the interface filters there, and on udp_multicast as a
+socket filter (``dbc.udp_filter``); else drop ``own_ids(node)`` yourself.
 """
 from __future__ import annotations
 
@@ -44,7 +45,8 @@ _KEYS = ("interface", "channel", "bitrate", "udp_hop_limit", "udp_port", "f_cloc
 DATA_BITRATE_INTERFACES = frozenset({"kvaser", "vector", "ixxat", "neovi"})
 # Interfaces where python-can filters in Python after reading each frame: a filter there
 # saves nothing (the frame is read and unpacked anyway) and makes recv(0) return None
-# for a dropped frame; the node layer checks IDs itself (dbc/node/io.py).
+# for a dropped frame; the node layer checks IDs itself (dbc/node/io.py), and on
+# udp_multicast a socket filter drops them in the kernel (dbc.udp_filter).
 SOFTWARE_FILTERED = frozenset({UDP, "virtual"})
 
 __all__ = [
@@ -179,8 +181,9 @@ def open_bus(args_or_kwargs: argparse.Namespace | Mapping[str, Any] | None = Non
 
     `node`: install receive filters for the messages this node receives (``receives``,
     default: all it does not send), so it never sees its own frames, where the bus filters
-    in the kernel or the controller; not on SOFTWARE_FILTERED interfaces (dbc.node.io drops
-    the rest by ID).
+    in the kernel or the controller; on udp_multicast as a socket filter (dbc.udp_filter);
+    not as python-can filters on SOFTWARE_FILTERED interfaces (dbc.node.io drops the rest
+    by ID).
     """
     from .profiles import get_profile
     prof = get_profile(profile)
@@ -214,8 +217,9 @@ def open_bus(args_or_kwargs: argparse.Namespace | Mapping[str, Any] | None = Non
             kwargs["port"] = opts["udp_port"]
         kwargs["hop_limit"] = opts["udp_hop_limit"]
     _fd_options(kwargs, prof, opts["f_clock"])
-    if node is not None and kwargs.get("interface") not in SOFTWARE_FILTERED:
-        kwargs["can_filters"] = receive_filters(node, prof.database(), receives=receives)
+    filters = None if node is None else receive_filters(node, prof.database(), receives=receives)
+    if filters is not None and kwargs.get("interface") not in SOFTWARE_FILTERED:
+        kwargs["can_filters"] = filters
     where = f"interface={kwargs.get('interface', '(python-can config)')} " \
             f"channel={kwargs.get('channel', '(python-can config)')}"
     try:
@@ -228,9 +232,23 @@ def open_bus(args_or_kwargs: argparse.Namespace | Mapping[str, Any] | None = Non
     extra = ""
     if kwargs.get("interface") == UDP:
         extra = f" port={kwargs['port']} hop_limit={kwargs['hop_limit']}"
+        if filters is not None:
+            extra += " kernel filter" if _udp_kernel_filter(bus, filters) else " no kernel filter"
     if prof.fd:
         extra += " fd=True"
     return bus, f"{where}{extra} ({source})"
+
+
+def _udp_kernel_filter(bus: can.BusABC, filters: list[dict[str, Any]]) -> bool:
+    """The node's receive filters as a socket filter on udp_multicast (dbc.udp_filter): the
+    kernel drops the node's own echoes and the frames it does not use, as a CAN controller's
+    acceptance filter would, instead of the node reading and unpacking each (5-7 frames a
+    millisecond, of which it uses 2-3). False where it cannot (extended IDs, another
+    python-can packing): the node layer then drops them by ID, as before."""
+    from . import udp_filter
+    if any(f["extended"] for f in filters):
+        return False
+    return udp_filter.attach(bus, [f["can_id"] for f in filters])
 
 
 def _fd_options(kwargs: dict[str, Any], prof, f_clock: int | None) -> None:

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import can
 
+from dbc import udp_filter
 from dbc.bus import add_bus_arguments, open_bus
 from dbc.e2e import data_id_of, profile2_crc
 from dbc.codec import bitrate_switch_of
@@ -162,6 +163,9 @@ def _main(args, _wrap_bus=None) -> int:
         harden(PROG, fifo_priority=60, lock_memory=False, dma_latency=False)
     senders = [_Sender(s, fault_rng(args.seed, i, s), db) for i, s in enumerate(specs) if s.kind in NODE_KINDS]
     time_msg = db.get_message_by_name(carrier("SimTime", db))
+    # what it listens to: the time, and the messages its faults copy (counters, replays); on
+    # udp_multicast the kernel drops the rest, its own flood included (dbc.udp_filter)
+    udp_filter.attach(bus, {time_msg.frame_id} | {s.msg.frame_id for s in senders if s.msg is not None})
     events: list[dict] = []
     print(f"{PROG}: bus {desc}; {len(senders)} injecting fault(s), {len(actions)} kill/restart action(s)",
           file=sys.stderr, flush=True)

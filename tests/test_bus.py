@@ -68,7 +68,7 @@ def test_command_line_udp_gets_hop_limit_zero_and_classic(fake):
 def test_node_filters_where_the_bus_filters_in_the_kernel(fake):
     """SocketCAN (and hardware) filter before the frame reaches Python: the node's filter holds
     just what it receives. python-can filters udp_multicast in Python after unpacking: no
-    filter there, the node layer drops by ID."""
+    python-can filter there (a socket filter instead: the netns test above)."""
     bus, _ = open_bus(parse(["--interface", "socketcan", "--channel", "vcan0"]), node="TCU",
                       receives=("PLANT_Speeds", "PLANT_Time"))
     ids = {f["can_id"] for f in bus.kwargs["can_filters"]}
@@ -185,11 +185,11 @@ UDP_SCRIPT = textwrap.dedent("""
     d = tcu_io.receive(tcu.recv(5.0), 0.0)
     out["tcu_rx"] = [d.name, d.e2e.value, d.signals["ClutchBSlip"]]
     tcu.send(tcu_io.frame("TCU_ValveCmd", dict(ValveB_Current=0.5, ValveA_Current=0.1)))
-    # udp_multicast hands a sender its own frame back: the node layer drops it by ID
-    own = tcu_io.receive(tcu.recv(5.0), 0.0)
-    out["tcu_own"] = [own is None, tcu_io.own_echoes]
-    got = [plant_io.receive(plant.recv(5.0), 0.0) for _ in range(2)]  # its own PLANT_Speeds first
-    out["plant_rx"] = [got[0] is None, got[1].name, got[1].e2e.value, got[1].signals["ValveB_Current"]]
+    # udp_multicast hands a sender its own frame back; a node's socket filter drops it in the
+    # kernel (dbc.udp_filter), so the next frame either node reads is the other's
+    out["tcu_own"] = tcu.recv(0.3) is None
+    got = plant_io.receive(plant.recv(5.0), 0.0)  # not its own PLANT_Speeds: the TCU's command
+    out["plant_rx"] = [got.name, got.e2e.value, got.signals["ValveB_Current"], plant_io.own_echoes]
     seen = []
     while (m := spy.recv(1.0)) is not None:
         seen.append(m.arbitration_id)
@@ -214,12 +214,12 @@ def test_udp_multicast_between_two_buses_in_private_netns():
                           capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert done.returncode == 0, done.stderr
     out = json.loads(done.stdout.strip().splitlines()[-1])
-    assert f"channel={group.group} port={group.port} hop_limit=0" in out["tcu"]
+    assert f"channel={group.group} port={group.port} hop_limit=0 kernel filter" in out["tcu"]
     assert out["tcu_rx"][:2] == ["PLANT_Speeds", "ok"]
     assert out["tcu_rx"][2] == pytest.approx(266.5, abs=0.01)
-    assert out["tcu_own"] == [True, 1]
-    assert out["plant_rx"][:3] == [True, "TCU_ValveCmd", "ok"]
-    assert out["plant_rx"][3] == pytest.approx(0.5, abs=1e-4)
+    assert out["tcu_own"]
+    assert out["plant_rx"][:2] == ["TCU_ValveCmd", "ok"] and out["plant_rx"][3] == 0
+    assert out["plant_rx"][2] == pytest.approx(0.5, abs=1e-4)
     assert out["spy"] == [0xA0, 0xA1]
     assert not out["tcu_extra"] and not out["plant_extra"]
 
