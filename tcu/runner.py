@@ -151,7 +151,13 @@ class TcuProcess:
         # deadlines). The command then reaches the plant before its next tick, which applies
         # it from the next step: the one-sample delay of `tcu-hil sim`. Without a phase the
         # two free-running loops may tick on the same edge and see samples twice or not at all.
-        age_ns = int((time.time() - first.timestamp) * 1e9) if first.timestamp else 0
+        # Phase from the newest sample: take what queued up while the TCU started (its first
+        # PLANT_Speeds may be milliseconds old), so the first ticks neither drain a backlog
+        # nor wait for samples until the nudging below has moved the phase into place.
+        drain = Drain(bus)
+        drain(lambda f: node.receive(f, time.monotonic()))
+        newest = io.latest.speeds_rx_ts or first.timestamp
+        age_ns = int((time.time() - newest) * 1e9) if newest else 0
         loop.start(time.monotonic_ns() - max(age_ns, 0) + int(self.args.phase_us * 1000))
         target_ns = int(self.args.phase_us * 1000)
         last_step = None
@@ -166,7 +172,6 @@ class TcuProcess:
         def receive_now(f):  # a frame taken as it arrives, judged on our running time
             node.receive(f, clock.now(mono()))
 
-        drain = Drain(bus)
         codec = node.io.io.codec
         codec_ns, secoc_ns = codec.spent_ns, codec.secoc_spent_ns  # per ms: since the last row
         # The tick sends the command; this step's review frames (TCU_Debug, TCU_Status) go

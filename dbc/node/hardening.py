@@ -1,6 +1,7 @@
 """Real-time settings for a node process, each applied where the platform permits and
-warned about once otherwise: ``gc.freeze()`` (and a generous gen-0 threshold), SCHED_FIFO,
-CPU affinity, ``mlockall`` and ``/dev/cpu_dma_latency`` = 0; and a larger socket receive
+warned about once otherwise: ``gc.freeze()`` (and a generous gen-0 threshold), SCHED_FIFO
+with a 100 µs GIL switch interval, CPU affinity (the process's other threads too),
+``mlockall`` and ``/dev/cpu_dma_latency`` = 0; and a larger socket receive
 buffer, so that a reader stalled for tens of ms (VM pauses) loses no frames."""
 from __future__ import annotations
 
@@ -11,10 +12,12 @@ import os
 import socket
 import struct
 import sys
+import threading
 
 __all__ = ["harden", "enlarge_receive_buffer", "cpus", "GcWatch"]
 
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
+GIL_SWITCH_INTERVAL_S = 100e-6  # a waiting thread asks for the GIL after this long
 
 
 def _warn(prog: str, text: str) -> None:
@@ -36,6 +39,24 @@ def allowed_cpu(position: int) -> int | None:
     return c[position] if c else None
 
 
+def _pin_other_threads(cpu: int) -> None:
+    """The process's other threads (started before, at normal priority) onto the loop's CPU:
+    there they run only while the loop sleeps or waits for the GIL, and one that holds the
+    GIL is never preempted by the other CPU's node, which would make the loop wait for it
+    as long as that node runs (priority inversion through the GIL)."""
+    me = threading.get_native_id()
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return
+    for tid in tids:
+        if tid != me:
+            try:
+                os.sched_setaffinity(tid, {cpu})
+            except OSError:
+                pass  # a thread that ended meanwhile
+
+
 def harden(prog: str, *, fifo_priority: int | None = 80, cpu: int | None = None,
            lock_memory: bool = True, dma_latency: bool = True) -> dict:
     """Apply real-time settings where permitted; return what was applied (for the summary).
@@ -54,6 +75,10 @@ def harden(prog: str, *, fifo_priority: int | None = 80, cpu: int | None = None,
         except (OSError, AttributeError) as exc:
             _warn(prog, f"SCHED_FIFO priority {fifo_priority} not permitted ({exc})")
             applied["sched_fifo"] = None
+        # A helper thread (the TCU's DTC-memory writer) that holds the GIL when the loop wakes
+        # makes the loop wait for it up to the switch interval: 5 ms by default.
+        sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+        applied["gil_switch_interval_us"] = GIL_SWITCH_INTERVAL_S * 1e6
     if cpu is not None:
         try:
             os.sched_setaffinity(0, {cpu})
@@ -61,6 +86,8 @@ def harden(prog: str, *, fifo_priority: int | None = 80, cpu: int | None = None,
         except (OSError, AttributeError, ValueError) as exc:
             _warn(prog, f"CPU affinity to CPU {cpu} not permitted ({exc})")
             applied["cpu_affinity"] = None
+        else:
+            _pin_other_threads(cpu)
     if lock_memory:
         try:
             libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
