@@ -27,7 +27,7 @@ from hil_scripts.faults import REACTIONS, faults_seen, parse_fault, parse_kill, 
 from hil_scripts.metrics import summarize
 from plant_emulator import load_scenario
 from tcu.calibration import load_calibration
-from tests.test_hil_run import node_record, per_message
+from tests.test_hil_run import REALTIME_TRIES, node_record, per_message
 
 ROOT = Path(__file__).resolve().parents[1]
 needs_netns = pytest.mark.skipif(netns_unavailable_reason() is not None,
@@ -405,16 +405,17 @@ def test_spoof_flood_unknown_never_move_a_valve(matrix):
 
 def realtime_kill_run(out: Path, check, *extra, expect_rc) -> None:
     """Run and judge with check(summary, out). A realtime run shares the machine with
-    everything else on it: a run whose check fails is tried again, up to three times in all,
-    and the last failure fails the test (never a skip)."""
-    for attempt in (1, 2, 3):
+    everything else on it: a run whose check fails is tried again, up to REALTIME_TRIES times
+    in all (as the other functional realtime tests), and the last failure fails the test
+    (never a skip)."""
+    for attempt in range(1, REALTIME_TRIES + 1):
         o = out / f"try{attempt}"
         s = hil_run(o, *extra, mode="realtime", expect_rc=expect_rc)
         try:
             check(s, o)
             return
         except AssertionError:
-            if attempt == 3:
+            if attempt == REALTIME_TRIES:
                 raise
 
 

@@ -1,12 +1,17 @@
 """dbc.node loop statistics and the node shell, and the runners' bad-input handling (no timing asserted)."""
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
+import textwrap
+from pathlib import Path
 
 import pytest
 
 from dbc.node.loop import LoopStats, RtLoop, format_stats, percentiles_us
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_percentiles_and_empty():
@@ -184,7 +189,6 @@ def test_plant_outlasts_a_restarted_tcu():
 
 def test_tcu_powers_on_only_after_the_go_file(tmp_path):
     """tcu-hil run starts the nodes together; the TCU's first frame must wait for --go-file."""
-    import json
 
     def run(go_exists: bool):
         go, stats = tmp_path / f"go{go_exists}", tmp_path / f"stats{go_exists}.json"
@@ -198,3 +202,28 @@ def test_tcu_powers_on_only_after_the_go_file(tmp_path):
     assert r.returncode == 2 and "no go file" in r.stderr and sent == 0
     r, sent = run(True)
     assert r.returncode == 2 and "no valid PLANT_Speeds" in r.stderr and sent == 1  # powered on, no plant
+
+
+def test_harden_pins_helper_threads_and_shortens_the_gil_switch_interval():
+    """A helper thread started before harden() (the TCU's DTC-memory writer) goes onto the
+    loop's CPU, and a realtime process asks for the GIL back after 100 µs, not 5 ms: a helper
+    holding the GIL on the other CPU, preempted there by the other node, would stall the loop."""
+    code = textwrap.dedent("""
+        import json, os, sys, threading
+        from dbc.node.hardening import harden, cpus
+        ev = threading.Event()
+        t = threading.Thread(target=ev.wait, daemon=True); t.start()
+        cpu = cpus()[-1]
+        rt = harden("t", fifo_priority=None, cpu=cpu, lock_memory=False, dma_latency=False)
+        before = sys.getswitchinterval()
+        rt2 = harden("t", fifo_priority=1, cpu=cpu, lock_memory=False, dma_latency=False)
+        print(json.dumps([sorted(os.sched_getaffinity(t.native_id)), cpu, before, sys.getswitchinterval(),
+                          "gil_switch_interval_us" in rt, rt2.get("gil_switch_interval_us")]))
+        ev.set()
+    """)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert done.returncode == 0, done.stderr
+    aff, cpu, before, after, lockstep_has, rt_us = json.loads(done.stdout.strip().splitlines()[-1])
+    assert aff == [cpu]
+    assert before == 0.005 and not lockstep_has  # not realtime: Python's default kept
+    assert after == pytest.approx(100e-6) and rt_us == pytest.approx(100.0)
