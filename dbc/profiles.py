@@ -31,6 +31,9 @@ class BusProfile:
     # lockstep: the TCU frame sent last in each of its steps; the plant steps on it
     step_marker: str
     summary: str
+    # realtime: the TCU ticks this long after PLANT_Speeds arrives (its --phase-us default),
+    # late enough that the idle time has taken, and checked, the step's frames it uses
+    tcu_phase_us: float = 200.0
 
     @property
     def fd(self) -> bool:
@@ -68,7 +71,10 @@ PROFILES: dict[str, BusProfile] = {p.name: p for p in (
     BusProfile("classic-500k", "tcu_hil_classic500k.dbc", 500_000, None, 0.70, "TCU_ValveCmd",
                "classic CAN at 500 kbit/s; control frames at 1 ms, review frames at 10 ms"),
     BusProfile("fd-secoc", "tcu_hil_fd_secoc.dbc", 500_000, 2_000_000, 0.50, "TCU_ValveCmd",
-               "CAN FD 500 kbit/s / 2 Mbit/s (BRS); control frames with E2E and SecOC (recommended)"),
+               "CAN FD 500 kbit/s / 2 Mbit/s (BRS); control frames with E2E and SecOC (recommended)",
+               # the time rides on PLANT_Truth, sent after PLANT_Speeds; at 200 us one tick in
+               # ten received (and MAC-checked) a frame of the step itself
+               tcu_phase_us=300.0),
 )}
 DEFAULT_PROFILE = "classic-1m"
 

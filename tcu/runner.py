@@ -61,8 +61,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--go-file", type=Path,
                    help="power on only once this file exists (a launcher that starts the nodes together "
                         "creates it when the plant and the recorder listen)")
-    p.add_argument("--phase-us", type=float, default=200.0,
-                   help="realtime: tick this long after the plant's PLANT_Speeds arrives (default 200 us)")
+    p.add_argument("--phase-us", type=float, default=None,
+                   help="realtime: tick this long after the plant's PLANT_Speeds arrives (default: the "
+                        "bus profile's, 200 us; fd-secoc 300 us)")
     p.add_argument("--sample-wait-us", type=float, default=300.0,
                    help="realtime: when the tick finds no new PLANT_Speeds, wait this long for it (default "
                         "300 us; once per gap: a plant that stopped costs one waited tick)")
@@ -86,6 +87,8 @@ class TcuProcess:
         self.gc = None  # GcWatch, from the power-on
         self.sample_waits = self.sample_waits_found = 0  # realtime: ticks that waited for a late sample
         self._tmax_ns = 0
+        # realtime: how long after PLANT_Speeds' arrival the tick comes (the profile's default)
+        self.phase_us = args.phase_us if args.phase_us is not None else get_profile(args.bus_profile).tcu_phase_us
 
     def send(self, frames) -> None:
         for f in frames:
@@ -158,8 +161,9 @@ class TcuProcess:
         drain(lambda f: node.receive(f, time.monotonic()))
         newest = io.latest.speeds_rx_ts or first.timestamp
         age_ns = int((time.time() - newest) * 1e9) if newest else 0
-        loop.start(time.monotonic_ns() - max(age_ns, 0) + int(self.args.phase_us * 1000))
-        target_ns = int(self.args.phase_us * 1000)
+        phase_us = self.phase_us
+        loop.start(time.monotonic_ns() - max(age_ns, 0) + int(phase_us * 1000))
+        target_ns = int(phase_us * 1000)
         last_step = None
         used_ts, expecting = None, False  # the PLANT_Speeds in use (its receive time)
         wait_ns = int(self.args.sample_wait_us * 1000)
@@ -255,6 +259,7 @@ class TcuProcess:
         loop["gc"] = self.gc.report() if self.gc else None
         if self.args.mode == "realtime":
             loop["sample_waits"] = {"ticks": self.sample_waits, "sample_came": self.sample_waits_found}
+            loop["phase_us"] = self.phase_us
         stepping = getattr(self, "stepping_s", None)
         if stepping:  # lockstep: simulated seconds per wall second of stepping
             loop["realtime_factor"] = round(self.stats.ticks * SAMPLE_S / stepping, 3)
@@ -271,6 +276,8 @@ def main(argv: list[str] | None = None, wrap_bus=None) -> int:
 
 def _main(args, wrap_bus) -> int:
     check_node_arguments(args)
+    if args.phase_us is not None and not 0.0 <= args.phase_us < SAMPLE_S * 1e6:
+        raise ValueError(f"--phase-us: expected 0 to {SAMPLE_S * 1e6:g} us (within a period), got {args.phase_us:g}")
     cal = load_calibration(args.calibration)
     key = node_secoc_key(args)
     core.warm_up()  # compiled (or loaded from the cache) before the bus opens: never in a tick

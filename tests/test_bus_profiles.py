@@ -207,6 +207,10 @@ def test_realtime_in_each_profile(tmp_path, profile):
         misses.append((s["shift_completed"], timeouts, rejections(s), s["max_abs_slip_error_rad_s"]))
     else:
         pytest.fail(f"realtime {profile}: {REALTIME_TRIES} misses: {misses}")
+    # the TCU ticks the profile's phase after PLANT_Speeds (fd-secoc later: its time frame
+    # comes after the speeds, and both are to be taken, and checked, in the idle time)
+    assert s["loop"]["phase_us"] == get_profile(profile).tcu_phase_us == \
+        {"classic-500k": 200.0, "fd-secoc": 300.0}[profile]
     # bench loop's SecOC part: measured in both nodes where the profile has SecOC (each secures
     # or verifies a PDU every ms), a share of the codec's time; none in a classic profile
     for node in (s["loop"], s["loop"]["plant"]):

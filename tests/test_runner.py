@@ -121,6 +121,12 @@ def test_bad_bus_is_one_line():
     assert r.stderr.strip().count("\n") == 0 and "nosuchbus" in r.stderr
 
 
+def test_bad_phase_is_one_line():
+    r = _run(["tcu.runner", "--phase-us", "1500", "--interface", "virtual", "--channel", "phase-test"])
+    assert r.returncode == 2 and "Traceback" not in r.stderr and r.stderr.strip().count("\n") == 0
+    assert "--phase-us" in r.stderr and "1500" in r.stderr
+
+
 def test_bad_scenario_is_one_line():
     r = _run(["hil_scripts.cli", "run", "--scenario", "no_such_scenario", "--out", "/tmp/x-none"])
     assert r.returncode == 2 and "Traceback" not in r.stderr and "no_such_scenario" in r.stderr
