@@ -161,9 +161,8 @@ class TcuProcess:
         drain(lambda f: node.receive(f, time.monotonic()))
         newest = io.latest.speeds_rx_ts or first.timestamp
         age_ns = int((time.time() - newest) * 1e9) if newest else 0
-        phase_us = self.phase_us
-        loop.start(time.monotonic_ns() - max(age_ns, 0) + int(phase_us * 1000))
-        target_ns = int(phase_us * 1000)
+        target_ns = int(self.phase_us * 1000)
+        loop.start(time.monotonic_ns() - max(age_ns, 0) + target_ns)
         last_step = None
         used_ts, expecting = None, False  # the PLANT_Speeds in use (its receive time)
         wait_ns = int(self.args.sample_wait_us * 1000)
