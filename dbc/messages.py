@@ -10,6 +10,8 @@ from . import load_database
 
 SPEEDS, POWERTRAIN, TRUTH, TIME = "PLANT_Speeds", "PLANT_Powertrain", "PLANT_Truth", "PLANT_Time"
 VALVE_CMD, STATUS, DEBUG = "TCU_ValveCmd", "TCU_Status", "TCU_Debug"
+# the driver's demand: sent by the plant process as the rest of the vehicle (docs/architecture.md)
+DRIVER = "DRIVER_Demand"
 # The loop period of both nodes: the period of their 1 ms control frames.
 SAMPLE_S = 0.001
 

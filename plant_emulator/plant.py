@@ -64,6 +64,10 @@ class PlantOutputs:
     vehicle_accel_m_s2: float
     clutch_b_power_w: float            # friction loss power in clutch B
     valves_deenergized: bool
+    pedal_pct: float                   # the driver's accelerator pedal (DRIVER_Demand)
+    brake_pressure_bar: float          # the driver's service brake pressure
+    selector: float                    # the selector lever, as DRIVER_Demand.Selector's value (3 = D)
+    cycle_speed_m_s: float             # the drive cycle's speed now (0 without a cycle)
     energy: EnergyLedger
 
 
@@ -97,6 +101,10 @@ class BatchPlantOutputs:
     vehicle_accel_m_s2: np.ndarray
     clutch_b_power_w: np.ndarray
     valves_deenergized: np.ndarray
+    pedal_pct: np.ndarray
+    brake_pressure_bar: np.ndarray
+    selector: np.ndarray
+    cycle_speed_m_s: np.ndarray
     energy: EnergyLedger
 
     def row(self, i: int) -> PlantOutputs:

@@ -1,4 +1,5 @@
-"""The plant's frames: TCU_ValveCmd -> the command it applies, its outputs -> PLANT_* frames,
+"""The plant's frames: TCU_ValveCmd -> the command it applies, its outputs -> PLANT_* frames and
+the driver's DRIVER_Demand (the plant process is the rest of the vehicle, its driver included),
 through the node layer (dbc.node.frame_io: receive by ID, E2E, plausibility, timeouts) and the
 DBC only. No clock, no bus: receive time is passed in, frames are returned.
 
@@ -17,7 +18,7 @@ from __future__ import annotations
 import can
 
 from dbc.codec import Codec
-from dbc.messages import DEBUG, POWERTRAIN, SAMPLE_S, SPEEDS, TIME, TRUTH, VALVE_CMD, carrier, period_ticks
+from dbc.messages import DEBUG, DRIVER, POWERTRAIN, SAMPLE_S, SPEEDS, TIME, TRUTH, VALVE_CMD, carrier, period_ticks
 from dbc.node.frame_io import FrameCounters, NodeIO
 from dbc.secoc import EPOCH_SHIFT, STEP_MASK
 
@@ -35,7 +36,7 @@ def plant_receives(mode: str, marker: str = DEBUG) -> tuple[str, ...]:
 
 class PlantCanIO:
     """Plant receive path (TCU_ValveCmd -> command, E2E, timeout -> de-energize) and send
-    path (outputs -> PLANT_Time, PLANT_Powertrain every 10th step, PLANT_Truth, PLANT_Speeds;
+    path (outputs -> PLANT_Time, PLANT_Powertrain and DRIVER_Demand every 10th step, PLANT_Truth, PLANT_Speeds;
     the order is ``frames``')."""
 
     def __init__(self, *, timeout_periods: int = 3, start_s: float | None = None,
@@ -52,14 +53,14 @@ class PlantCanIO:
         self.cmd_verifier = codec.secoc_verifiers.get(VALVE_CMD)
         # what goes out each step, in order: (message, period in steps, signals, secured)
         self._plan = {}
-        for name in (TIME, SPEEDS, POWERTRAIN, TRUTH):
+        for name in (TIME, SPEEDS, POWERTRAIN, DRIVER, TRUTH):
             if codec.has(name):
                 m = codec.message(name)
                 sigs = tuple(sg.name for sg in m.signals if not sg.name.startswith(name + "_"))
                 self._plan[name] = (period_ticks(name, db), sigs, codec.secured(name))
         first = carrier("SimTime", db)  # SimTime first in lockstep: the recorder stamps by it
-        self._order = {True: tuple(dict.fromkeys((TIME, SPEEDS, POWERTRAIN, TRUTH))),
-                       False: tuple(dict.fromkeys((first, POWERTRAIN, TRUTH, SPEEDS)))}
+        self._order = {True: tuple(dict.fromkeys((TIME, SPEEDS, POWERTRAIN, DRIVER, TRUTH))),
+                       False: tuple(dict.fromkeys((first, POWERTRAIN, DRIVER, TRUTH, SPEEDS)))}
 
     @property
     def counters(self) -> FrameCounters:
@@ -92,7 +93,7 @@ class PlantCanIO:
     def frames(self, y, step: int, deenergized: bool, *, speeds_early: bool = False):
         """This step's frames from the outputs ``y`` (PlantOutputs, or the compiled model's
         output row, plant_emulator.core.OUTPUT_FIELDS), each encoded when it is taken, in the
-        order PLANT_Time, PLANT_Powertrain, PLANT_Truth, PLANT_Speeds, each when its DBC
+        order PLANT_Time, PLANT_Powertrain, DRIVER_Demand, PLANT_Truth, PLANT_Speeds, each when its DBC
         period makes it due. SimTime goes first where it has a frame of its own: receivers
         take the step of the speeds that follow from it. Lockstep: PLANT_Speeds last (the TCU
         steps on it, with the rest of the step in hand). ``speeds_early`` (realtime):
@@ -109,7 +110,9 @@ class PlantCanIO:
                   "OutputSpeed": y[Y.output_speed_rad_s], "ThrottlePos": y[Y.throttle_pct],
                   "PressureB": y[Y.pressure_b_kpa], "PressureA": y[Y.pressure_a_kpa],
                   "OutputTorque": y[Y.output_torque_nm], "VehicleAccel": y[Y.vehicle_accel_m_s2],
-                  "ValvesDeenergized": int(deenergized), "CommandSecOCFailed": 0}
+                  "ValvesDeenergized": int(deenergized), "CommandSecOCFailed": 0,
+                  "AccelPedal": y[Y.pedal_pct], "BrakePressure": y[Y.brake_pressure_bar],
+                  "Selector": int(y[Y.selector]), "CycleSpeed": y[Y.cycle_speed_m_s]}
         order = self._order[speeds_early]
         fv = self.epoch_base | (step & STEP_MASK)
         io, plan = self.io, self._plan

@@ -37,7 +37,7 @@ from dbc.numba_cache import drop_stale
 from . import observer, phases, reference, slip_controller
 from .calibration import Calibration
 from .design_model import DesignModel
-from .phases import ControllerKind, ShiftPhase
+from .phases import ControllerKind, ShiftPhase, ShiftReason, ShiftType
 
 # the modules step() compiles in (numba checks only this file against its cache)
 CACHE_SOURCES = [m.__file__ for m in (observer, phases, reference, slip_controller)]
@@ -45,18 +45,24 @@ drop_stale(__file__, CACHE_SOURCES)
 
 IDLE, FILL, TORQUE, INERTIA, LOCKUP, ABORT_RAMP, FAULT, ABORT_RETURN = (int(p) for p in ShiftPhase)
 SF, OFB, OFB_INT = (int(k) for k in ControllerKind)
+NO_SHIFT, POWER_ON_UP = (int(k) for k in (ShiftType.NONE, ShiftType.POWER_ON_UP))
+NO_REASON, UP_LINE, HELD_FAULT = (int(r) for r in (ShiftReason.NONE, ShiftReason.UP_LINE, ShiftReason.HELD_FAULT))
 
 # tables
 T_MU, T_KF, T_TR, T_UP = range(4)
 
 # inputs, one row per variant
 INPUT_FIELDS = ("t_s", "turbine_speed_rad_s", "clutch_b_slip_rad_s", "engine_speed_rad_s", "output_speed_rad_s",
-                "throttle_pct", "engine_torque_nm", "pressure_b_kpa", "speeds_valid")
+                "throttle_pct", "engine_torque_nm", "pressure_b_kpa", "speeds_valid",
+                # the driver's demand (DRIVER_Demand; selector as its DBC value, 3 = D) and its validity
+                "pedal_pct", "brake_bar", "selector", "driver_valid")
 I = NamedTuple("InputIndex", [(n, int) for n in INPUT_FIELDS])(*range(len(INPUT_FIELDS)))
 # outputs, one row per variant (TcuOutputs' fields, phase and flags as numbers)
 OUTPUT_FIELDS = ("valve_a_current_a", "valve_b_current_a", "current_gear", "target_gear", "shift_phase",
                  "slip_ref_rad_s", "slip_error_rad_s", "pressure_b_est_kpa", "pressure_b_des_kpa", "integral_state",
-                 "fault_speed", "shift_inhibit", "shift_aborted", "loop_gain_scale")
+                 "fault_speed", "shift_inhibit", "shift_aborted", "loop_gain_scale",
+                 # TCU_Status: the shift running and why (the DBC's ShiftType/ShiftReason values)
+                 "shift_type", "shift_reason", "fault_driver")
 O = NamedTuple("OutputIndex", [(n, int) for n in OUTPUT_FIELDS])(*range(len(OUTPUT_FIELDS)))
 
 _CONST_FLOATS = (
@@ -81,7 +87,8 @@ _STATE_FLOATS = (
     "chi", "x2d", "e1", "e2", "x2_bar", "x2d_t", "x2d_dot", "chi_t", "u_raw", "u_t",
 )
 _STATE_INTS = ("gear", "target_gear", "phase", "shift_aborted", "lock_count", "engaged", "has_prev",
-               "initialized", "frozen", "saturated", "uh_pos", "sh_start", "sh_count", "osc_sign", "osc_rev")
+               "initialized", "frozen", "saturated", "uh_pos", "sh_start", "sh_count", "osc_sign", "osc_rev",
+               "shift_type", "shift_reason")
 STATE_DTYPE = np.dtype([(n, np.float64) for n in _STATE_FLOATS] + [(n, np.int64) for n in _STATE_INTS])
 
 
@@ -254,6 +261,8 @@ def power_on(C, S, UH, SH, i):
     s.uh_pos = 0
     s.sh_start = 0
     s.sh_count = 0
+    s.shift_type = NO_SHIFT
+    s.shift_reason = NO_REASON
 
 
 @njit(cache=True, inline="always")
@@ -283,10 +292,11 @@ def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
     x1 = row[2]
     we_in = row[3]
     w_out = row[4]
-    throttle = row[5]
     te_in = row[6]
     p_true = row[7]
     valid = row[8] != 0.0
+    driver_ok = row[12] != 0.0
+    pedal = row[9] if driver_ok else 0.0   # the substitute of an invalid or missing driver frame
     T = c.T
 
     # design-model terms from the lookup tables
@@ -334,17 +344,23 @@ def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
     x2d = 0.0
     u_a, u_b = s.u_a, s.u_b
 
-    # IDLE: hold the gear; in 1st, the shift map starts the upshift
+    # IDLE: hold the gear; in 1st, the shift map starts the upshift (not while the driver's
+    # demand is invalid: the gear is held)
     if s.phase == IDLE:
         first = s.gear == 1
         u_a = c.hold_a if first else 0.0
         u_b = 0.0 if first else c.u_max
         v_kmh = w_out / c.final_drive * c.wheel_radius * 3.6
-        if first and valid and v_kmh >= _interp(throttle, tx, ty, tn, T_UP):
-            s.target_gear = 2
-            s.shift_aborted = 0
-            s.phase, s.phase_t0 = FILL, t
-            t_in = 0.0
+        s.shift_reason = NO_REASON
+        if first and valid and v_kmh >= _interp(pedal, tx, ty, tn, T_UP):
+            if driver_ok:
+                s.target_gear = 2
+                s.shift_aborted = 0
+                s.shift_type, s.shift_reason = POWER_ON_UP, UP_LINE
+                s.phase, s.phase_t0 = FILL, t
+                t_in = 0.0
+            else:
+                s.shift_reason = HELD_FAULT
 
     # hand-over torque: the engine's reported torque x the converter torque ratio
     if c.handover_engine:
@@ -484,6 +500,8 @@ def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
         first = s.gear == 1
         u_a = c.hold_a if first else 0.0
         u_b = 0.0 if first else c.u_max
+    if s.phase == IDLE or s.phase == FAULT:
+        s.shift_type = NO_SHIFT
     if s.phase == IDLE:
         s.target_gear = s.gear
 
@@ -503,9 +521,12 @@ def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
     o[8] = x2d if in_inertia else 0.0
     o[9] = s.chi_t if in_inertia else 0.0
     o[10] = 0.0 if valid else 1.0
-    o[11] = 1.0 if (s.phase == FAULT or s.phase == ABORT_RETURN) else 0.0
+    o[11] = 1.0 if (s.phase == FAULT or s.phase == ABORT_RETURN or (s.phase == IDLE and not driver_ok)) else 0.0
     o[12] = s.shift_aborted
     o[13] = s.gain_scale
+    o[14] = s.shift_type
+    o[15] = s.shift_reason
+    o[16] = 0.0 if driver_ok else 1.0
 
 
 @njit(cache=True)

@@ -48,6 +48,10 @@ class TcuInputs:
     engine_torque_nm: float = 0.0
     pressure_b_kpa: float | None = None  # ground truth, used by the `sf` controller only
     speeds_valid: bool = True
+    pedal_pct: float | None = None  # the driver's accelerator pedal (None: as throttle_pct)
+    brake_bar: float = 0.0
+    selector: int = 3  # DRIVER_Demand.Selector's value: 0 P, 1 R, 2 N, 3 D
+    driver_valid: bool = True
 
 
 @dataclass(frozen=True)
@@ -66,12 +70,15 @@ class TcuOutputs:
     shift_inhibit: bool
     shift_aborted: bool
     loop_gain_scale: float = 1.0  # the limit-cycle guard's kappa2 factor (1: not detuned)
+    shift_type: int = 0  # tcu.phases.ShiftType
+    shift_reason: int = 0  # tcu.phases.ShiftReason
+    fault_driver: bool = False  # the driver's demand is invalid or missing: pedal 0, gear held
 
 
 assert tuple(TcuInputs.__dataclass_fields__) == core.INPUT_FIELDS
 assert tuple(TcuOutputs.__dataclass_fields__) == core.OUTPUT_FIELDS
-_INT = frozenset(("current_gear", "target_gear"))
-_BOOL = frozenset(("fault_speed", "shift_inhibit", "shift_aborted"))
+_INT = frozenset(("current_gear", "target_gear", "shift_type", "shift_reason"))
+_BOOL = frozenset(("fault_speed", "shift_inhibit", "shift_aborted", "fault_driver"))
 
 
 class TcuLogic:
@@ -122,13 +129,17 @@ class TcuLogic:
         if self.n is None:
             x[0] = (inp.t_s, inp.turbine_speed_rad_s, inp.clutch_b_slip_rad_s, inp.engine_speed_rad_s,
                     inp.output_speed_rad_s, inp.throttle_pct, inp.engine_torque_nm,
-                    np.nan if p is None else p, 1.0 if inp.speeds_valid else 0.0)
+                    np.nan if p is None else p, 1.0 if inp.speeds_valid else 0.0,
+                    inp.throttle_pct if inp.pedal_pct is None else inp.pedal_pct, inp.brake_bar, inp.selector,
+                    1.0 if inp.driver_valid else 0.0)
             o = self.step_raw()[0]
             return TcuOutputs(float(o[0]), float(o[1]), int(o[2]), int(o[3]), ShiftPhase(int(o[4])), float(o[5]),
                               float(o[6]), float(o[7]), float(o[8]), float(o[9]), bool(o[10]), bool(o[11]),
-                              bool(o[12]), float(o[13]))
+                              bool(o[12]), float(o[13]), int(o[14]), int(o[15]), bool(o[16]))
         for j, name in enumerate(core.INPUT_FIELDS):
             v = getattr(inp, name)
+            if name == "pedal_pct" and v is None:
+                v = inp.throttle_pct
             x[:, j] = np.nan if v is None else np.asarray(v, dtype=float)
         o = self.step_raw()
         vals = {}

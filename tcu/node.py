@@ -59,7 +59,7 @@ class TcuNode:
     def __init__(self, cal: Calibration, controller: ControllerKind | str, *, mode: str = "realtime",
                  timeout_periods: int = 3, max_duration_s: float = 12.0, after_shift_s: float = 0.6,
                  diagnostics: bool = False, nvm_path=None, diag_rng=None, profile=None,
-                 secoc_key: bytes | None = None, xcp: bool = False) -> None:
+                 secoc_key: bytes | None = None, xcp: bool = False, driver: bool = True) -> None:
         self.cal = cal
         self.profile = get_profile(profile)
         self.kind = ControllerKind.parse(controller) if isinstance(controller, str) else controller
@@ -68,7 +68,7 @@ class TcuNode:
         start = 0.0 if mode == "lockstep" else None  # realtime: the clock starts at the first frame
         self.io = TcuCanIO(self.kind, timeout_periods=timeout_periods, start_s=start,
                            valve_max_a=cal.valve.current_max_a, valve_min_a=cal.valve.current_min_a,
-                           db=self.profile.database(), secoc_key=secoc_key)
+                           db=self.profile.database(), secoc_key=secoc_key, driver=driver)
         self.n_max = int(round(max_duration_s / SAMPLE_S))
         self.n_after = None if after_shift_s < 0 else int(round(after_shift_s / SAMPLE_S))
         self.log = TickLog(LOG_COLUMNS, self.n_max + 2)

@@ -15,6 +15,28 @@ class ShiftPhase(IntEnum):
     ABORT_RETURN = 7  # sensor fault before the inertia phase: return to 1st
 
 
+class ShiftType(IntEnum):
+    """The shift running (TCU_Status.ShiftType)."""
+    NONE = 0
+    POWER_ON_UP = 1  # 1->2 under power: the paper's inertia-phase controller
+    POWER_OFF_UP = 2  # 1->2 with the foot off the pedal (lift-foot)
+    COAST_DOWN = 3  # 2->1 coasting or braking, near standstill
+    POWER_ON_DOWN = 4  # 2->1 under power (kickdown, or the downshift line with the pedal pressed)
+
+
+class ShiftReason(IntEnum):
+    """Why the shift runs, or between shifts why one the schedule asks for is held
+    (TCU_Status.ShiftReason)."""
+    NONE = 0
+    UP_LINE = 1
+    DOWN_LINE = 2
+    KICKDOWN = 3
+    HELD_MIN_TIME = 4  # the minimum time in gear has not passed
+    HELD_HUNTING = 5  # the opposite shift came too recently, with a steady pedal
+    HELD_SELECTOR = 6  # selector in N, P or R: no upshift
+    HELD_FAULT = 7  # the driver's demand is invalid or missing (or the speeds are)
+
+
 class ControllerKind(IntEnum):
     SF = 0  # state feedback on the true pressure (emulator only: needs PLANT_Truth)
     OFB = 1  # observer-based output feedback, no integral

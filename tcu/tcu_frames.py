@@ -3,8 +3,15 @@ through the node layer (dbc.node.frame_io: receive by ID, E2E, plausibility, tim
 and the DBC only. No clock, no bus: receive time is passed in, frames are returned.
 
 The TCU uses PLANT_Speeds (1 ms), PLANT_Powertrain (10 ms: OutputSpeed, ThrottlePos,
-EngineTorque) and PLANT_Time (the plant's step, for the log and lockstep). Only the ``sf``
-controller, which is allowed the truth, receives and decodes PLANT_Truth (PressureB).
+EngineTorque), DRIVER_Demand (10 ms: AccelPedal, BrakePressure, Selector) and PLANT_Time (the
+plant's step, for the log and lockstep). Only the ``sf`` controller, which is allowed the
+truth, receives and decodes PLANT_Truth (PressureB). ``driver=False`` is a TCU on a bus without
+DRIVER_Demand (the traces recorded before it existed): the pedal is then ThrottlePos, the
+selector D.
+
+The driver's demand is valid once a frame came, while the last one was accepted and until it
+times out: a rejected frame (E2E, SecOC, length, a value out of range or a selector value
+outside the table) or a timeout gives the logic the substitute (pedal 0; it holds the gear).
 
 The message set is the bus profile's (dbc.profiles): the messages are looked up by their
 signals where a profile may have moved them (SimTime: PLANT_Time, or PLANT_Truth in
@@ -24,7 +31,8 @@ import numpy as np
 
 from dbc.codec import Codec
 from dbc.e2e import SAMPLING_TOLERANCE_PERIODS
-from dbc.messages import DEBUG, POWERTRAIN, SAMPLE_S, SPEEDS, STATUS, TIME, TRUTH, VALVE_CMD, carrier, period_ticks
+from dbc.messages import (DEBUG, DRIVER, POWERTRAIN, SAMPLE_S, SPEEDS, STATUS, TIME, TRUTH, VALVE_CMD, carrier,
+                          period_ticks)
 from dbc.node.frame_io import FrameCounters, NodeIO
 from dbc.secoc import EPOCH_SHIFT, STEP_MASK
 
@@ -66,13 +74,23 @@ class _Latest:
     speeds_rx_ts: float | None = None  # bus timestamp of the speeds frame in use
     speeds_fv: int | None = None  # SecOC: the full freshness value of the speeds in use
     time_fresh: bool = False  # a SimTime came since the last speeds
+    pedal: float = 0.0
+    brake: float = 0.0
+    selector: int = SELECTOR_D
+    driver_seen: bool = False  # a valid DRIVER_Demand came
+    driver_bad: bool = False  # the last DRIVER_Demand was rejected
 
 
-def tcu_receives(kind: ControllerKind, db=None) -> tuple[str, ...]:
-    """The messages the TCU receives: the speeds, the powertrain frame and SimTime's message;
-    only ``sf``, which is allowed the truth, takes PLANT_Truth (where SimTime travels in
-    PLANT_Truth, every controller receives it and only ``sf`` reads its pressure)."""
-    names = (SPEEDS, POWERTRAIN, carrier("SimTime", db)) + ((TRUTH,) if kind is ControllerKind.SF else ())
+SELECTOR_D = 3  # DRIVER_Demand.Selector's value of D
+SELECTORS = frozenset(range(4))  # P, R, N, D
+
+
+def tcu_receives(kind: ControllerKind, db=None, driver: bool = True) -> tuple[str, ...]:
+    """The messages the TCU receives: the speeds, the powertrain frame, the driver's demand and
+    SimTime's message; only ``sf``, which is allowed the truth, takes PLANT_Truth (where SimTime
+    travels in PLANT_Truth, every controller receives it and only ``sf`` reads its pressure)."""
+    names = (SPEEDS, POWERTRAIN) + ((DRIVER,) if driver else ()) + (carrier("SimTime", db),) + \
+        ((TRUTH,) if kind is ControllerKind.SF else ())
     return tuple(dict.fromkeys(names))
 
 
@@ -82,12 +100,14 @@ class TcuCanIO:
     def __init__(self, controller: ControllerKind | str = ControllerKind.OFB_INT, *,
                  timeout_periods: int = 3, start_s: float | None = 0.0, codec: Codec | None = None,
                  valve_max_a: float = 1.0, valve_min_a: float = 0.0, db=None,
-                 secoc_key: bytes | None = None) -> None:
+                 secoc_key: bytes | None = None, driver: bool = True) -> None:
         self.kind = ControllerKind.parse(controller) if isinstance(controller, str) else controller
         codec = codec or Codec(db, timeout_periods=timeout_periods, start_s=start_s, secoc_key=secoc_key)
         db = codec.db
-        self.io = NodeIO("TCU", tcu_receives(self.kind, db), timeout_periods=timeout_periods, start_s=start_s,
-                         codec=codec)
+        self.io = NodeIO("TCU", tcu_receives(self.kind, db, driver), timeout_periods=timeout_periods,
+                         start_s=start_s, codec=codec)
+        self.driver = driver
+        self.driver_id = codec.frame_id(DRIVER) if driver else None
         self.time_name = carrier("SimTime", db)
         self.status_ticks = period_ticks(STATUS, db)
         self.debug_ticks = period_ticks(DEBUG, db)
@@ -117,8 +137,20 @@ class TcuCanIO:
         """Take one received frame; return its message name if it was valid and used."""
         d = self.io.receive(frame, now_s)
         if d is None:
+            if frame.arbitration_id == self.driver_id and not frame.is_extended_id:
+                self.latest.driver_bad = True  # rejected: the substitute until a good one comes
             return None
         s, L = d.signals, self.latest
+        if d.name == DRIVER:
+            sel = s["Selector"]
+            if sel not in SELECTORS:  # not in the value table: a bad frame (the range check skips it)
+                self.io.counters.out_of_range[DRIVER] += 1
+                self.io.e2e_since_status[DRIVER] = True
+                L.driver_bad = True
+                return None
+            L.pedal, L.brake, L.selector = s["AccelPedal"], s["BrakePressure"], int(sel)
+            L.driver_seen, L.driver_bad = True, False
+            return d.name
         if d.name == SPEEDS:
             L.turbine, L.slip, L.engine = s["TurbineSpeed"], s["ClutchBSlip"], s["EngineSpeed"]
             if d.freshness is not None:  # SecOC: the authentic step of these speeds
@@ -162,7 +194,13 @@ class TcuCanIO:
     def faults(self, now_s: float) -> dict:
         return {"speed_timeout": self.io.timed_out(SPEEDS, now_s),
                 "powertrain_timeout": self.io.timed_out(POWERTRAIN, now_s),
+                "driver_timeout": self.driver and self.io.timed_out(DRIVER, now_s),
                 "truth_timeout": self._truth_missing(now_s) if self.kind is ControllerKind.SF else False}
+
+    def driver_valid(self, now_s: float) -> bool:
+        """The driver's demand may be used: a frame came, the last was good, none timed out."""
+        L = self.latest
+        return not self.driver or (L.driver_seen and not L.driver_bad and not self.io.timed_out(DRIVER, now_s))
 
     def fill_inputs(self, row: np.ndarray, t_s: float, now_s: float) -> bool:
         """Write the logic's input row (tcu.core.INPUT_FIELDS) for sample time t_s, judging
@@ -174,6 +212,11 @@ class TcuCanIO:
         p = L.pressure_b if L.pressure_b is not None else (0.0 if self.kind is ControllerKind.SF else np.nan)
         row[0], row[1], row[2], row[3], row[4] = t_s, L.turbine, L.slip, L.engine, L.output_speed
         row[5], row[6], row[7], row[8] = L.throttle, L.engine_torque, p, 1.0 if valid else 0.0
+        if self.driver:
+            row[9], row[10], row[11] = L.pedal, L.brake, L.selector
+            row[12] = 1.0 if self.driver_valid(now_s) else 0.0
+        else:  # no driver frame on this bus: the pedal is the throttle, the selector D
+            row[9], row[10], row[11], row[12] = L.throttle, 0.0, SELECTOR_D, 1.0
         return valid
 
     def inputs(self, t_s: float, now_s: float) -> TcuInputs:
@@ -182,7 +225,8 @@ class TcuCanIO:
         self.fill_inputs(row, t_s, now_s)
         p = row[7]
         return TcuInputs(*(float(v) for v in row[:7]), pressure_b_kpa=None if p != p else float(p),
-                         speeds_valid=bool(row[8]))
+                         speeds_valid=bool(row[8]), pedal_pct=float(row[9]), brake_bar=float(row[10]),
+                         selector=int(row[11]), driver_valid=bool(row[12]))
 
     # --- send ---------------------------------------------------------------------------
     def command_frame(self, valve_a_a: float, valve_b_a: float) -> can.Message:
@@ -239,6 +283,10 @@ class TcuCanIO:
             "Fault_SecOC": int(any(sec.values())),
             "LoopOverruns": min(int(loop_overruns), 65535),
             "LoopTimeMax": min(max(float(loop_time_max_us), 0.0), 65535.0),
+            "Fault_DriverTimeout": int(f["driver_timeout"]),
+            "Fault_DriverE2E": int(e2e[DRIVER] or sec[DRIVER]),
+            "ShiftType": int(o[_O.shift_type]),
+            "ShiftReason": int(o[_O.shift_reason]),
         }
         e2e.clear()
         sec.clear()

@@ -87,7 +87,8 @@ RANGE_PRINT_RTOL = 1e-5
 
 # docs/diagnostics.md "DTCs"
 DTCS: dict[int, str] = {0x071700: "P0717", 0x071600: "P0716", 0xC10000: "U0100", 0xC40100: "U0401",
-                        0x078000: "P0780", 0x084000: "P0840", 0xD30000: "U1300"}
+                        0x078000: "P0780", 0x084000: "P0840", 0xD30000: "U1300", 0xC10300: "U0103",
+                        0xC40400: "U0404"}
 AVAILABILITY_MASK = 0x7F  # bit 7 (warningIndicatorRequested) not supported
 SNAPSHOT_RECORDS = frozenset((0x01, 0xFF))  # 0x19 0x04: record 1, or 0xFF (all)
 SNAPSHOT_DIDS = frozenset((0x0100, 0x0104, 0x0105, 0x010A, 0x010B, 0x0101, 0x0103))

@@ -42,6 +42,7 @@ drop_stale(__file__, [*tcore.CACHE_SOURCES, tcore.__file__, pcore.__file__, dbc.
 POWERTRAIN_PERIOD_SAMPLES = period_ticks(POWERTRAIN)  # its signals are held between frames
 RECORD_COLUMNS = COLUMNS + ("loop_gain_scale",)
 _NC = len(RECORD_COLUMNS)
+_NH = 6  # D's held signals before the commands in flight (see _run)
 _Y, _O = pcore.Y, tcore.O
 
 
@@ -103,23 +104,26 @@ def _run(P, T, D, X, O, rec, n, L, done, cut, r, k0, n_max, after, ring):
     launch: it stops at the sample before which the shift started (returns it), and keeps
     the last `ring` rows in a ring (L[r]: rows written so far).
 
-    D[r]: [held output speed, throttle, engine torque, then the commands on the bus, (A, B)
-    pairs oldest first]."""
+    D[r]: [held output speed, throttle, engine torque, pedal, brake, selector (the 10 ms
+    frames' signals), then the commands on the bus, (A, B) pairs oldest first]."""
     PK, PS, PTX, PTY, PTSL, PTN, PDB, PDP, PDL = P
     TC, TS, TTX, TTY, TTN, TUH, TSH = T
     y = np.empty(pcore.N_OUT)
     d = D[r]
-    nd = (d.shape[0] - 3) // 2
+    nd = (d.shape[0] - _NH) // 2
     xi, oi = X[r], O[r]
     k = k0
     while k <= n_max:
         if ring > 0 and TS[r].phase != tcore.IDLE:
             return k
         pcore.outputs(PK, PS, r, y)
-        if k % POWERTRAIN_PERIOD_SAMPLES == 0:  # the 10 ms frame's signals, held
+        if k % POWERTRAIN_PERIOD_SAMPLES == 0:  # the 10 ms frames' signals, held
             d[0] = y[_Y.output_speed_rad_s]
             d[1] = y[_Y.throttle_pct]
             d[2] = y[_Y.engine_torque_nm]
+            d[3] = y[_Y.pedal_pct]
+            d[4] = y[_Y.brake_pressure_bar]
+            d[5] = y[_Y.selector]
         t = k * SAMPLE_S
         xi[0] = t
         xi[1] = y[_Y.turbine_speed_rad_s]
@@ -130,6 +134,10 @@ def _run(P, T, D, X, O, rec, n, L, done, cut, r, k0, n_max, after, ring):
         xi[6] = d[2]
         xi[7] = y[_Y.pressure_b_kpa]
         xi[8] = 1.0
+        xi[9] = d[3]
+        xi[10] = d[4]
+        xi[11] = d[5]
+        xi[12] = 1.0
         tcore.step(TC, TS, TTX, TTY, TTN, TUH, TSH, X, O, r)
         if ring > 0:
             n[r] = L[r] % ring
@@ -142,12 +150,12 @@ def _run(P, T, D, X, O, rec, n, L, done, cut, r, k0, n_max, after, ring):
             return -1
         # the command goes on the bus; the plant applies the one sent bus_delay samples ago
         if nd > 0:
-            ia, ib = d[3], d[4]
+            ia, ib = d[_NH], d[_NH + 1]
             for q in range(nd - 1):
-                d[3 + 2 * q] = d[5 + 2 * q]
-                d[4 + 2 * q] = d[6 + 2 * q]
-            d[1 + 2 * nd] = oi[_O.valve_a_current_a]
-            d[2 + 2 * nd] = oi[_O.valve_b_current_a]
+                d[_NH + 2 * q] = d[_NH + 2 + 2 * q]
+                d[_NH + 1 + 2 * q] = d[_NH + 3 + 2 * q]
+            d[_NH - 2 + 2 * nd] = oi[_O.valve_a_current_a]
+            d[_NH - 1 + 2 * nd] = oi[_O.valve_b_current_a]
         else:
             ia, ib = oi[_O.valve_a_current_a], oi[_O.valve_b_current_a]
         pcore.step(PK, PS, PTX, PTY, PTSL, PTN, PDB, PDP, PDL, r, ia, ib, SAMPLE_S)
@@ -215,8 +223,8 @@ def run_cases(params_list: list[PlantParams], cal: Calibration | list[Calibratio
     else:
         tcu = tcore.build([c for c in cals for _ in kinds], kinds * n)
     nd = options.bus_delay_samples
-    D = np.zeros((n * nk, 3 + 2 * nd))
-    D[:, 3::2] = np.repeat([c.shift.hold_a_current_a for c in cals], nk)[:, None]
+    D = np.zeros((n * nk, _NH + 2 * nd))
+    D[:, _NH::2] = np.repeat([c.shift.hold_a_current_a for c in cals], nk)[:, None]
     n_max = int(round(options.max_duration_s / SAMPLE_S))
     if options.record_pre_s is None:
         ring = cap = n_max + 1

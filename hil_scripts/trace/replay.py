@@ -37,7 +37,7 @@ import can
 import numpy as np
 
 from dbc.bus import own_ids
-from dbc.messages import SAMPLE_S, SPEEDS, VALVE_CMD, carrier, diagnostic_ids, xcp_ids
+from dbc.messages import DRIVER, SAMPLE_S, SPEEDS, VALVE_CMD, carrier, diagnostic_ids, xcp_ids
 from tcu.calibration import Calibration
 from tcu.diag.transport import RESPONSE_ID
 from tcu.node import TcuNode
@@ -180,6 +180,7 @@ def replay(trace: Trace, cal: Calibration, controller: ControllerKind, db, *, mo
     if mode == "auto":
         mode = detect_mode(trace, db)
     speeds_id = db.get_message_by_name(SPEEDS).frame_id
+    driver_id = db.get_message_by_name(DRIVER).frame_id
     own = own_ids("TCU", db)
     by_id = {m.frame_id: m for m in db.messages}
     frames = trace.frames
@@ -193,7 +194,9 @@ def replay(trace: Trace, cal: Calibration, controller: ControllerKind, db, *, mo
                    max_duration_s=(max(n_steps, len(frames)) + 10) * SAMPLE_S, after_shift_s=-1.0,
                    diagnostics=has_diag, diag_rng=RecordedSeeds(recorded_seeds(frames)) if has_diag else None,
                    profile=profile, secoc_key=secoc_key,
-                   xcp=any(m.arbitration_id in xcp_ids(db) for m in frames))  # the slave, as in the run
+                   xcp=any(m.arbitration_id in xcp_ids(db) for m in frames),  # the slave, as in the run
+                   # a trace recorded before DRIVER_Demand existed: the TCU of that bus (pedal = throttle)
+                   driver=any(m.arbitration_id == driver_id and not m.is_extended_id for m in frames))
     replies: list[can.Message] = []
     if mode == "lockstep":
         n = n_steps + 1  # slot 0: power-on command; slot k+1: step k

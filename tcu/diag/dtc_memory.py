@@ -47,6 +47,10 @@ DTCS: tuple[DtcDef, ...] = (
     DtcDef(0x084000, "truth_timeout", "Transmission fluid pressure sensor A circuit (sf only: PLANT_Truth timed out)"),
     DtcDef(0xD30000, "secoc_failed", "Message authentication failed (a PLANT_* frame failed SecOC: MAC or "
                                      "freshness; bus profile fd-secoc)"),
+    DtcDef(0xC10300, "driver_timeout", "Lost communication with gear shift control module A (DRIVER_Demand timed "
+                                       "out: pedal taken as 0, gear held)"),
+    DtcDef(0xC40400, "driver_invalid", "Invalid data received from gear shift control module A (DRIVER_Demand "
+                                       "frames rejected: E2E, SecOC, length or value)"),
 )
 
 

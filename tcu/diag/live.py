@@ -4,7 +4,7 @@ input and output rows (tcu.core.INPUT_FIELDS / OUTPUT_FIELDS) and the receive pa
 counters; writes nothing."""
 from __future__ import annotations
 
-from dbc.messages import POWERTRAIN, SAMPLE_S, SPEEDS
+from dbc.messages import DRIVER, POWERTRAIN, SAMPLE_S, SPEEDS
 
 from .. import core
 from ..phases import ControllerKind, ShiftPhase
@@ -82,7 +82,7 @@ class Monitors:
 
     def __init__(self, node, memory, live: LiveData) -> None:
         self.node, self.memory, self.live = node, memory, live
-        self._rejected = {SPEEDS: 0, POWERTRAIN: 0}
+        self._rejected = {SPEEDS: 0, POWERTRAIN: 0, DRIVER: 0}
         self._secoc_rejected = 0
         self._malformed = 0
         self._shift_judged = False
@@ -103,6 +103,9 @@ class Monitors:
         mem.report("speeds_invalid", bad_speeds, ff)
         mem.report("powertrain_timeout", nio.timed_out(POWERTRAIN, now_s), ff)
         mem.report("powertrain_invalid", self._rejected_since(POWERTRAIN), ff)
+        if io.driver:  # a TCU on a bus with the driver's frame
+            mem.report("driver_timeout", nio.timed_out(DRIVER, now_s), ff)
+            mem.report("driver_invalid", self._rejected_since(DRIVER) | io.latest.driver_bad, ff)
         sec = sum(nio.counters.secoc_rejected.values())
         mem.report("secoc_failed", sec > self._secoc_rejected, ff)  # same reaction as E2E: dropped, recorded
         self._secoc_rejected = sec
