@@ -48,6 +48,7 @@ class TcuInputs:
     engine_torque_nm: float = 0.0
     pressure_b_kpa: float | None = None  # ground truth, used by the `sf` controller only
     speeds_valid: bool = True
+    sample_age_s: float = 0.0  # how much older than t_s the speeds are (0: this sample's own)
     pedal_pct: float | None = None  # the driver's accelerator pedal (None: as throttle_pct)
     brake_bar: float = 0.0
     selector: int = 3  # DRIVER_Demand.Selector's value: 0 P, 1 R, 2 N, 3 D
@@ -129,7 +130,7 @@ class TcuLogic:
         if self.n is None:
             x[0] = (inp.t_s, inp.turbine_speed_rad_s, inp.clutch_b_slip_rad_s, inp.engine_speed_rad_s,
                     inp.output_speed_rad_s, inp.throttle_pct, inp.engine_torque_nm,
-                    np.nan if p is None else p, 1.0 if inp.speeds_valid else 0.0,
+                    np.nan if p is None else p, 1.0 if inp.speeds_valid else 0.0, inp.sample_age_s,
                     inp.throttle_pct if inp.pedal_pct is None else inp.pedal_pct, inp.brake_bar, inp.selector,
                     1.0 if inp.driver_valid else 0.0)
             o = self.step_raw()[0]

@@ -8,18 +8,27 @@ t = k ms with k counted here, E2E timeouts on that virtual clock. Where PLANT_Sp
 secured (SecOC), a frame whose freshness bits are not those of step k is another step's (a
 replay, or a withheld frame sent late) and marks no step. A step whose PLANT_Speeds
 never came (a fault on the wire) is taken when the next step's SimTime arrives, on the
-step boundary and without it (``lockstep_steps``). In each step the bus profile's step
-marker goes last (TCU_Debug in classic-1m; TCU_ValveCmd where TCU_Debug is decimated): it
-releases the plant's next step, so every frame of a step is on the bus before the next.
+step boundary and without it (``lockstep_steps``). When that frame comes later after all
+(held on the wire, then drained with the next), it is the newest sample until the next one
+and makes no step of its own: it is told from the current step's by its place in the
+sequence (SecOC: its freshness value; else its E2E alive counter, which the plant advances
+once a step). Stepping on it would take the next step on the late sample, and every later
+step on the sample before its own, for the rest of the run. In each step the bus profile's
+step marker goes last (TCU_Debug in classic-1m; TCU_ValveCmd where TCU_Debug is
+decimated): it releases the plant's next step, so every frame of a step is on the bus
+before the next.
 
 End of the run: ``after_shift_s`` after the shift completed (2nd gear, IDLE), or at
 ``max_duration_s``; that step sends nothing.
 """
 from __future__ import annotations
 
+from collections import Counter, deque
+
 import can
 import numpy as np
 
+from dbc.e2e import COUNTER_MODULO
 from dbc.messages import SAMPLE_S, SPEEDS
 from dbc.profiles import get_profile
 from dbc.node.ticklog import TickLog, breakdown_us as _breakdown_us
@@ -33,15 +42,16 @@ from .xcp.on_node import XcpOnNode
 from .phases import ControllerKind, ShiftPhase
 
 _O = core.O
-# per step: sample time, the plant step of the speeds used, the command's send time (wall
-# clock, for the sensor-to-command latency), outputs, the inputs that matter for review,
-# where the tick's time went (receive + decode, logic, encode + send, logging), the idle-time
-# work before it and how late it woke (realtime)
+# per step: sample time, the plant step of the speeds used (lockstep: the step itself), the
+# command's send time (wall clock, for the sensor-to-command latency), outputs, the inputs
+# that matter for review, where the tick's time went (receive + decode, logic, encode + send,
+# logging), the idle-time work before it and how late it woke (realtime), and the age of the
+# speeds used
 LOG_COLUMNS = ("t_s", "sample_step", "cmd_wall_s", "valve_a_current_a", "valve_b_current_a", "phase", "gear",
                "target_gear", "slip_ref_rad_s", "slip_error_rad_s", "pressure_b_est_kpa", "pressure_b_des_kpa",
                "integral_state", "speeds_valid", "in_slip_rad_s", "in_turbine_speed_rad_s",
                "rx_us", "logic_us", "tx_us", "log_us", "idle_us", "late_us", "codec_us", "secoc_us",
-               "secoc_tick_us")
+               "secoc_tick_us", "sample_age_s")
 _OUT_TO_LOG = np.array([(LOG_COLUMNS.index(c), getattr(_O, f)) for c, f in (
     ("valve_a_current_a", "valve_a_current_a"), ("valve_b_current_a", "valve_b_current_a"),
     ("phase", "shift_phase"), ("gear", "current_gear"), ("target_gear", "target_gear"),
@@ -76,6 +86,9 @@ class TcuNode:
         self.shift_completed = False
         self.end_reason = "running"
         self.k_next = 0  # lockstep: the next step
+        self._missed = 0  # lockstep: steps taken without their PLANT_Speeds, whose frame may still come
+        self._counter_offset = 0  # lockstep: the speeds of step j carry alive counter j + this (mod 16)
+        self._sample_step = 0  # lockstep: the step of the speeds in use
         self._speeds_id = self.io.ids[SPEEDS]
         v = self.io.io.codec.secoc_verifiers.get(SPEEDS)  # where the freshness bits sit, if secured
         self._speeds_fv = None if v is None else (v.spec.payload_length, v.spec.freshness_tx_bits // 8)
@@ -107,22 +120,51 @@ class TcuNode:
             return range(0)
         name = self.io.receive(frame, k * SAMPLE_S)
         if name == self.io.time_name and self.io.latest.sim_step > k:
+            self._missed += self.io.latest.sim_step - k
             return range(k, self.io.latest.sim_step)  # the speeds of these steps never came
         if frame.arbitration_id == self._speeds_id and not frame.is_extended_id:
-            fv = self._speeds_fv
-            if fv is not None and len(frame.data) >= fv[0] + fv[1]:
-                wire = int.from_bytes(frame.data[fv[0]:fv[0] + fv[1]], "big")
-                if wire != k % (1 << 8 * fv[1]):
-                    return range(0)  # another step's frame (the plant's bus counts it so too)
+            if name == SPEEDS:  # valid: placed by its counter (SecOC: its freshness)
+                return range(0) if self._place_sample(k) < k else range(k, k + 1)
+            if self._another_steps(frame, k):
+                return range(0)  # a rejected secured frame of another step (withheld, replayed)
             return range(k, k + 1)
         return range(0)
 
-    def compute(self, k: int, now_s: float) -> bool:
+    def _another_steps(self, frame: can.Message, k: int) -> bool:
+        """Whether a secured PLANT_Speeds carries another step's freshness bits (the plant's
+        lockstep counts only the frame of its own step, docs/secoc.md)."""
+        fv = self._speeds_fv
+        if fv is None or len(frame.data) < fv[0] + fv[1]:
+            return False
+        return int.from_bytes(frame.data[fv[0]:fv[0] + fv[1]], "big") != k % (1 << 8 * fv[1])
+
+    def _place_sample(self, k: int) -> int:
+        """Lockstep: the step of the valid PLANT_Speeds just taken (k, or an earlier one taken
+        without it). While no step went without its speeds, it is step k's: that sets the
+        counter's offset. (Told apart for up to 15 steps of lateness: a frame that late comes
+        after a timeout, and is taken for the current step's.)"""
+        L = self.io.latest
+        if self._missed == 0:
+            self._counter_offset = (L.speeds_counter - k) % COUNTER_MODULO
+            j = k
+        elif L.speeds_fv is not None:  # SecOC: the authentic step
+            j = L.speeds_step
+        else:
+            j = k - (k + self._counter_offset - L.speeds_counter) % COUNTER_MODULO
+        self._missed = min(self._missed, k - 1 - j) if j < k else 0
+        self._sample_step = j
+        return j
+
+    def compute(self, k: int, now_s: float, sample_age_s: float | None = None) -> bool:
         """The logic's step at t = k ms, timeouts judged at receive time now_s; logs the row.
-        False when the run is over (the caller then sends nothing)."""
+        ``sample_age_s``: how much older than the step the speeds are (lockstep knows it
+        from their step; else, unless given, counted from their first use). False when the
+        run is over (the caller then sends nothing)."""
         lg = self.logic
         t = k * SAMPLE_S
-        valid = self.io.fill_inputs(lg.inp[0], t, now_s)
+        if self.mode == "lockstep":
+            sample_age_s = (k - self._sample_step) * SAMPLE_S
+        valid = self.io.fill_inputs(lg.inp[0], t, now_s, sample_age_s)
         o = lg.step_raw()[0]
         if self.diag is not None:  # the routine's valve override, the monitors, calibration writes
             self.diag.after_step(k, t, o)
@@ -131,6 +173,7 @@ class TcuNode:
         r = self._row = self.log.next_row()
         r[0] = t
         r[1] = k if self.mode == "lockstep" else self.io.latest.speeds_step
+        r[COL["sample_age_s"]] = lg.inp[0, core.I.sample_age_s]
         r[_LOG_J] = o[_OUT_J]
         r[13] = 1.0 if valid else 0.0
         r[14] = lg.inp[0, 2]
@@ -223,6 +266,31 @@ class TcuNode:
                 "calibration": self.cal.source, "log_rows_lost": self.log.lost,
                 **({"diagnostics": self.diag.report()} if self.diag is not None else {}),
                 **({"xcp": self.xcp.report()} if self.xcp is not None else {})}
+
+
+class SampleAge:
+    """Realtime: how many steps older than the tick the speeds in use are, from their plant
+    step (PLANT_Time). Ticks and plant steps are both 1 ms deadlines on one clock, phase-locked
+    (tcu.runner), so tick k's own sample is step k + c, c the most frequent step - k of the
+    last ``window`` ticks: a late sample lowers step - k for a tick or two, a late tick raises
+    it, neither moves c."""
+
+    def __init__(self, window: int = 64) -> None:
+        self.window = window
+        self._seen: deque = deque()
+        self._counts: Counter = Counter()
+
+    def __call__(self, k: int, step: int) -> int:
+        d = step - k
+        self._seen.append(d)
+        self._counts[d] += 1
+        if len(self._seen) > self.window:
+            old = self._seen.popleft()
+            self._counts[old] -= 1
+            if not self._counts[old]:
+                del self._counts[old]
+        c = max(self._counts, key=self._counts.__getitem__)
+        return max(0, c - d)
 
 
 def breakdown_us(log: TickLog) -> dict:

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import can
 import numpy as np
 
-from dbc.codec import Codec
+from dbc.codec import Codec, counter_signal
 from dbc.e2e import SAMPLING_TOLERANCE_PERIODS
 from dbc.messages import (DEBUG, DRIVER, POWERTRAIN, SAMPLE_S, SPEEDS, STATUS, TIME, TRUTH, VALVE_CMD, carrier,
                           period_ticks)
@@ -59,6 +59,10 @@ def outputs_row(out: TcuOutputs | np.ndarray) -> np.ndarray:
     return np.array([float(getattr(out, f)) for f in core.OUTPUT_FIELDS])
 
 
+SELECTOR_D = 3  # DRIVER_Demand.Selector's value of D
+SELECTORS = frozenset(range(4))  # P, R, N, D
+
+
 @dataclass
 class _Latest:
     turbine: float = 0.0
@@ -73,16 +77,14 @@ class _Latest:
     speeds_step: int = -1  # plant step of the speeds in use (the SimTime before them)
     speeds_rx_ts: float | None = None  # bus timestamp of the speeds frame in use
     speeds_fv: int | None = None  # SecOC: the full freshness value of the speeds in use
+    speeds_counter: int = -1  # E2E alive counter of the speeds in use
+    speeds_new: bool = False  # a valid speeds frame came since the logic's last inputs
     time_fresh: bool = False  # a SimTime came since the last speeds
     pedal: float = 0.0
     brake: float = 0.0
     selector: int = SELECTOR_D
     driver_seen: bool = False  # a valid DRIVER_Demand came
     driver_bad: bool = False  # the last DRIVER_Demand was rejected
-
-
-SELECTOR_D = 3  # DRIVER_Demand.Selector's value of D
-SELECTORS = frozenset(range(4))  # P, R, N, D
 
 
 def tcu_receives(kind: ControllerKind, db=None, driver: bool = True) -> tuple[str, ...]:
@@ -113,6 +115,7 @@ class TcuCanIO:
         self.debug_ticks = period_ticks(DEBUG, db)
         self.secured = codec.secured(VALVE_CMD)
         self._speeds_verifier = codec.secoc_verifiers.get(SPEEDS)
+        self._speeds_counter = counter_signal(SPEEDS)
         self._cmd_fv = -1  # SecOC: the last command's freshness value
         self.latest = _Latest()
         self.truth_timeout_s = timeout_periods * SAMPLE_S
@@ -120,6 +123,7 @@ class TcuCanIO:
         self.valve_max_a, self.valve_min_a = valve_max_a, valve_min_a
         self._truth_timed_out = False
         self.truth_timeouts = 0
+        self._fresh_s = 0.0  # t_s when the speeds in use were first used
         c = self.io.codec
         self.ids = {n: c.frame_id(n) for n in (SPEEDS, POWERTRAIN, TRUTH, TIME) if c.has(n)}
         self.controller_choice = self.kind.name.lower()
@@ -162,6 +166,8 @@ class TcuCanIO:
                 L.speeds_step = L.sim_step = L.speeds_step + 1
             L.time_fresh = False
             L.speeds_rx_ts = frame.timestamp
+            L.speeds_counter = s.get(self._speeds_counter, -1)
+            L.speeds_new = True
             return d.name
         if d.name == self.time_name:
             L.sim_step = int(round(s["SimTime"] / SAMPLE_S))
@@ -202,21 +208,25 @@ class TcuCanIO:
         L = self.latest
         return not self.driver or (L.driver_seen and not L.driver_bad and not self.io.timed_out(DRIVER, now_s))
 
-    def fill_inputs(self, row: np.ndarray, t_s: float, now_s: float) -> bool:
+    def fill_inputs(self, row: np.ndarray, t_s: float, now_s: float, sample_age_s: float | None = None) -> bool:
         """Write the logic's input row (tcu.core.INPUT_FIELDS) for sample time t_s, judging
-        timeouts on the receive clock now_s; returns speeds_valid."""
+        timeouts on the receive clock now_s; returns speeds_valid. The speeds' age: as given,
+        else the time since they were first used (a sample is its first step's)."""
         io = self.io
         valid = not (io.timed_out(SPEEDS, now_s) | io.timed_out(POWERTRAIN, now_s)
                      | (self.kind is ControllerKind.SF and self._truth_missing(now_s)))
         L = self.latest
         p = L.pressure_b if L.pressure_b is not None else (0.0 if self.kind is ControllerKind.SF else np.nan)
+        if L.speeds_new:  # a sample is this step's when it is first used
+            L.speeds_new, self._fresh_s = False, t_s
         row[0], row[1], row[2], row[3], row[4] = t_s, L.turbine, L.slip, L.engine, L.output_speed
         row[5], row[6], row[7], row[8] = L.throttle, L.engine_torque, p, 1.0 if valid else 0.0
+        row[9] = t_s - self._fresh_s if sample_age_s is None else sample_age_s
         if self.driver:
-            row[9], row[10], row[11] = L.pedal, L.brake, L.selector
-            row[12] = 1.0 if self.driver_valid(now_s) else 0.0
+            row[10], row[11], row[12] = L.pedal, L.brake, L.selector
+            row[13] = 1.0 if self.driver_valid(now_s) else 0.0
         else:  # no driver frame on this bus: the pedal is the throttle, the selector D
-            row[9], row[10], row[11], row[12] = L.throttle, 0.0, SELECTOR_D, 1.0
+            row[10], row[11], row[12], row[13] = L.throttle, 0.0, SELECTOR_D, 1.0
         return valid
 
     def inputs(self, t_s: float, now_s: float) -> TcuInputs:
@@ -225,8 +235,8 @@ class TcuCanIO:
         self.fill_inputs(row, t_s, now_s)
         p = row[7]
         return TcuInputs(*(float(v) for v in row[:7]), pressure_b_kpa=None if p != p else float(p),
-                         speeds_valid=bool(row[8]), pedal_pct=float(row[9]), brake_bar=float(row[10]),
-                         selector=int(row[11]), driver_valid=bool(row[12]))
+                         speeds_valid=bool(row[8]), sample_age_s=float(row[9]), pedal_pct=float(row[10]),
+                         brake_bar=float(row[11]), selector=int(row[12]), driver_valid=bool(row[13]))
 
     # --- send ---------------------------------------------------------------------------
     def command_frame(self, valve_a_a: float, valve_b_a: float) -> can.Message:

@@ -134,10 +134,10 @@ def _run(P, T, D, X, O, rec, n, L, done, cut, r, k0, n_max, after, ring):
         xi[6] = d[2]
         xi[7] = y[_Y.pressure_b_kpa]
         xi[8] = 1.0
-        xi[9] = d[3]
-        xi[10] = d[4]
-        xi[11] = d[5]
-        xi[12] = 1.0
+        xi[10] = d[3]
+        xi[11] = d[4]
+        xi[12] = d[5]
+        xi[13] = 1.0
         tcore.step(TC, TS, TTX, TTY, TTN, TUH, TSH, X, O, r)
         if ring > 0:
             n[r] = L[r] % ring
