@@ -143,7 +143,7 @@ def control_set(db: Database) -> tuple[str, ...]:
 
 
 # the control set's 10 ms frames (a profile may decimate review frames to 10 ms: not control)
-_CONTROL_10MS = ("PLANT_Powertrain", "TCU_Status")
+_CONTROL_10MS = ("PLANT_Powertrain", "DRIVER_Demand", "TCU_Status")
 
 
 def bus_load(db: Database, extra: tuple[MessageLoad, ...] = ()) -> BusLoad:

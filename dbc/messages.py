@@ -42,6 +42,13 @@ def simtime_goes_on(new_s: float, last_s: float | None, period_s: float = SAMPLE
     return last_s is None or new_s >= last_s - period_s - 1e-9 or new_s <= RESTART_SIMTIME_S
 
 
+def driver_message(db=None) -> str:
+    """The message carrying the driver's demand (AccelPedal, BrakePressure, Selector):
+    DRIVER_Demand, or PLANT_Powertrain in fd-secoc (a frame of its own would put that profile's
+    whole set over its load budget)."""
+    return carrier("AccelPedal", db)
+
+
 def carrier(signal: str, db=None) -> str:
     """The message that carries `signal` in this message set (signal names are the contract;
     a profile may move a signal into another message, e.g. SimTime into PLANT_Truth)."""

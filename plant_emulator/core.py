@@ -83,8 +83,8 @@ OUTPUT_FIELDS = ("t_s", "throttle_pct", "engine_speed_rad_s", "engine_torque_nm"
                  "pressure_a_kpa", "pressure_b_kpa", "brake_a_torque_nm", "clutch_b_torque_nm", "brake_a_locked",
                  "clutch_b_locked", "output_torque_nm", "shaft_torque_nm", "wheel_speed_rad_s", "vehicle_speed_m_s",
                  "vehicle_accel_m_s2", "clutch_b_power_w", "valves_deenergized",
-                 # the driver's (DRIVER_Demand; selector as the DBC's value: 3 = D) and the cycle's speed
-                 "pedal_pct", "brake_pressure_bar", "selector", "cycle_speed_m_s")
+                 # the driver's demand (DRIVER_Demand; selector as the DBC's value: 3 = D)
+                 "pedal_pct", "brake_pressure_bar", "selector")
 ENERGY_FIELDS = ("engine_work_j", "tc_loss_j", "brake_a_loss_j", "clutch_b_loss_j", "shaft_damping_loss_j",
                  "tire_slip_loss_j", "road_load_work_j", "potential_energy_j", "kinetic_energy_j")
 # column index of each output by name, a constant the compiled code can read (Y.t_s == 0)
@@ -631,7 +631,6 @@ def outputs(K, S, i, y):
     y[22] = s.thr
     y[23] = 0.0
     y[24] = SELECTOR_D
-    y[25] = 0.0
 
 
 @njit(cache=True)

@@ -67,7 +67,6 @@ class PlantOutputs:
     pedal_pct: float                   # the driver's accelerator pedal (DRIVER_Demand)
     brake_pressure_bar: float          # the driver's service brake pressure
     selector: float                    # the selector lever, as DRIVER_Demand.Selector's value (3 = D)
-    cycle_speed_m_s: float             # the drive cycle's speed now (0 without a cycle)
     energy: EnergyLedger
 
 
@@ -104,7 +103,6 @@ class BatchPlantOutputs:
     pedal_pct: np.ndarray
     brake_pressure_bar: np.ndarray
     selector: np.ndarray
-    cycle_speed_m_s: np.ndarray
     energy: EnergyLedger
 
     def row(self, i: int) -> PlantOutputs:

@@ -36,12 +36,13 @@ def plant_receives(mode: str, marker: str = DEBUG) -> tuple[str, ...]:
 
 class PlantCanIO:
     """Plant receive path (TCU_ValveCmd -> command, E2E, timeout -> de-energize) and send
-    path (outputs -> PLANT_Time, PLANT_Powertrain and DRIVER_Demand every 10th step, PLANT_Truth, PLANT_Speeds;
-    the order is ``frames``')."""
+    path (outputs -> PLANT_Time, PLANT_Powertrain and DRIVER_Demand every 10th step, PLANT_Truth,
+    PLANT_Speeds; the order is ``frames``'). ``driver``: the plant is the driver node too and sends
+    DRIVER_Demand (off: the bus of before that frame, where the TCU takes ThrottlePos as the pedal)."""
 
     def __init__(self, *, timeout_periods: int = 3, start_s: float | None = None,
                  codec: Codec | None = None, db=None, secoc_key: bytes | None = None,
-                 secoc_epoch: int = 0) -> None:
+                 secoc_epoch: int = 0, driver: bool = False) -> None:
         codec = codec or Codec(db, timeout_periods=timeout_periods, start_s=start_s, secoc_key=secoc_key)
         db = codec.db
         self.io = NodeIO("PLANT", (VALVE_CMD,), timeout_periods=timeout_periods, start_s=start_s, codec=codec)
@@ -53,7 +54,9 @@ class PlantCanIO:
         self.cmd_verifier = codec.secoc_verifiers.get(VALVE_CMD)
         # what goes out each step, in order: (message, period in steps, signals, secured)
         self._plan = {}
-        for name in (TIME, SPEEDS, POWERTRAIN, DRIVER, TRUTH):
+        # (where a profile carries the driver's signals in PLANT_Powertrain they go out with it,
+        # their values the same either way)
+        for name in (TIME, SPEEDS, POWERTRAIN) + ((DRIVER,) if driver else ()) + (TRUTH,):
             if codec.has(name):
                 m = codec.message(name)
                 sigs = tuple(sg.name for sg in m.signals if not sg.name.startswith(name + "_"))
@@ -112,7 +115,7 @@ class PlantCanIO:
                   "OutputTorque": y[Y.output_torque_nm], "VehicleAccel": y[Y.vehicle_accel_m_s2],
                   "ValvesDeenergized": int(deenergized), "CommandSecOCFailed": 0,
                   "AccelPedal": y[Y.pedal_pct], "BrakePressure": y[Y.brake_pressure_bar],
-                  "Selector": int(y[Y.selector]), "CycleSpeed": y[Y.cycle_speed_m_s]}
+                  "Selector": int(y[Y.selector])}
         order = self._order[speeds_early]
         fv = self.epoch_base | (step & STEP_MASK)
         io, plan = self.io, self._plan

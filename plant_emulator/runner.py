@@ -54,6 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", default="nominal", help="scenario name (nominal, heavy, light) or TOML file")
     add_node_arguments(p, max_duration_s=60.0, default_cpu="CPU 0",
                        start_help="give up if no TCU_ValveCmd within this (s)")
+    p.add_argument("--driver", action="store_true",
+                   help="act as the driver node too: send DRIVER_Demand every 10 ms (the scenario's throttle as "
+                        "the pedal, no brake, selector D; docs/architecture.md)")
     p.add_argument("--secoc-epoch-file", type=Path, metavar="FILE",
                    help="SecOC: the plant's boot counter (read, incremented and written at start: a "
                         "restarted plant's freshness values stay ahead of its earlier ones; default: epoch 0)")
@@ -79,7 +82,7 @@ class PlantProcess:
         self.plant = Plant(params)
         self.profile = get_profile(args.bus_profile)
         self.io = PlantCanIO(timeout_periods=args.timeout_periods, db=self.profile.database(),
-                             secoc_key=secoc_key, secoc_epoch=epoch)
+                             secoc_key=secoc_key, secoc_epoch=epoch, driver=args.driver)
         self.n_max = int(round(args.max_duration / SAMPLE_S))
         self.stats = LoopStats(self.n_max + 1000)
         self.log = TickLog(LOG_COLUMNS, self.n_max + 2)

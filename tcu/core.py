@@ -34,22 +34,23 @@ from numba import njit
 
 from dbc.numba_cache import drop_stale
 
-from . import observer, phases, reference, slip_controller
+from . import observer, phases, reference, shift_schedule, slip_controller
 from .calibration import Calibration
 from .design_model import DesignModel
-from .phases import ControllerKind, ShiftPhase, ShiftReason, ShiftType
+from .phases import ControllerKind, ShiftPhase, ShiftType
+from .shift_schedule import ShiftSchedule, load_shift_schedule, schedule_constants
 
 # the modules step() compiles in (numba checks only this file against its cache)
-CACHE_SOURCES = [m.__file__ for m in (observer, phases, reference, slip_controller)]
+CACHE_SOURCES = [m.__file__ for m in (observer, phases, reference, shift_schedule, slip_controller)]
 drop_stale(__file__, CACHE_SOURCES)
 
 IDLE, FILL, TORQUE, INERTIA, LOCKUP, ABORT_RAMP, FAULT, ABORT_RETURN = (int(p) for p in ShiftPhase)
 SF, OFB, OFB_INT = (int(k) for k in ControllerKind)
-NO_SHIFT, POWER_ON_UP = (int(k) for k in (ShiftType.NONE, ShiftType.POWER_ON_UP))
-NO_REASON, UP_LINE, HELD_FAULT = (int(r) for r in (ShiftReason.NONE, ShiftReason.UP_LINE, ShiftReason.HELD_FAULT))
+NO_SHIFT, POWER_ON_UP, POWER_OFF_UP = (int(k) for k in (ShiftType.NONE, ShiftType.POWER_ON_UP, ShiftType.POWER_OFF_UP))
 
-# tables
-T_MU, T_KF, T_TR, T_UP = range(4)
+# tables (T_DOWN: the shift schedule's downshift line)
+T_MU, T_KF, T_TR, T_UP, T_DOWN = range(5)
+N_TABLES = 5
 
 # inputs, one row per variant
 INPUT_FIELDS = ("t_s", "turbine_speed_rad_s", "clutch_b_slip_rad_s", "engine_speed_rad_s", "output_speed_rad_s",
@@ -61,8 +62,9 @@ I = NamedTuple("InputIndex", [(n, int) for n in INPUT_FIELDS])(*range(len(INPUT_
 OUTPUT_FIELDS = ("valve_a_current_a", "valve_b_current_a", "current_gear", "target_gear", "shift_phase",
                  "slip_ref_rad_s", "slip_error_rad_s", "pressure_b_est_kpa", "pressure_b_des_kpa", "integral_state",
                  "fault_speed", "shift_inhibit", "shift_aborted", "loop_gain_scale",
-                 # TCU_Status: the shift running and why (the DBC's ShiftType/ShiftReason values)
-                 "shift_type", "shift_reason", "fault_driver")
+                 # TCU_Status: the shift running and why (the DBC's ShiftType/ShiftReason values),
+                 # the gear the schedule asks for
+                 "shift_type", "shift_reason", "fault_driver", "requested_gear")
 O = NamedTuple("OutputIndex", [(n, int) for n in OUTPUT_FIELDS])(*range(len(OUTPUT_FIELDS)))
 
 _CONST_FLOATS = (
@@ -74,6 +76,9 @@ _CONST_FLOATS = (
     "inertia_overrun_s", "valve_gain", "valve_phi", "kiss_b", "r_b", "n_b", "a_b", "kiss_a", "r_a", "n_a", "a_a",
     "mu_a_static", "osc_threshold", "osc_blank", "osc_a_hp", "osc_a_env", "detune_rate", "detune_floor",
     "adapt_forget", "adapt_min", "adapt_max", "adapt_blank", "adapt_prior", "age_max",
+    # the shift schedule (tcu.shift_schedule.schedule_constants)
+    "sc_min_gear_s", "sc_hunt_s", "sc_hunt_band", "sc_kick_pct", "sc_kick_rate", "sc_kick_release", "sc_kick_vmax",
+    "sc_rate_tau", "sc_rate_alpha", "sc_power_on",
 )
 _CONST_INTS = ("adapt", "kind", "integral", "delay", "window", "predict", "without_flare", "handover_engine",
                "osc_reversals", "predict_age")
@@ -86,10 +91,12 @@ _STATE_FLOATS = (
     "theta", "zm", "sxx", "sxy",
     "chi", "x2d", "e1", "e2", "x2_bar", "x2d_t", "x2d_dot", "chi_t", "u_raw", "u_t",
     "y_t", "y_wt", "y_x1", "y_t0", "y_wt0", "y_x10",
+    "sc_pf", "sc_gear_t0", "sc_last_pedal", "sc_start_pedal",
 )
 _STATE_INTS = ("gear", "target_gear", "phase", "shift_aborted", "lock_count", "engaged", "has_prev",
                "initialized", "frozen", "saturated", "uh_pos", "sh_start", "sh_count", "osc_sign", "osc_rev",
-               "y_n", "shift_type", "shift_reason")
+               "y_n", "shift_type", "sc_init", "sc_kick", "sc_shifted", "sc_last_dir", "sc_req", "sc_from_gear",
+               "sc_reason")
 STATE_DTYPE = np.dtype([(n, np.float64) for n in _STATE_FLOATS] + [(n, np.int64) for n in _STATE_INTS])
 
 
@@ -97,9 +104,9 @@ class TcuArrays(NamedTuple):
     """N TCU variants: constants, state, tables (x, y, length) and the two histories."""
     c: np.ndarray    # (N,) CONST_DTYPE
     s: np.ndarray    # (N,) STATE_DTYPE
-    tx: np.ndarray   # (N, 4, L)
-    ty: np.ndarray   # (N, 4, L)
-    tn: np.ndarray   # (N, 4) int64
+    tx: np.ndarray   # (N, N_TABLES, L)
+    ty: np.ndarray   # (N, N_TABLES, L)
+    tn: np.ndarray   # (N, N_TABLES) int64
     uh: np.ndarray   # (N, delay + 1) valve-B commands, a ring (oldest at s.uh_pos)
     sh: np.ndarray   # (N, window + 1) slip for the start rate, a ring (s.sh_start, s.sh_count)
 
@@ -107,8 +114,20 @@ class TcuArrays(NamedTuple):
         return TcuArrays(*(a[rows] for a in self))
 
 
-def constants(cal: Calibration, kind: ControllerKind) -> dict:
-    """The constants record of one variant, as a dict (Python floats as the logic used them)."""
+def default_schedule() -> ShiftSchedule:
+    """The shipped shift schedule (loaded once)."""
+    global _DEFAULT_SCHEDULE
+    if _DEFAULT_SCHEDULE is None:
+        _DEFAULT_SCHEDULE = load_shift_schedule()
+    return _DEFAULT_SCHEDULE
+
+
+_DEFAULT_SCHEDULE = None
+
+
+def constants(cal: Calibration, kind: ControllerKind, schedule: ShiftSchedule | None = None) -> dict:
+    """The constants record of one variant, as a dict (Python floats as the logic used them);
+    the shift schedule's beside the calibration's (default: the shipped schedule)."""
     m = DesignModel.from_calibration(cal)
     sc, sh, v = cal.slip_controller, cal.shift, cal.valve
     T = cal.timing.sample_s
@@ -153,28 +172,35 @@ def constants(cal: Calibration, kind: ControllerKind) -> dict:
         without_flare=int(cal.reference.start_rate_without_flare), handover_engine=int(sh.handover_uses_engine_torque),
         osc_reversals=sc.oscillation_reversals if integral else 0,
         predict_age=int(sc.predict_sample_age), age_max=sc.predict_sample_age_max_s,
+        **schedule_constants(schedule or default_schedule(), T),
     )
 
 
-def _tables(cal: Calibration) -> list[tuple[tuple[float, ...], tuple[float, ...]]]:
+def _tables(cal: Calibration, schedule: ShiftSchedule) -> list[tuple[tuple[float, ...], tuple[float, ...]]]:
     tc = cal.torque_converter
     return [(cal.clutch_b.mu_slip_rad_s, cal.clutch_b.mu), (tc.speed_ratio, tc.k_factor_rad_s_per_sqrt_nm),
-            (tc.torque_ratio_sr, tc.torque_ratio), (cal.shift.upshift_throttle_pct, cal.shift.upshift_speed_kmh)]
+            (tc.torque_ratio_sr, tc.torque_ratio), (cal.shift.upshift_throttle_pct, cal.shift.upshift_speed_kmh),
+            (schedule.downshift_pedal_pct, schedule.downshift_speed_kmh)]
 
 
-def build(cals: Sequence[Calibration], kinds: Sequence[ControllerKind]) -> TcuArrays:
-    """Arrays for the variants (calibration and controller kind each), at power-on."""
+def build(cals: Sequence[Calibration], kinds: Sequence[ControllerKind],
+          schedules: Sequence[ShiftSchedule] | None = None) -> TcuArrays:
+    """Arrays for the variants (calibration, controller kind and shift schedule each; default
+    schedule: the shipped one), at power-on."""
     n = len(cals)
     if n != len(kinds):
         raise ValueError(f"tcu: {n} calibrations but {len(kinds)} controller kinds")
-    consts = [constants(c, k) for c, k in zip(cals, kinds)]
+    schedules = list(schedules) if schedules is not None else [default_schedule()] * n
+    if n != len(schedules):
+        raise ValueError(f"tcu: {n} calibrations but {len(schedules)} shift schedules")
+    consts = [constants(c, k, sc) for c, k, sc in zip(cals, kinds, schedules)]
     c = np.zeros(n, CONST_DTYPE)
     for i, d in enumerate(consts):
         for name in CONST_DTYPE.names:
             c[name][i] = d[name]
-    tabs = [_tables(cal) for cal in cals]
+    tabs = [_tables(cal, sc) for cal, sc in zip(cals, schedules)]
     L = max(len(x) for t in tabs for x, _ in t)
-    tx, ty, tn = np.zeros((n, 4, L)), np.zeros((n, 4, L)), np.zeros((n, 4), np.int64)
+    tx, ty, tn = np.zeros((n, N_TABLES, L)), np.zeros((n, N_TABLES, L)), np.zeros((n, N_TABLES), np.int64)
     for i, t in enumerate(tabs):
         for j, (x, y) in enumerate(t):
             tx[i, j, :len(x)], ty[i, j, :len(y)], tn[i, j] = x, y, len(x)
@@ -265,7 +291,18 @@ def power_on(C, S, UH, SH, i):
     s.sh_start = 0
     s.sh_count = 0
     s.shift_type = NO_SHIFT
-    s.shift_reason = NO_REASON
+    # the shift schedule: no shift made yet, the pedal filter starts at the first sample
+    s.sc_init = 0
+    s.sc_kick = 0
+    s.sc_shifted = 0
+    s.sc_last_dir = 0
+    s.sc_req = 1
+    s.sc_from_gear = 1
+    s.sc_reason = 0
+    s.sc_pf = 0.0
+    s.sc_gear_t0 = 0.0
+    s.sc_last_pedal = 0.0
+    s.sc_start_pedal = 0.0
 
 
 @njit(cache=True, inline="always")
@@ -360,23 +397,27 @@ def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
     x2d = 0.0
     u_a, u_b = s.u_a, s.u_b
 
-    # IDLE: hold the gear; in 1st, the shift map starts the upshift (not while the driver's
-    # demand is invalid: the gear is held)
+    # the shift schedule asks for a gear (tcu/shift_schedule.py): not while the driver's
+    # demand or the speeds are invalid (the gear is held), nor while a shift runs
+    v_kmh = w_out / c.final_drive * c.wheel_radius * 3.6
+    running = not (s.phase == IDLE or s.phase == FAULT)
+    shift_schedule.decide(c, s, t, pedal, v_kmh, row[12], valid and driver_ok, running,
+                          _interp(pedal, tx, ty, tn, T_UP), _interp(pedal, tx, ty, tn, T_DOWN))
+
+    # IDLE: hold the gear; in 1st, an upshift asked for starts the sequence. A 2->1 asked for
+    # has no sequence yet: the request shows in TCU_Status, the gear is held.
     if s.phase == IDLE:
         first = s.gear == 1
         u_a = c.hold_a if first else 0.0
         u_b = 0.0 if first else c.u_max
-        v_kmh = w_out / c.final_drive * c.wheel_radius * 3.6
-        s.shift_reason = NO_REASON
-        if first and valid and v_kmh >= _interp(pedal, tx, ty, tn, T_UP):
-            if driver_ok:
-                s.target_gear = 2
-                s.shift_aborted = 0
-                s.shift_type, s.shift_reason = POWER_ON_UP, UP_LINE
-                s.phase, s.phase_t0 = FILL, t
-                t_in = 0.0
-            else:
-                s.shift_reason = HELD_FAULT
+        if first and s.sc_req == 2:
+            s.target_gear = 2
+            s.shift_aborted = 0
+            # the one sequence so far is the paper's power-on upshift; the type tells them apart
+            s.shift_type = POWER_ON_UP if pedal >= c.sc_power_on else POWER_OFF_UP
+            shift_schedule.shift_started(s, pedal)
+            s.phase, s.phase_t0 = FILL, t
+            t_in = 0.0
 
     # hand-over torque: the engine's reported torque x the converter torque ratio
     if c.handover_engine:
@@ -520,6 +561,7 @@ def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
         s.shift_type = NO_SHIFT
     if s.phase == IDLE:
         s.target_gear = s.gear
+        shift_schedule.back_in_idle(s, t)
 
     s.u_a, s.u_b = u_a, u_b
     uh[s.uh_pos] = u_b           # the newest replaces the oldest
@@ -541,8 +583,9 @@ def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
     o[12] = s.shift_aborted
     o[13] = s.gain_scale
     o[14] = s.shift_type
-    o[15] = s.shift_reason
+    o[15] = s.sc_reason
     o[16] = 0.0 if driver_ok else 1.0
+    o[17] = s.sc_req
 
 
 @njit(cache=True)

@@ -6,8 +6,10 @@ the 1 ms process, the offline simulation and trace replay. The work is done by t
 compiled core (tcu.core); this class holds its arrays and converts to and from the
 dataclasses below.
 
-Sequence of the power-on 1->2 upshift:
-  IDLE(1st) --shift map--> FILL --fill_s--> TORQUE --torque_phase_s--> INERTIA
+The shift schedule (tcu/shift_schedule.py: the up and down lines, the guards, kickdown) asks
+for a gear every sample; the one sequence so far is the 1->2 upshift, started when it asks for
+2nd in 1st (a 2->1 it asks for shows in TCU_Status and waits for its own sequence):
+  IDLE(1st) --schedule asks 2nd--> FILL --fill_s--> TORQUE --torque_phase_s--> INERTIA
   --|slip| < lockup_slip--> LOCKUP --lockup_ramp_s--> IDLE(2nd)
 In FILL clutch B is fast-filled then held just above its kiss point while brake A is
 lowered to a margin above the torque it must react. In TORQUE clutch B's torque is
@@ -35,6 +37,7 @@ import numpy as np
 from . import core
 from .calibration import Calibration
 from .phases import ControllerKind, ShiftPhase
+from .shift_schedule import ShiftSchedule
 
 
 @dataclass(frozen=True)
@@ -74,11 +77,12 @@ class TcuOutputs:
     shift_type: int = 0  # tcu.phases.ShiftType
     shift_reason: int = 0  # tcu.phases.ShiftReason
     fault_driver: bool = False  # the driver's demand is invalid or missing: pedal 0, gear held
+    requested_gear: int = 1  # the gear the shift schedule asks for
 
 
 assert tuple(TcuInputs.__dataclass_fields__) == core.INPUT_FIELDS
 assert tuple(TcuOutputs.__dataclass_fields__) == core.OUTPUT_FIELDS
-_INT = frozenset(("current_gear", "target_gear", "shift_type", "shift_reason"))
+_INT = frozenset(("current_gear", "target_gear", "shift_type", "shift_reason", "requested_gear"))
 _BOOL = frozenset(("fault_speed", "shift_inhibit", "shift_aborted", "fault_driver"))
 
 
@@ -87,12 +91,13 @@ class TcuLogic:
     convenient form; the 1 ms process fills ``inp`` itself and calls ``step_raw()``."""
 
     def __init__(self, cal: Calibration, controller: ControllerKind | str = ControllerKind.OFB_INT,
-                 n: int | None = None):
+                 n: int | None = None, schedule: ShiftSchedule | None = None):
         self.cal = cal
+        self.schedule = schedule
         self.kind = ControllerKind.parse(controller) if isinstance(controller, str) else controller
         self.n = n
         rows = 1 if n is None else n
-        self.arrays = core.build([cal] * rows, [self.kind] * rows)
+        self.arrays = core.build([cal] * rows, [self.kind] * rows, None if schedule is None else [schedule] * rows)
         self.inp = np.zeros((rows, len(core.INPUT_FIELDS)))
         self.out = np.zeros((rows, len(core.OUTPUT_FIELDS)))
 
@@ -136,7 +141,7 @@ class TcuLogic:
             o = self.step_raw()[0]
             return TcuOutputs(float(o[0]), float(o[1]), int(o[2]), int(o[3]), ShiftPhase(int(o[4])), float(o[5]),
                               float(o[6]), float(o[7]), float(o[8]), float(o[9]), bool(o[10]), bool(o[11]),
-                              bool(o[12]), float(o[13]), int(o[14]), int(o[15]), bool(o[16]))
+                              bool(o[12]), float(o[13]), int(o[14]), int(o[15]), bool(o[16]), int(o[17]))
         for j, name in enumerate(core.INPUT_FIELDS):
             v = getattr(inp, name)
             if name == "pedal_pct" and v is None:

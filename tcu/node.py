@@ -37,6 +37,7 @@ from . import core
 from .calibration import Calibration
 from .tcu_frames import TcuCanIO
 from .diag.diagnostics import Diagnostics
+from .shift_schedule import ShiftSchedule
 from .logic import TcuLogic
 from .xcp.on_node import XcpOnNode
 from .phases import ControllerKind, ShiftPhase
@@ -69,12 +70,14 @@ class TcuNode:
     def __init__(self, cal: Calibration, controller: ControllerKind | str, *, mode: str = "realtime",
                  timeout_periods: int = 3, max_duration_s: float = 12.0, after_shift_s: float = 0.6,
                  diagnostics: bool = False, nvm_path=None, diag_rng=None, profile=None,
-                 secoc_key: bytes | None = None, xcp: bool = False, driver: bool = True) -> None:
+                 secoc_key: bytes | None = None, xcp: bool = False, driver: bool = False,
+                 schedule: ShiftSchedule | None = None) -> None:
         self.cal = cal
+        self.schedule = schedule or core.default_schedule()
         self.profile = get_profile(profile)
         self.kind = ControllerKind.parse(controller) if isinstance(controller, str) else controller
         self.mode = mode
-        self.logic = TcuLogic(cal, self.kind)
+        self.logic = TcuLogic(cal, self.kind, schedule=self.schedule)
         start = 0.0 if mode == "lockstep" else None  # realtime: the clock starts at the first frame
         self.io = TcuCanIO(self.kind, timeout_periods=timeout_periods, start_s=start,
                            valve_max_a=cal.valve.current_max_a, valve_min_a=cal.valve.current_min_a,
@@ -218,7 +221,7 @@ class TcuNode:
     def prepare_calibration(self, cal: Calibration) -> np.ndarray:
         """The compiled logic's constants for ``cal`` (one record): computed outside the tick."""
         row = np.zeros(1, self.logic.arrays.c.dtype)
-        consts = core.constants(cal, self.kind)
+        consts = core.constants(cal, self.kind, self.schedule)
         for name in row.dtype.names:
             row[name][0] = consts[name]
         return row

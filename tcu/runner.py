@@ -37,6 +37,7 @@ from dbc.profiles import get_profile
 
 from . import core
 from .calibration import load_calibration
+from .shift_schedule import load_shift_schedule
 from .tcu_frames import tcu_receives
 from .node import SampleAge, TcuNode, breakdown_us
 from .phases import CONTROLLERS, ControllerKind
@@ -67,6 +68,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sample-wait-us", type=float, default=300.0,
                    help="realtime: when the tick finds no new PLANT_Speeds, wait this long for it (default "
                         "300 us; once per gap: a plant that stopped costs one waited tick)")
+    p.add_argument("--driver", action="store_true",
+                   help="the bus carries DRIVER_Demand (pedal, brake, selector; docs/architecture.md): take the "
+                        "driver's demand from it (default: the bus of before that frame, pedal = ThrottlePos)")
+    p.add_argument("--shift-schedule", type=Path, metavar="FILE",
+                   help="shift schedule TOML (default: the shipped one; docs/shift-schedule.md)")
     p.add_argument("--nvm", type=Path,
                    help="the DTC memory's file (default: dtc_memory.json beside --stats, else in the current "
                         "directory); it survives a restart of the TCU")
@@ -76,12 +82,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 class TcuProcess:
-    def __init__(self, args, bus, cal, secoc_key=None) -> None:
+    def __init__(self, args, bus, cal, secoc_key=None, schedule=None) -> None:
         self.args, self.bus = args, bus
         self.node = TcuNode(cal, args.controller, mode=args.mode, timeout_periods=args.timeout_periods,
                             max_duration_s=args.max_duration, after_shift_s=args.after_shift,
                             diagnostics=True, nvm_path=nvm_path(args), profile=args.bus_profile,
-                            secoc_key=secoc_key, xcp=True)
+                            secoc_key=secoc_key, xcp=True, driver=args.driver, schedule=schedule)
         self.stats = LoopStats(self.node.n_max + 1000)
         self.flag = StopFlag()
         self.gc = None  # GcWatch, from the power-on
@@ -279,15 +285,16 @@ def _main(args, wrap_bus) -> int:
     if args.phase_us is not None and not 0.0 <= args.phase_us < SAMPLE_S * 1e6:
         raise ValueError(f"--phase-us: expected 0 to {SAMPLE_S * 1e6:g} us (within a period), got {args.phase_us:g}")
     cal = load_calibration(args.calibration)
+    schedule = load_shift_schedule(args.shift_schedule, cal)
     key = node_secoc_key(args)
     core.warm_up()  # compiled (or loaded from the cache) before the bus opens: never in a tick
     profile = get_profile(args.bus_profile)
-    receives = tcu_receives(ControllerKind.parse(args.controller), profile.database()) + (DIAG_PHYSICAL,
-                                                                                           DIAG_FUNCTIONAL, XCP_COMMAND)
+    receives = tcu_receives(ControllerKind.parse(args.controller), profile.database(), args.driver) + (
+        DIAG_PHYSICAL, DIAG_FUNCTIONAL, XCP_COMMAND)
     bus, desc = open_node_bus(args, "TCU", receives, wrap_bus)
     print(f"{PROG}: bus {desc}; profile {profile.name}; controller {args.controller}; mode {args.mode}",
           file=sys.stderr, flush=True)
-    tcu = TcuProcess(args, bus, cal, key)
+    tcu = TcuProcess(args, bus, cal, key, schedule)
     rt = {}
     try:
         if args.mode == "realtime" and not args.no_rt:

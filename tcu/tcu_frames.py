@@ -32,7 +32,7 @@ import numpy as np
 from dbc.codec import Codec, counter_signal
 from dbc.e2e import SAMPLING_TOLERANCE_PERIODS
 from dbc.messages import (DEBUG, DRIVER, POWERTRAIN, SAMPLE_S, SPEEDS, STATUS, TIME, TRUTH, VALVE_CMD, carrier,
-                          period_ticks)
+                          driver_message, period_ticks)
 from dbc.node.frame_io import FrameCounters, NodeIO
 from dbc.secoc import EPOCH_SHIFT, STEP_MASK
 
@@ -87,11 +87,11 @@ class _Latest:
     driver_bad: bool = False  # the last DRIVER_Demand was rejected
 
 
-def tcu_receives(kind: ControllerKind, db=None, driver: bool = True) -> tuple[str, ...]:
+def tcu_receives(kind: ControllerKind, db=None, driver: bool = False) -> tuple[str, ...]:
     """The messages the TCU receives: the speeds, the powertrain frame, the driver's demand and
     SimTime's message; only ``sf``, which is allowed the truth, takes PLANT_Truth (where SimTime
     travels in PLANT_Truth, every controller receives it and only ``sf`` reads its pressure)."""
-    names = (SPEEDS, POWERTRAIN) + ((DRIVER,) if driver else ()) + (carrier("SimTime", db),) + \
+    names = (SPEEDS, POWERTRAIN) + ((driver_message(db),) if driver else ()) + (carrier("SimTime", db),) + \
         ((TRUTH,) if kind is ControllerKind.SF else ())
     return tuple(dict.fromkeys(names))
 
@@ -102,14 +102,16 @@ class TcuCanIO:
     def __init__(self, controller: ControllerKind | str = ControllerKind.OFB_INT, *,
                  timeout_periods: int = 3, start_s: float | None = 0.0, codec: Codec | None = None,
                  valve_max_a: float = 1.0, valve_min_a: float = 0.0, db=None,
-                 secoc_key: bytes | None = None, driver: bool = True) -> None:
+                 secoc_key: bytes | None = None, driver: bool = False) -> None:
         self.kind = ControllerKind.parse(controller) if isinstance(controller, str) else controller
         codec = codec or Codec(db, timeout_periods=timeout_periods, start_s=start_s, secoc_key=secoc_key)
         db = codec.db
         self.io = NodeIO("TCU", tcu_receives(self.kind, db, driver), timeout_periods=timeout_periods,
                          start_s=start_s, codec=codec)
         self.driver = driver
-        self.driver_id = codec.frame_id(DRIVER) if driver else None
+        # the driver's demand: DRIVER_Demand, or where a profile carries it (fd-secoc: PLANT_Powertrain)
+        self.driver_msg = driver_message(db) if driver else None
+        self.driver_id = codec.frame_id(self.driver_msg) if driver else None
         self.time_name = carrier("SimTime", db)
         self.status_ticks = period_ticks(STATUS, db)
         self.debug_ticks = period_ticks(DEBUG, db)
@@ -145,16 +147,17 @@ class TcuCanIO:
                 self.latest.driver_bad = True  # rejected: the substitute until a good one comes
             return None
         s, L = d.signals, self.latest
-        if d.name == DRIVER:
+        if d.name == self.driver_msg:
             sel = s["Selector"]
             if sel not in SELECTORS:  # not in the value table: a bad frame (the range check skips it)
-                self.io.counters.out_of_range[DRIVER] += 1
-                self.io.e2e_since_status[DRIVER] = True
+                self.io.counters.out_of_range[d.name] += 1
+                self.io.e2e_since_status[d.name] = True
                 L.driver_bad = True
                 return None
             L.pedal, L.brake, L.selector = s["AccelPedal"], s["BrakePressure"], int(sel)
             L.driver_seen, L.driver_bad = True, False
-            return d.name
+            if d.name == DRIVER:
+                return d.name
         if d.name == SPEEDS:
             L.turbine, L.slip, L.engine = s["TurbineSpeed"], s["ClutchBSlip"], s["EngineSpeed"]
             if d.freshness is not None:  # SecOC: the authentic step of these speeds
@@ -200,13 +203,14 @@ class TcuCanIO:
     def faults(self, now_s: float) -> dict:
         return {"speed_timeout": self.io.timed_out(SPEEDS, now_s),
                 "powertrain_timeout": self.io.timed_out(POWERTRAIN, now_s),
-                "driver_timeout": self.driver and self.io.timed_out(DRIVER, now_s),
+                "driver_timeout": self.driver and self.io.timed_out(self.driver_msg, now_s),
                 "truth_timeout": self._truth_missing(now_s) if self.kind is ControllerKind.SF else False}
 
     def driver_valid(self, now_s: float) -> bool:
         """The driver's demand may be used: a frame came, the last was good, none timed out."""
         L = self.latest
-        return not self.driver or (L.driver_seen and not L.driver_bad and not self.io.timed_out(DRIVER, now_s))
+        return not self.driver or (L.driver_seen and not L.driver_bad
+                                   and not self.io.timed_out(self.driver_msg, now_s))
 
     def fill_inputs(self, row: np.ndarray, t_s: float, now_s: float, sample_age_s: float | None = None) -> bool:
         """Write the logic's input row (tcu.core.INPUT_FIELDS) for sample time t_s, judging
@@ -293,11 +297,17 @@ class TcuCanIO:
             "Fault_SecOC": int(any(sec.values())),
             "LoopOverruns": min(int(loop_overruns), 65535),
             "LoopTimeMax": min(max(float(loop_time_max_us), 0.0), 65535.0),
-            "Fault_DriverTimeout": int(f["driver_timeout"]),
-            "Fault_DriverE2E": int(e2e[DRIVER] or sec[DRIVER]),
-            "ShiftType": int(o[_O.shift_type]),
-            "ShiftReason": int(o[_O.shift_reason]),
         }
+        # the shift schedule's signals: a TCU on a bus with the driver's frame; without it (the
+        # single-shift run of before DRIVER_Demand) 0, so that its frames stay those it sent
+        drv = self.driver
+        sig.update({
+            "Fault_DriverTimeout": int(drv and f["driver_timeout"]),
+            "Fault_DriverE2E": int(drv and (e2e[self.driver_msg] or sec[self.driver_msg])),
+            "RequestedGear": int(o[_O.requested_gear]) if drv else 0,
+            "ShiftType": int(o[_O.shift_type]) if drv else 0,
+            "ShiftReason": int(o[_O.shift_reason]) if drv else 0,
+        })
         e2e.clear()
         sec.clear()
         return sig

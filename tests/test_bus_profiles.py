@@ -47,7 +47,7 @@ def test_each_profile_within_its_load_limit():
              for p in PROFILES.values()}
     assert loads["classic-500k"] <= 0.70 and get_profile("classic-500k").nominal_bitrate_bps == 500_000
     assert loads["fd-secoc"] <= 0.50 and FD.data_bitrate_bps == 2_000_000
-    assert loads["classic-1m"] == pytest.approx(0.662)
+    assert loads["classic-1m"] == pytest.approx(0.6755)  # 0.662 before DRIVER_Demand
 
 
 def test_frame_times_counted_independently():

@@ -22,7 +22,7 @@ def test_frame_bits_known_values():
 
 def test_control_set_is_1ms_loop_plus_10ms_frames():
     assert set(control_set(load_database())) == {
-        "PLANT_Speeds", "TCU_ValveCmd", "PLANT_Powertrain", "TCU_Status"}
+        "PLANT_Speeds", "TCU_ValveCmd", "PLANT_Powertrain", "DRIVER_Demand", "TCU_Status"}
 
 
 def test_control_set_under_60_percent_of_500k():
@@ -33,9 +33,9 @@ def test_control_set_under_60_percent_of_500k():
 
 def test_measured_loads():
     load = bus_load(load_database())
-    # 135 + 115 bits per ms + 2 x 135 bits per 10 ms
-    assert load.control_bits_per_s == pytest.approx(277_000)
-    assert load.total_load(1_000_000) == pytest.approx(0.662)
+    # 135 + 115 bits per ms + 3 x 135 bits per 10 ms (PLANT_Powertrain, DRIVER_Demand, TCU_Status)
+    assert load.control_bits_per_s == pytest.approx(290_500)
+    assert load.total_load(1_000_000) == pytest.approx(0.6755)
 
 
 def run_cli(argv):
@@ -51,14 +51,14 @@ def test_cli_prints_table_and_totals(capsys):
     out = capsys.readouterr().out
     for name in ("PLANT_Speeds", "TCU_Debug", "control set", "whole set", "@500k", "@1M"):
         assert name in out
-    assert "55.4%" in out and "OK" in out
+    assert "58.1%" in out and "OK" in out
 
 
 def test_cli_every_profile_within_its_limit(capsys):
     assert run_cli([]) == 0
     out = capsys.readouterr().out
-    for text in ("profile classic-1m", "profile classic-500k", "profile fd-secoc", "limit 70% of the bus: OK (63.1%)",
-                 "limit 50% of the bus: OK (49.5%)", "2Mbit/s data phase"):
+    for text in ("profile classic-1m", "profile classic-500k", "profile fd-secoc", "limit 70% of the bus: OK (65.8%)",
+                 "limit 50% of the bus: OK (49.7%)", "2Mbit/s data phase"):
         assert text in out
 
 

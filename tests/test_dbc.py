@@ -11,6 +11,8 @@ CONTRACT = {
     "PLANT_Speeds": ("PLANT", 1, {"TurbineSpeed", "ClutchBSlip", "EngineSpeed"}),
     "PLANT_Powertrain": ("PLANT", 10, {"EngineTorque", "ThrottlePos", "OutputSpeed"}),
     "TCU_ValveCmd": ("TCU", 1, {"ValveB_Current", "ValveA_Current"}),
+    # the driver node's (the plant process acting as the rest of the vehicle, docs/architecture.md)
+    "DRIVER_Demand": ("PLANT", 10, {"AccelPedal", "BrakePressure", "Selector"}),
     "TCU_Status": ("TCU", 10, {"CurrentGear", "TargetGear", "ShiftPhase", "LoopOverruns",
                                "Fault_SpeedTimeout", "Fault_SpeedE2E", "Fault_ShiftAborted",
                                "ShiftInhibit", "Controller"}),
@@ -26,7 +28,7 @@ DIAGNOSTIC = {"DIAG_FunctionalRequest": (0x7DF, "TESTER"), "DIAG_TCU_PhysRequest
               "DIAG_TCU_Response": (0x7E9, "TCU")}
 # XCP on CAN (tests/test_xcp_dbc.py checks them in every profile)
 XCP = {"XCP_TCU_Command": (0x7F0, "XCP_MASTER"), "XCP_TCU_Response": (0x7F1, "TCU")}
-PROTECTED = {"PLANT_Speeds", "TCU_ValveCmd", "PLANT_Powertrain"}
+PROTECTED = {"PLANT_Speeds", "TCU_ValveCmd", "PLANT_Powertrain", "DRIVER_Demand"}
 # (max resolution per bit, range that must be representable)
 RESOLUTION = {
     "rad/s": (0.05, None), "kPa": (1.0, None), "A": (0.0005, (0.0, 1.2)),
@@ -83,7 +85,7 @@ def test_classic_frames_11bit_little_endian(db):
 
 def test_control_frames_win_arbitration(db):
     control = max(db.get_message_by_name(n).frame_id for n in
-                  ("PLANT_Speeds", "TCU_ValveCmd", "PLANT_Powertrain", "TCU_Status"))
+                  ("PLANT_Speeds", "TCU_ValveCmd", "PLANT_Powertrain", "DRIVER_Demand", "TCU_Status"))
     review = min(db.get_message_by_name(n).frame_id for n in
                  ("TCU_Debug", "PLANT_Truth", "PLANT_Time"))
     assert control < review

@@ -63,6 +63,12 @@ OPTIONS: tuple[Option, ...] = (
     _opt("xcp", path=True, type=Path, metavar="SCRIPT",
          help="run an XCP master script beside the run (pyxcp; connect, fetch-a2l, unlock, read, write, page, "
               "daq start/stop, wait T; docs/xcp.md); its results go into summary.json"),
+    _opt("driver", action="store_true",
+         help="a bus with the driver's frame: the plant process sends DRIVER_Demand as the rest of the vehicle "
+              "(the scenario's throttle as the pedal) and the TCU takes the pedal and selector from it "
+              "(docs/architecture.md)"),
+    _opt("shift_schedule", path=True, type=Path, metavar="FILE",
+         help="the TCU's shift schedule TOML (default: the shipped one; docs/shift-schedule.md)"),
     _opt("secoc_key", path=True, type=Path, metavar="FILE",
          help="SecOC key file for profiles with SecOC (32 hex digits, mode 0600; default: a random key made "
               "for this run and handed to the nodes in a private file)"),
@@ -89,6 +95,8 @@ class RunConfig:
     diag: Path | None = None
     nvm: Path | None = None
     xcp: Path | None = None
+    driver: bool = False
+    shift_schedule: Path | None = None
     secoc_key: Path | None = None
     bus_profile: str = DEFAULT_PROFILE
     bus: dict = field(default_factory=dict)  # BUS_KEYS given on the command line
@@ -129,7 +137,8 @@ class RunConfig:
         from tcu.calibration import load_calibration
         from tcu.phases import ControllerKind
         load_scenario(self.scenario)
-        load_calibration(self.calibration)
+        from tcu.shift_schedule import load_shift_schedule
+        load_shift_schedule(self.shift_schedule, load_calibration(self.calibration))
         ControllerKind.parse(self.controller)
         if not self.max_duration > 0:
             raise ValueError(f"--max-duration: expected > 0 s, got {self.max_duration}")

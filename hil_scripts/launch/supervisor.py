@@ -235,9 +235,12 @@ class HilRun:
             self._spawn("plant", *self._node("plant", "plant_emulator.runner", [
                 "--scenario", str(a.scenario), "--mode", a.mode, "--log", str(nodes / "plant.npz"),
                 "--stats", str(nodes / "plant.json"), "--max-duration", str(plant_max_s), *rt, *start_timeout,
-                *prof, *key, *(["--secoc-epoch-file", str(work / "plant.epoch")] if key else [])],
+                *prof, *key, *(["--secoc-epoch-file", str(work / "plant.epoch")] if key else []),
+                *(["--driver"] if a.driver else [])],
                 fault_argv))
             cal = ["--calibration", str(a.calibration)] if a.calibration else []
+            cal += ["--shift-schedule", str(Path(a.shift_schedule).resolve())] if a.shift_schedule else []
+            cal += ["--driver"] if a.driver else []
             go = work / "go"
             self._spawn("tcu", *self._node("tcu", "tcu.runner", [
                 "--controller", a.controller, "--mode", a.mode, "--log", str(nodes / "tcu.npz"),

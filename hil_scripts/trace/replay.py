@@ -35,9 +35,10 @@ from dataclasses import dataclass, field
 
 import can
 import numpy as np
+from cantools.database.errors import DecodeError
 
 from dbc.bus import own_ids
-from dbc.messages import DRIVER, SAMPLE_S, SPEEDS, VALVE_CMD, carrier, diagnostic_ids, xcp_ids
+from dbc.messages import SAMPLE_S, SPEEDS, STATUS, VALVE_CMD, carrier, diagnostic_ids, xcp_ids
 from tcu.calibration import Calibration
 from tcu.diag.transport import RESPONSE_ID
 from tcu.node import TcuNode
@@ -173,6 +174,21 @@ class ReplayResult:
         return out
 
 
+def run_with_driver(frames, db) -> bool:
+    """Whether the run's TCU took the driver's demand from the bus (tcu-hil run --driver): its
+    TCU_Status reports the schedule's RequestedGear (>= 1), which a TCU without it leaves 0 (a
+    trace of such a run, or one recorded before DRIVER_Demand existed: pedal = ThrottlePos)."""
+    status = db.get_message_by_name(STATUS)
+    for m in frames:
+        if m.arbitration_id == status.frame_id and not m.is_extended_id and len(m.data) == status.length:
+            try:
+                if status.decode(bytes(m.data), decode_choices=False).get("RequestedGear", 0):
+                    return True
+            except (DecodeError, ValueError):  # a damaged frame tells nothing
+                continue
+    return False
+
+
 def replay(trace: Trace, cal: Calibration, controller: ControllerKind, db, *, mode: str = "auto",
            timeout_periods: int = 3, profile=None, secoc_key: bytes | None = None) -> ReplayResult:
     """`db` is the message set of `profile` (default classic-1m); a profile with SecOC needs
@@ -180,7 +196,6 @@ def replay(trace: Trace, cal: Calibration, controller: ControllerKind, db, *, mo
     if mode == "auto":
         mode = detect_mode(trace, db)
     speeds_id = db.get_message_by_name(SPEEDS).frame_id
-    driver_id = db.get_message_by_name(DRIVER).frame_id
     own = own_ids("TCU", db)
     by_id = {m.frame_id: m for m in db.messages}
     frames = trace.frames
@@ -195,8 +210,7 @@ def replay(trace: Trace, cal: Calibration, controller: ControllerKind, db, *, mo
                    diagnostics=has_diag, diag_rng=RecordedSeeds(recorded_seeds(frames)) if has_diag else None,
                    profile=profile, secoc_key=secoc_key,
                    xcp=any(m.arbitration_id in xcp_ids(db) for m in frames),  # the slave, as in the run
-                   # a trace recorded before DRIVER_Demand existed: the TCU of that bus (pedal = throttle)
-                   driver=any(m.arbitration_id == driver_id and not m.is_extended_id for m in frames))
+                   driver=run_with_driver(frames, db))
     replies: list[can.Message] = []
     if mode == "lockstep":
         n = n_steps + 1  # slot 0: power-on command; slot k+1: step k

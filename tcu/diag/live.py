@@ -4,7 +4,7 @@ input and output rows (tcu.core.INPUT_FIELDS / OUTPUT_FIELDS) and the receive pa
 counters; writes nothing."""
 from __future__ import annotations
 
-from dbc.messages import DRIVER, POWERTRAIN, SAMPLE_S, SPEEDS
+from dbc.messages import POWERTRAIN, SAMPLE_S, SPEEDS
 
 from .. import core
 from ..phases import ControllerKind, ShiftPhase
@@ -82,15 +82,17 @@ class Monitors:
 
     def __init__(self, node, memory, live: LiveData) -> None:
         self.node, self.memory, self.live = node, memory, live
-        self._rejected = {SPEEDS: 0, POWERTRAIN: 0, DRIVER: 0}
+        self._rejected = {SPEEDS: 0, POWERTRAIN: 0, "driver": 0}
         self._secoc_rejected = 0
         self._malformed = 0
         self._shift_judged = False
 
-    def _rejected_since(self, name: str) -> bool:
-        c = self.node.io.counters
+    def _rejected_since(self, name: str, key: str | None = None) -> bool:
+        """Frames of ``name`` rejected since the last evaluation (counted apart under ``key``:
+        the driver's demand may ride in PLANT_Powertrain, judged for both)."""
+        c, key = self.node.io.counters, key or name
         n = c.e2e_rejected[name] + c.out_of_range[name]
-        new, self._rejected[name] = n > self._rejected[name], n
+        new, self._rejected[key] = n > self._rejected[key], n
         return new
 
     def evaluate(self, now_s: float) -> None:
@@ -104,8 +106,8 @@ class Monitors:
         mem.report("powertrain_timeout", nio.timed_out(POWERTRAIN, now_s), ff)
         mem.report("powertrain_invalid", self._rejected_since(POWERTRAIN), ff)
         if io.driver:  # a TCU on a bus with the driver's frame
-            mem.report("driver_timeout", nio.timed_out(DRIVER, now_s), ff)
-            mem.report("driver_invalid", self._rejected_since(DRIVER) | io.latest.driver_bad, ff)
+            mem.report("driver_timeout", nio.timed_out(io.driver_msg, now_s), ff)
+            mem.report("driver_invalid", self._rejected_since(io.driver_msg, "driver") | io.latest.driver_bad, ff)
         sec = sum(nio.counters.secoc_rejected.values())
         mem.report("secoc_failed", sec > self._secoc_rejected, ff)  # same reaction as E2E: dropped, recorded
         self._secoc_rejected = sec
