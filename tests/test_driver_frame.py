@@ -261,3 +261,33 @@ def test_lockstep_run_with_the_driver_frame_sends_the_golden_commands(tmp_path):
         assert new[fid] == golden[fid], name
     n_driver = len(new[db.get_message_by_name(DRIVER).frame_id])
     assert abs(n_driver - len(golden[db.get_message_by_name(POWERTRAIN).frame_id])) <= 1
+
+
+@needs_netns
+def test_lockstep_run_driver_frame_stopped_on_the_wire_then_replayed(tmp_path):
+    """`run --driver --fault stop:DRIVER_Demand@1s+2s`: the plant's fault bus keeps the frame
+    off the wire; the TCU holds 1st past the upshift (2.62 s undisturbed) until the frames come
+    back at 3 s, flags it in TCU_Status and stores U0103; `tcu-hil replay` of the trace gives
+    the recorded commands bit for bit (the replayed TCU takes the driver's demand, as the run's
+    did: its TCU_Status carried RequestedGear)."""
+    from hil_scripts.results.replay_report import run_replay
+    import json
+    out = tmp_path / "run"
+    argv = [sys.executable, "-m", "hil_scripts.cli", "run", "--mode", "lockstep", "--scenario", "nominal",
+            "--controller", "ofb-int", "--after-shift", "0.3", "--out", str(out), "--no-netns", "--no-plots",
+            "--driver", "--fault", "stop:DRIVER_Demand@1s+2s"]
+    done = subprocess.run(netns_command(argv), cwd=ROOT, capture_output=True, text=True, timeout=200)
+    assert done.returncode == 0, done.stdout + done.stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert s["shift_completed"] and 3.0 <= s["shifts"][0]["shift_start_s"] <= 3.05, s["shifts"][0]
+    db = get_profile("classic-1m").database()
+    st = db.get_message_by_name(STATUS)
+    flags = [(m.timestamp, st.decode(bytes(m.data), decode_choices=False))
+             for m in can.LogReader(str(out / "trace.log")) if m.arbitration_id == st.frame_id]
+    timed_out = [t for t, d in flags if d["Fault_DriverTimeout"]]
+    assert timed_out and 1.0 < min(timed_out) <= 1.05 and 3.0 <= max(timed_out) <= 3.05
+    assert all(d["ShiftPhase"] == 0 and d["CurrentGear"] == 1 for t, d in flags if 1.05 <= t <= 3.0)
+    mem = json.loads((out / "dtc_memory.json").read_text())
+    assert mem["dtcs"]["U0103"]["status"] & CDTC
+    rep = run_replay(out / "trace.log", tmp_path / "replay", plots=False)
+    assert rep["identical"] and rep["valve_cmd_frames_identical"] == rep["valve_cmd_frames_compared"] > 3000

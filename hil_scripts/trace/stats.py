@@ -40,8 +40,9 @@ def e2e_stats(dec: Decoded) -> dict:
     res = {}
     last_t = max((lg.t[-1] for lg in dec.messages.values() if lg.t), default=0.0)
     for name, mon in dec.codec.monitors.items():
-        if mon.received:
-            mon.is_timed_out(last_t)  # a timeout running at the end of the trace counts too
+        if not mon.received:
+            continue  # not on this trace's bus at all (DRIVER_Demand of a run without --driver)
+        mon.is_timed_out(last_t)  # a timeout running at the end of the trace counts too
         c = mon.counts()
         res[name] = {"received": c.get("received", 0), "valid": c.get("valid", 0),
                      "crc_errors": c.get("crc_errors", 0), "counter_errors": c.get("counter_errors", 0),
