@@ -293,7 +293,9 @@ class Codec:
             "unknown_frames": self.unknown_frames,
             "malformed_frames": self.malformed_frames,
             "clipped_values": self.clipped_values,
-            "e2e": {name: mon.counts() for name, mon in self.monitors.items()},
+            # a protected message never seen nor missed is not on this bus (DRIVER_Demand of a
+            # run without --driver): not listed
+            "e2e": {name: mon.counts() for name, mon in self.monitors.items() if mon.received or mon.timeouts},
             **({"secoc": {name: dict(v.counts) for name, v in self.secoc_verifiers.items()}}
                if self.secoc_verifiers else {}),
         }
