@@ -36,7 +36,7 @@ from dbc.netns import netns_command, netns_unavailable_reason
 from dbc.profiles import get_profile
 from hil_scripts.monitor.buffer import Decimator
 from hil_scripts.monitor.listener import BusView
-from tests.realtime import loop_misses, retry
+from tests.realtime import Disturbance, loop_misses, retry
 
 DATA = Path(__file__).resolve().parent / "data"
 ROOT = Path(__file__).resolve().parents[1]
@@ -158,8 +158,8 @@ def test_browser_sees_a_live_run(tmp_path):
     from tests.browser import chromium, need_chromium
     need_chromium()
     out = tmp_path / "run"
-    argv = [sys.executable, "-m", "hil_scripts.cli", "run", "--mode", "lockstep", "--after-shift", "60",
-            "--max-duration", "70", "--out", str(out), "--no-plots", "--monitor", "0", "--monitor-uds"]
+    argv = [sys.executable, "-m", "hil_scripts.cli", "run", "--mode", "lockstep", "--after-shift", "600",
+            "--max-duration", "620", "--out", str(out), "--no-plots", "--monitor", "0", "--monitor-uds"]  # stopped by Ctrl-C
     # tcu-hil run makes its own namespace (as root); the monitor's socket is bound outside it
     proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             start_new_session=True)
@@ -174,11 +174,20 @@ def test_browser_sees_a_live_run(tmp_path):
                 cols = d.execute_script(STRIP_JS)
                 return cols if cols and len(cols["t_s"]) > 40 else None
             _wait(rows, 120, "strip chart data")
-            a = _chart_pixels(d.get_screenshot_as_png())
-            time.sleep(1.0)  # the test: two screenshots a second apart
-            b = _chart_pixels(d.get_screenshot_as_png())
-            changed = float(np.mean(np.any(np.abs(a - b) > 0.02, axis=-1)))
-            assert changed > 0.001, f"strip chart unchanged in 1 s ({changed:.5f} of its pixels)"
+            # the test: two screenshots a second apart differ in the chart. A starved
+            # browser (a busy machine, software rendering) may miss a redraw: up to three pairs,
+            # each miss printed
+            misses = []
+            for _ in range(3):
+                a = _chart_pixels(d.get_screenshot_as_png())
+                time.sleep(1.0)
+                b = _chart_pixels(d.get_screenshot_as_png())
+                changed = float(np.mean(np.any(np.abs(a - b) > 0.02, axis=-1)))
+                if changed > 0.001:
+                    break
+                misses.append(changed)
+                print(f"strip chart unchanged in 1 s ({changed:.5f} of its pixels)")
+            assert len(misses) < 3, f"strip chart unchanged in 1 s, three times: {misses}"
             cols = d.execute_script(STRIP_JS)
             assert d.execute_script(CLICK_JS)
             dtcs = _wait(lambda: (lambda t: t if "read at" in t or "failed" in t else None)(
@@ -237,7 +246,7 @@ def monitor_misses(before: dict, with_: dict, after: dict) -> list[str]:
             return [f"run {label} failed: {s['_failed']}"]
         if s["_returncode"] != 0:
             why.append(f"run {label}: shift not completed ({s.get('end_reason')})")
-        why += [f"{label}: {w}" for w in loop_misses(s)]
+        why += [(Disturbance if isinstance(w, Disturbance) else str)(f"{label}: {w}") for w in loop_misses(s)]
     a, b, c = timing(before), timing(with_), timing(after)
     for k in ("tcu_p99_us", "plant_p99_us"):
         if b[k] > max(a[k], c[k]) + P99_MARGIN_US:

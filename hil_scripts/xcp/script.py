@@ -133,10 +133,13 @@ def main(argv=None) -> int:
     p.add_argument("--daq-dir", type=Path, default=Path("."), help="where 'daq stop FILE' and fetch-a2l write")
     p.add_argument("--ready-file", type=Path)
     p.add_argument("--start-timeout", type=float, default=60.0, help="give up if the TCU does not answer within (s)")
+    p.add_argument("--command-timeout", type=float, default=2.0,
+                   help="pyxcp's wait for a command's answer (s; `run --xcp` in lockstep: 10, a slow host's "
+                        "TCU steps ~10 times a wall second there)")
     p.add_argument("--calibration", help="the TCU's calibration TOML (its memory map; default: the shipped one)")
     p.add_argument("--rt", action="store_true",
-                   help="beside a realtime run: SCHED_RR on the plant's CPU, not the TCU's, the main thread one "
-                        "priority above pyxcp's listener (40/41) where permitted")
+                   help="beside a realtime run: on the plant's CPU, not the TCU's, at nice -15 (the main thread "
+                        "-16, above pyxcp's listener) where permitted")
     p.add_argument("--debug", action="store_true")
     add_bus_arguments(p)
     add_profile_argument(p)
@@ -163,7 +166,7 @@ def _main(args) -> int:
     # main thread waited that long for each hand-over and a command took up to a second
     sys.setswitchinterval(1e-4)
     if args.rt:
-        realtime_priority(40)  # the threads pyxcp starts inherit it
+        realtime_priority(-15)  # the threads pyxcp starts inherit it
     cal = load_calibration(args.calibration)
     mmap, expected = MemoryMap(cal), a2l_for(cal, get_profile(args.bus_profile))
 
@@ -175,9 +178,9 @@ def _main(args) -> int:
     with open(args.out, "w") as out, cm as x:
         if args.ready_file:
             args.ready_file.touch()
-        wait_for_slave(x, args.start_timeout)
+        wait_for_slave(x, args.start_timeout, args.command_timeout)
         if args.rt:  # above the listener: at one priority it kept the GIL from this thread for seconds
-            realtime_priority(41, pin=False)
+            realtime_priority(-16, pin=False)
         session = Session(x, mmap, policy)
         try:
             for line, words in commands:
@@ -194,36 +197,71 @@ def _main(args) -> int:
     return 0
 
 
-def realtime_priority(priority: int, pin: bool = True) -> None:
-    """SCHED_RR for this thread (Linux: per thread); pinned off the TCU's CPU, where a Python
-    process between the TCU's ticks leaves it cold caches (as hil_scripts.diag_script)."""
+def realtime_priority(nice: int, pin: bool = True) -> None:
+    """A high normal priority (nice) for this thread (Linux: per thread), pinned off the TCU's
+    CPU, where a Python process between the TCU's ticks leaves it cold caches. Not SCHED_RR:
+    beside the plant's FIFO loop on that CPU, the master's DTO decoding (about half a CPU)
+    pushed the real-time share past the kernel's 95 % (sched_rt_runtime_us), and the
+    throttling stopped the plant for 30-50 ms once a second (docs/xcp.md)."""
     import os
+    import threading
 
     from dbc.node.hardening import allowed_cpu, harden
     if pin:
         harden("xcp_script", fifo_priority=None, cpu=allowed_cpu(0), lock_memory=False, dma_latency=False)
     try:
-        os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(priority))
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
     except (OSError, AttributeError) as exc:
-        print(f"xcp_script: warning: SCHED_RR priority {priority} not permitted ({exc}); normal priority",
+        print(f"xcp_script: warning: nice {nice} not permitted ({exc}); normal priority",
               file=sys.stderr, flush=True)
 
 
-def wait_for_slave(x, timeout_s: float) -> None:
+def wait_for_slave(x, timeout_s: float, command_timeout_s: float = 2.0) -> None:
     """CONNECT until the TCU answers (its loop runs), then DISCONNECT: the script starts clean."""
     from pyxcp.master.errorhandler import SystemExit as PyxcpSystemExit
     from pyxcp.types import XcpTimeoutError
     end = time.monotonic() + timeout_s
     x.transport.timeout = int(0.2 * 1e9)
+    retried = False
     while True:
         try:
             x.connect()
             break
         except (XcpTimeoutError, PyxcpSystemExit):
+            retried = True
             if time.monotonic() > end:
                 raise TimeoutError(f"no answer from the TCU on 0x7F1 within {timeout_s:g} s") from None
-    x.transport.timeout = int(2.0 * 1e9)
+    # under TCG an UPLOAD of the A2L went unanswered for 2 s; pyxcp's recovery (SYNCH, then
+    # SET_MTA to the last address *it* set, not the one GET_ID had set) then read elsewhere
+    x.transport.timeout = int(command_timeout_s * 1e9)
+    if retried:
+        n = drop_late_answers(x.transport)
+        if n:
+            print(f"xcp_script: dropped {n} late answer(s) to CONNECTs that had timed out", file=sys.stderr, flush=True)
     x.disconnect()
+
+
+def drop_late_answers(t, quiet_s: float = 0.5, limit_s: float = 10.0) -> int:
+    """A CONNECT that timed out here may still be answered (a slow host: under TCG the TCU's
+    answer took longer than the 0.2 s retry period). pyxcp queues responses without matching
+    them to requests: a late answer left in its queue is taken as the answer to the next
+    command, and each command after it reads its predecessor's (the script's CONNECT read the
+    DISCONNECT's 1-byte answer and pyxcp failed to parse it). The TCU answers the CONNECTs
+    it holds within a step or two: wait until the queue has been still for ``quiet_s``, then
+    empty it; the number dropped."""
+    def size():
+        with t.resQueue_condition:
+            return len(t.resQueue)
+    give_up = time.monotonic() + limit_s
+    seen, still_until = size(), time.monotonic() + quiet_s
+    while time.monotonic() < min(still_until, give_up):
+        time.sleep(0.02)
+        if (n := size()) != seen:
+            seen, still_until = n, time.monotonic() + quiet_s
+    with t.resQueue_condition:
+        n = len(t.resQueue)
+        t.resQueue.clear()
+    return n
 
 
 if __name__ == "__main__":
