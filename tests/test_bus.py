@@ -158,7 +158,7 @@ def test_choose_udp_group_is_admin_scoped():
 def test_own_ids_and_filters():
     db = load_database()
     assert own_ids("TCU") == {0xA1, 0x1A1, 0x5A0, 0x7E9, 0x7F1}  # 0x7F1: XCP_TCU_Response
-    assert own_ids("PLANT") == {0xA0, 0x1A0, 0x5B0, 0x5B1}
+    assert own_ids("PLANT") == {0xA0, 0x1A0, 0xA4, 0x5B0, 0x5B1}  # 0xA4: DRIVER_Demand (the rest of the vehicle)
     ids = {f["can_id"] for f in receive_filters("TCU")}
     assert ids == {m.frame_id for m in db.messages} - own_ids("TCU")
     with pytest.raises(ValueError, match="node 'ECU': not in the DBC"):
