@@ -17,17 +17,28 @@ class UserError(Exception):
     """Bad input from the user: printed as one line, no traceback (unless --debug)."""
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The whole command line, or (``only``) the one subcommand a command line asks for:
+    a subcommand's module imports its numeric and plotting stack (1-2 s of start-up each),
+    and a run starts several processes through this parser."""
     parser = argparse.ArgumentParser(prog="tcu-hil", description=__doc__.splitlines()[0])
     parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     sub = parser.add_subparsers(dest="command", required=True)
-    for name in SUBCOMMANDS:
+    for name in SUBCOMMANDS if only is None else [only]:
         importlib.import_module(f"hil_scripts.commands.{name}").add_parser(sub)
     return parser
 
 
+def requested_subcommand(argv: list[str]) -> str | None:
+    """The subcommand named by argv (its first word that is not an option), if it is one of
+    ours; None (build them all, for the help or argparse's error) otherwise."""
+    first = next((a for a in argv if not a.startswith("-")), None)
+    return first if first in SUBCOMMANDS else None
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(requested_subcommand(argv))
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)

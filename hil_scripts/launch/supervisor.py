@@ -96,9 +96,10 @@ class HilRun:
         self.lost: dict[str, int] = {}  # recorder/monitor that died during the run: exit code
 
     def _spawn(self, name: str, module: str, argv: list[str], log_name: str | None = None,
-               pass_fds: tuple[int, ...] = ()) -> subprocess.Popen:
+               pass_fds: tuple[int, ...] = (), mf4: bool = False) -> subprocess.Popen:
         """Start a node in its own process group (module doc); _wait_ready() then waits
-        until its bus is open."""
+        until its bus is open. A node that neither reads nor writes MF4 (``mf4`` False)
+        starts without python-can's MF4 support, half a second sooner (launch.without_mf4)."""
         ready = self.work / f"{name}.ready"
         ready.unlink(missing_ok=True)
         log_name = log_name or name
@@ -109,7 +110,8 @@ class HilRun:
         self.logs[name] = log
         self.log_names[name] = log_name
         self.argvs[name] = (module, argv)
-        p = subprocess.Popen([sys.executable, "-m", module, *argv, "--ready-file", str(ready), *self.bus_argv],
+        start = [sys.executable, "-m", module] if mf4 else [sys.executable, "-m", "hil_scripts.launch.without_mf4", module]
+        p = subprocess.Popen([*start, *argv, "--ready-file", str(ready), *self.bus_argv],
                              stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, process_group=0,
                              pass_fds=pass_fds)
         self.procs[name] = p
@@ -243,7 +245,8 @@ class HilRun:
             self._spawn("recorder", "hil_scripts.nodes.recorder",
                         ["--out", str(out / "trace.log"), "--counts", str(nodes / "recorder.json"),
                          "--timestamps", "virtual" if lock else "wall", "--batch-s", "0.002", *prof,
-                         "--trace-format", ",".join(a.trace_formats), *(["--rotate", a.rotate] if a.rotate else [])])
+                         "--trace-format", ",".join(a.trace_formats), *(["--rotate", a.rotate] if a.rotate else [])],
+                        mf4="mf4" in a.trace_formats)
             if a.monitor is not None:
                 fd = int(os.environ[MONITOR_FD_ENV])
                 self._spawn("monitor", "hil_scripts.cli", [
@@ -263,7 +266,7 @@ class HilRun:
                             [str(Path(a.diag).resolve()), "--out", str(nodes / "diag.jsonl"), *start_timeout,
                              *([] if lock or a.no_rt else ["--rt"])])
             if a.xcp is not None:
-                self._spawn(xcp_run.PROCESS, *xcp_run.spawn(a, nodes, start_timeout, prof))
+                self._spawn(xcp_run.PROCESS, *xcp_run.spawn(a, nodes, start_timeout, prof), mf4=True)  # DAQ into MF4
             plant_max_s = plant_max_duration_s(a.max_duration, self.restarts.get("tcu"))
             self._spawn("plant", *self._node("plant", "plant_emulator.runner", [
                 "--scenario", str(a.scenario), "--mode", a.mode, "--log", str(nodes / "plant.npz"),
