@@ -29,7 +29,10 @@ ROOT = Path(__file__).resolve().parents[1]
 VCAN_VM = ROOT / "hil_scripts" / "tools" / "vcan-vm"
 PY = Path(sys.executable)
 
-pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="vcan-vm needs Linux")
+# The guest emulates its CPU (TCG): Python runs 30-60x slower there, and these three tests take
+# about 15 minutes of one core. They are the third phase of .ci/run (`pytest -m vm`), after the
+# README's test command, which leaves them out to stay within its 10 minutes.
+pytestmark = [pytest.mark.vm, pytest.mark.skipif(sys.platform != "linux", reason="vcan-vm needs Linux")]
 
 
 def _run_vm(args, *, cwd=ROOT, timeout=600, env=None):
