@@ -58,20 +58,19 @@ def run(args) -> int:
 
 
 def run_config(cfg: RunConfig) -> int:
-    """The whole run: checks, the numba cache, the bus (and namespace), the processes."""
+    """The whole run: checks, the bus (and namespace), the numba cache, the processes."""
     cfg.validate()
     monitor = None
-    if not cfg.inside_netns:
-        compile_cores()
-        if cfg.monitor is not None:
-            monitor = listen_for_monitor(cfg.monitor)
+    if not cfg.inside_netns and cfg.monitor is not None:
+        monitor = listen_for_monitor(cfg.monitor)
     bus = choose_bus(cfg.bus, inside_netns=cfg.inside_netns)
     if bus.wants_netns and not cfg.inside_netns and not cfg.no_netns:
         reason = netns_refusal()
-        if reason is None:  # the inner run says which bus
+        if reason is None:  # the inner run says which bus, and fills the numba cache
             return run_in_netns(cfg.self_argv(), bus.env, pass_fds=(monitor.fileno(),) if monitor else ())
         print(f"tcu-hil run: no private network namespace ({reason}); udp_multicast hop_limit 0 keeps frames "
               "on this host", file=sys.stderr)
+    compile_cores()
     where = ", in a private network namespace" if cfg.inside_netns else ""
     print(f"tcu-hil run: bus: {bus.description}{where}", flush=True)
     os.environ.update(bus.env)

@@ -177,8 +177,11 @@ class RunConfig:
         return [x for k in BUS_KEYS if k in self.bus for x in ("--" + k.replace("_", "-"), str(self.bus[k]))]
 
     def self_argv(self) -> list[str]:
-        """This run's own command line, for the launcher's re-exec in a network namespace."""
-        argv = [sys.executable, "-m", "hil_scripts.cli"] + (["--debug"] if self.debug else []) + ["run"]
+        """This run's own command line, for the launcher's re-exec in a network namespace
+        (without python-can's MF4 support when no MF4 trace is asked for: launch.without_mf4)."""
+        start = ["-m", "hil_scripts.cli"] if "mf4" in self.trace_formats else \
+            ["-m", "hil_scripts.launch.without_mf4", "hil_scripts.cli"]
+        argv = [sys.executable, *start] + (["--debug"] if self.debug else []) + ["run"]
         for o in OPTIONS:
             v = getattr(self, o.name)
             if o.kwargs.get("action") == "store_true":
