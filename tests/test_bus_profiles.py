@@ -251,11 +251,28 @@ def reference(scenario: str) -> float:
     return _REF[scenario]
 
 
+@pytest.fixture(scope="module")
+def nominal_lockstep(tmp_path_factory):
+    """The nominal lockstep run of each profile, made once (with a key file in fd-secoc) for
+    the tracking test and the replay test: (run folder, key file or None, summary)."""
+    made = {}
+
+    def get(profile: str):
+        if profile not in made:
+            base = tmp_path_factory.mktemp(f"nominal-{profile}")
+            key = write_key(base / "key", new_key()) if profile == "fd-secoc" else None
+            s = run(base / "run", "--bus-profile", profile, *(["--secoc-key", str(key)] if key else []))
+            made[profile] = (base / "run", key, s)
+        return made[profile]
+    return get
+
+
 @needs_netns
 @pytest.mark.parametrize("profile", ["classic-500k", "fd-secoc"])
 @pytest.mark.parametrize("scenario", ["nominal", "heavy", "light"])
-def test_lockstep_in_each_profile_tracks_classic_1m(tmp_path, profile, scenario):
-    s = run(tmp_path / "r", "--bus-profile", profile, scenario=scenario)
+def test_lockstep_in_each_profile_tracks_classic_1m(tmp_path, nominal_lockstep, profile, scenario):
+    s = nominal_lockstep(profile)[2] if scenario == "nominal" else \
+        run(tmp_path / "r", "--bus-profile", profile, scenario=scenario)
     assert s["shift_completed"] and s["bus_profile"] == profile
     # deterministic: the golden figure exactly; and the offline run's up to the DBC's
     # quantization of what the TCU receives
@@ -482,12 +499,10 @@ def test_e2e_valid_forger_gets_through_in_classic_1m(tmp_path):
 
 @needs_netns
 @pytest.mark.parametrize("profile", ["classic-500k", "fd-secoc"])
-def test_lockstep_trace_replays_byte_identical(tmp_path, profile):
+def test_lockstep_trace_replays_byte_identical(tmp_path, nominal_lockstep, profile):
     """fd-secoc: given the key, the replayed TCU_ValveCmd frames equal the recorded ones, MACs
     included; without it the replay says it needs it."""
-    key = write_key(tmp_path / "key", new_key())
-    out = tmp_path / "run"
-    run(out, "--bus-profile", profile, *(["--secoc-key", str(key)] if profile == "fd-secoc" else []))
+    out, key, _ = nominal_lockstep(profile)
     from hil_scripts.results.replay_report import run_replay
     rep = run_replay(out / "trace.log", tmp_path / "replay", plots=False,
                      secoc_key=key if profile == "fd-secoc" else None)
