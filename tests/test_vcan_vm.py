@@ -113,6 +113,34 @@ ROUND_TRIP = textwrap.dedent(
 )
 
 
+def guest_run_script(path: Path, run_args: str, *, before: str = "", after: str = "") -> Path:
+    """A guest script (bash) around one lockstep `tcu-hil run` on the guest's vcan0, writing
+    to $VCAN_VM_RESULTS/run; ``before``/``after``: shell lines around the run (a capture).
+    It exits with the run's code and writes the guest's warm-up and run times to times.json."""
+    lines = [
+        'R="$VCAN_VM_RESULTS"',
+        "# Python starts ~30-60x slower under TCG: ask tcu-hil run for a long readiness wait",
+        "export TCU_HIL_READY_TIMEOUT=600",
+        "up() { cut -d' ' -f1 /proc/uptime; }",
+        "t0=$(up)",
+        "# warm the page cache and the imports (cold 9p reads under TCG are slow); the",
+        "# compiled cores load from the cache vcan-vm filled on the host (NUMBA_CPU_NAME)",
+        f"{PY} -m hil_scripts.sim.warm",
+        "t1=$(up)",
+        *before.splitlines(),
+        f'{PY.parent / "tcu-hil"} run --interface socketcan --channel vcan0 --mode lockstep --no-plots '
+        f'--out "$R/run" {run_args}',
+        "rc=$?",
+        "t2=$(up)",
+        *after.splitlines(),
+        'echo "{\\"warm_s\\": $(awk -v a=$t0 -v b=$t1 \'BEGIN{print b-a}\'), '
+        '\\"run_s\\": $(awk -v a=$t1 -v b=$t2 \'BEGIN{print b-a}\')}" > "$R/times.json"',
+        "exit $rc",
+    ]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
 def test_vcan_vm_socketcan_round_trip_candump_and_exit_code(vm_ready, tmp_path):
     """One boot: vcan0 exists, python-can round trips on it, can-utils' candump records
     frames sent by cansend and by python-can, and COMMAND's exit code (3) comes back."""
@@ -207,36 +235,12 @@ def test_tcu_hil_run_on_vcan0_in_guest_candump_equals_trace(vm_ready, tmp_path):
     diag.write_text(DIAG_SCRIPT)
     from dbc.secoc import new_key, write_key
     key = write_key(tmp_path / "secoc.key", new_key())
-    tcu_hil = PY.parent / "tcu-hil"
-    script = tmp_path / "guest.sh"
-    script.write_text(
-        textwrap.dedent(
-            f"""\
-            R="$VCAN_VM_RESULTS"
-            # Python starts ~30-60x slower under TCG: ask tcu-hil run for a long readiness wait
-            export TCU_HIL_READY_TIMEOUT=600
-            up() {{ cut -d' ' -f1 /proc/uptime; }}
-            t0=$(up)
-            # warm the page cache and the imports (cold 9p reads under TCG are slow); the
-            # compiled cores load from the cache vcan-vm filled on the host (NUMBA_CPU_NAME)
-            {PY} -m hil_scripts.sim.warm
-            t1=$(up)
-            candump -L vcan0 > "$R/candump.log" &
-            CD=$!
-            sleep 0.5
-            {tcu_hil} run --interface socketcan --channel vcan0 --mode lockstep --no-plots \\
-                --scenario {scen} --calibration {cal} --after-shift 0.05 --out "$R/run" \\
-                --fault stop:PLANT_Speeds@0.1s+30ms --diag {diag} --bus-profile fd-secoc --secoc-key {key}
-            rc=$?
-            t2=$(up)
-            sleep 0.5
-            kill $CD
-            log2asc -I "$R/candump.log" -O "$R/candump.asc" vcan0
-            echo "{{\\"warm_s\\": $(awk -v a=$t0 -v b=$t1 'BEGIN{{print b-a}}'), \\"run_s\\": $(awk -v a=$t1 -v b=$t2 'BEGIN{{print b-a}}')}}" > "$R/times.json"
-            exit $rc
-            """
-        )
-    )
+    script = guest_run_script(
+        tmp_path / "guest.sh",
+        f"--scenario {scen} --calibration {cal} --after-shift 0.05 "
+        f"--fault stop:PLANT_Speeds@0.1s+30ms --diag {diag} --bus-profile fd-secoc --secoc-key {key}",
+        before='candump -L vcan0 > "$R/candump.log" &\nCD=$!\nsleep 0.5',
+        after='sleep 0.5\nkill $CD\nlog2asc -I "$R/candump.log" -O "$R/candump.asc" vcan0')
     proc, times = _run_vm(["--results", str(res), "--", "bash", str(script)], cwd=ROOT, timeout=900)
     guest_times = json.loads((res / "times.json").read_text()) if (res / "times.json").exists() else {}
     print(f"\nvcan-vm tcu-hil run: {times} in guest {guest_times}")
@@ -266,7 +270,7 @@ def test_tcu_hil_run_on_vcan0_in_guest_candump_equals_trace(vm_ready, tmp_path):
     figures = {}
     for name, trace in (("trace", res / "run" / "trace.log"), ("candump", res / "candump.log")):
         out = tmp_path / f"review-{name}"
-        r = subprocess.run([str(tcu_hil), "review", str(trace), "--out", str(out), "--no-plots",
+        r = subprocess.run([str(PY.parent / "tcu-hil"), "review", str(trace), "--out", str(out), "--no-plots",
                             "--secoc-key", str(key)], capture_output=True, text=True, timeout=300)
         assert r.returncode == 0, r.stdout + r.stderr
         figures[name] = json.loads((out / "summary.json").read_text())
@@ -367,27 +371,8 @@ def test_xcp_on_vcan0_in_guest_pyxcp_over_socketcan(vm_ready, tmp_path):
     # the list runs to 0.15 s after the shift (~2.05 s); the A2L's fetch and the reference page
     # after it take ~0.7 s of the TCU's clock (on the host too): the run goes on 2 s
     xcp.write_text(script(SIGNALS, stop_s=2.2))
-    tcu_hil = PY.parent / "tcu-hil"
-    guest = tmp_path / "guest.sh"
-    guest.write_text(
-        textwrap.dedent(
-            f"""\
-            R="$VCAN_VM_RESULTS"
-            export TCU_HIL_READY_TIMEOUT=600
-            up() {{ cut -d' ' -f1 /proc/uptime; }}
-            t0=$(up)
-            {PY} -m hil_scripts.sim.warm
-            t1=$(up)
-            {tcu_hil} run --interface socketcan --channel vcan0 --mode lockstep --no-plots \\
-                --scenario {scen} --calibration {cal} --after-shift 2 --out "$R/run" \\
-                --bus-profile classic-1m --xcp {xcp}
-            rc=$?
-            t2=$(up)
-            echo "{{\\"warm_s\\": $(awk -v a=$t0 -v b=$t1 'BEGIN{{print b-a}}'), \\"run_s\\": $(awk -v a=$t1 -v b=$t2 'BEGIN{{print b-a}}')}}" > "$R/times.json"
-            exit $rc
-            """
-        )
-    )
+    guest = guest_run_script(tmp_path / "guest.sh", f"--scenario {scen} --calibration {cal} --after-shift 2 "
+                             f"--bus-profile classic-1m --xcp {xcp}")
     proc, times = _run_vm(["--results", str(res), "--", "bash", str(guest)], cwd=ROOT, timeout=1500)
     out = res / "run"
     guest_times = json.loads((res / "times.json").read_text()) if (res / "times.json").exists() else {}
