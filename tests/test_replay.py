@@ -111,6 +111,33 @@ def test_lockstep_trace_with_lost_speed_frames_replays_exactly(tmp_path):
     assert rep["recorded_steps_without_replay"] == 0
 
 
+def test_a_marker_recorded_after_the_next_steps_speeds_keeps_its_step(tmp_path):
+    """The other way round: the plant takes its next step on the TCU's marker (TCU_Debug in
+    classic-1m), and the recorder's copy of that marker may come after the plant's frames of
+    the next step (seen in a run with lost speed frames: the replay then put every later
+    TCU_Debug one slot late, for the rest of the run). Here the TCU_Debug of every 41st step
+    of the golden trace is written after the next step's PLANT_Speeds: the replay places each
+    at its own step and stays identical frame for frame."""
+    import gzip
+    lines = gzip.open(GOLDEN, "rt").read().splitlines(keepends=True)
+    ids = [ln.split()[2][:4] if "#" in ln else "" for ln in lines]
+    speeds = [i for i, x in enumerate(ids) if x == "0A0#"]
+    moved = 0
+    for a, b in list(zip(speeds, speeds[1:]))[::41]:
+        debug = [i for i in range(a + 1, b) if ids[i] == "5A0#"]
+        if debug:
+            lines.insert(b, lines.pop(debug[-1]))  # now right after the next PLANT_Speeds
+            ids.insert(b, ids.pop(debug[-1]))
+            moved += 1
+    assert moved > 80
+    trace = tmp_path / "reordered.log"
+    trace.write_text("".join(lines))
+    rep = run_replay(trace, tmp_path / "replay", plots=False)
+    assert rep["identical"] and rep["first_divergence_s"] is None, rep["first_divergence_s"]
+    assert all(v == 0.0 for v in rep["max_abs_diff"].values()), rep["max_abs_diff"]
+    assert rep["valve_cmd_frames_identical"] == rep["valve_cmd_frames_compared"] > 3000
+
+
 def test_an_answer_recorded_before_its_speeds_frame_keeps_its_step(tmp_path):
     """Multicast loopback delivers a frame to each socket in turn; a host pause in between can
     let the recorder see the TCU's answer to step k before step k's PLANT_Speeds. Every 41st

@@ -200,31 +200,17 @@ def replay(trace: Trace, cal: Calibration, controller: ControllerKind, db, *, mo
         rec, rep = Steps.empty(n), Steps.empty(n)
         for f in node.power_on_frames():
             rep.put(by_id, 0, f)
-        on_time = set()  # slots of steps taken on PLANT_Time (their PLANT_Speeds was lost)
         for msg in frames:
             k = node.k_next
             if not msg.is_extended_id and msg.arbitration_id in own:
-                # k = slot of the last step (0 before the first). The plant does not wait for
-                # the answer to a step taken on PLANT_Time, so that answer may reach the trace
-                # after the next step's PLANT_Speeds: it belongs to the slot that lacks it.
-                slot = k - 1 if k - 1 in on_time and not rec.has(by_id, k - 1, msg) else k
-                if slot == k and rec.has(by_id, k, msg):
-                    # a second answer to the last step: the TCU's answer to the next one, which
-                    # reached the recorder before that step's PLANT_Speeds (multicast loopback
-                    # delivers to each socket in turn; a host pause in between reorders them)
-                    slot = k + 1
-                rec.put(by_id, slot, msg)
+                rec.put(by_id, _answer_slot(rec, rep, by_id, k, msg), msg)
                 continue
             if msg.arbitration_id in diag_ids and k == 0:
                 continue  # a request before the TCU's first step: the process dropped it too
-            steps = node.lockstep_steps(msg)
-            late = msg.arbitration_id != speeds_id  # steps taken on PLANT_Time
-            for j in steps:
+            for j in node.lockstep_steps(msg):
                 node.compute(j, j * SAMPLE_S)
                 for f in node.frames(j, j * SAMPLE_S):
                     rep.put(by_id, j + 1, f)
-                if late:
-                    on_time.add(j + 1)
                 node.diag_work_after_step(replies.append)
         t = (np.arange(n) - 1) * SAMPLE_S
         return ReplayResult(mode, controller.label, cal.source, t, rec, rep, node.k_next,
@@ -233,6 +219,26 @@ def replay(trace: Trace, cal: Calibration, controller: ControllerKind, db, *, mo
     res.diagnostics = _diag_report(node, frames, diag_ids, replies)
     res.received = _received(node)
     return res
+
+
+def _answer_slot(rec: Steps, rep: Steps, by_id, k: int, msg: can.Message) -> int:
+    """The slot of a recorded TCU frame of a lockstep trace; k: the slot of the last step
+    taken (0: the power-on command, before the first step). Where the replayed TCU sent the
+    message tells where it is due (TCU_Status and a decimated TCU_Debug are not due at every
+    step). Multicast loopback delivers a frame to each socket in turn, so the recorder may
+    see a TCU frame on the other side of the plant's frames of a step:
+    - late: the answer to the step before, recorded after the next PLANT_Speeds (the plant
+      had its marker and went on; the answer to a step taken on PLANT_Time, which the plant
+      does not wait for). Slot k-1 lacks it: there it goes. Left in slot k, it would push
+      every later frame of its message one slot on, for the rest of the trace.
+    - normal: due at slot k, not there yet: slot k.
+    - early: the answer to the next step, recorded before that step's PLANT_Speeds (slot k
+      holds the message already, or it is not due there): slot k+1."""
+    if not rec.has(by_id, k - 1, msg) and rep.has(by_id, k - 1, msg):
+        return k - 1
+    if rep.has(by_id, k, msg) and not rec.has(by_id, k, msg):
+        return k
+    return k + 1
 
 
 def _received(node: TcuNode) -> dict:
