@@ -238,7 +238,7 @@ class HilRun:
             # time, and under TCG minutes). Nothing is sent before the TCU powers on: the plant
             # waits for its first command, the injector for SimTime, and the TCU for the go
             # file, created once every other node listens.
-            # The recorder runs at normal priority: it needs throughput, not latency (its 4 MB
+            # The recorder runs at normal priority: it needs throughput, not latency (its 32 MB
             # socket buffer holds the frames while it waits). At SCHED_FIFO 50 it took ~30 % of
             # the plant's CPU, starved the tester (RR 40) there for seconds, and pushed the
             # CPU into the kernel's RT throttling, which pauses the plant too.

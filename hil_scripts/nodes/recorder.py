@@ -343,7 +343,10 @@ def _main(args, _wrap_bus=None) -> int:
     flag = StopFlag()
     profile = get_profile(args.bus_profile)
     bus, desc = open_bus(args, profile=profile)
-    rcvbuf = enlarge_receive_buffer(bus)
+    # Nothing waits for the recorder: a lockstep run steps as fast as its two nodes can, ~8000
+    # frames a second, and a recorder starved beside a browser and a second test worker lost
+    # frames from a 4 MB buffer (in_trace < sent). 32 MB hold about 4 s of that.
+    rcvbuf = enlarge_receive_buffer(bus, 32 << 20)
     if args.rt:
         harden(PROG, fifo_priority=50, lock_memory=False, dma_latency=False)
     print(f"{PROG}: bus {desc}; receive buffer {rcvbuf} B; writing {args.out}"
