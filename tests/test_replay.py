@@ -111,6 +111,18 @@ def test_lockstep_trace_with_lost_speed_frames_replays_exactly(tmp_path):
     assert rep["recorded_steps_without_replay"] == 0
 
 
+def assert_replays_frame_for_frame(lines: list[str], tmp_path: Path) -> None:
+    """A reordered copy of the golden trace (its candump lines) replays as the trace does:
+    identical commands and TCU_Debug/TCU_Status values, every step placed."""
+    trace = tmp_path / "reordered.log"
+    trace.write_text("".join(lines))
+    rep = run_replay(trace, tmp_path / "replay", plots=False)
+    assert rep["identical"] and rep["first_divergence_s"] is None, rep["first_divergence_s"]
+    assert all(v == 0.0 for v in rep["max_abs_diff"].values()), rep["max_abs_diff"]
+    assert rep["valve_cmd_frames_identical"] == rep["valve_cmd_frames_compared"] > 3000
+    assert rep["recorded_steps_without_replay"] == 0
+
+
 def test_a_marker_recorded_after_the_next_steps_speeds_keeps_its_step(tmp_path):
     """The other way round: the plant takes its next step on the TCU's marker (TCU_Debug in
     classic-1m), and the recorder's copy of that marker may come after the plant's frames of
@@ -130,12 +142,7 @@ def test_a_marker_recorded_after_the_next_steps_speeds_keeps_its_step(tmp_path):
             ids.insert(b, ids.pop(debug[-1]))
             moved += 1
     assert moved > 80
-    trace = tmp_path / "reordered.log"
-    trace.write_text("".join(lines))
-    rep = run_replay(trace, tmp_path / "replay", plots=False)
-    assert rep["identical"] and rep["first_divergence_s"] is None, rep["first_divergence_s"]
-    assert all(v == 0.0 for v in rep["max_abs_diff"].values()), rep["max_abs_diff"]
-    assert rep["valve_cmd_frames_identical"] == rep["valve_cmd_frames_compared"] > 3000
+    assert_replays_frame_for_frame(lines, tmp_path)
 
 
 def test_an_answer_recorded_before_its_speeds_frame_keeps_its_step(tmp_path):
@@ -155,9 +162,4 @@ def test_an_answer_recorded_before_its_speeds_frame_keeps_its_step(tmp_path):
             lines.insert(j - 1, lines.pop(i))
             moved += 1
     assert moved > 80
-    trace = tmp_path / "reordered.log"
-    trace.write_text("".join(lines))
-    rep = run_replay(trace, tmp_path / "replay", plots=False)
-    assert rep["identical"] and rep["first_divergence_s"] is None, rep["first_divergence_s"]
-    assert rep["valve_cmd_frames_identical"] == rep["valve_cmd_frames_compared"] > 3000
-    assert rep["recorded_steps_without_replay"] == 0
+    assert_replays_frame_for_frame(lines, tmp_path)
