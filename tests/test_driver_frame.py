@@ -248,11 +248,7 @@ def test_lockstep_run_with_the_driver_frame_sends_the_golden_commands(tmp_path):
     done = subprocess.run(netns_command(argv), cwd=ROOT, capture_output=True, text=True, timeout=200)
     assert done.returncode == 0, done.stdout + done.stderr
 
-    def per_id(frames):
-        out = {}
-        for m in frames:
-            out.setdefault(m.arbitration_id, []).append(bytes(m.data))
-        return out
+    from tests.test_golden import per_message as per_id
     db = get_profile("classic-1m").database()
     golden = per_id(can.LogReader(str(DATA / "golden_lockstep.log.gz")))
     new = per_id(can.LogReader(str(tmp_path / "trace.log")))

@@ -48,16 +48,19 @@ def test_lockstep_run_sends_the_golden_payloads(tmp_path):
     done = subprocess.run(netns_command(argv), cwd=ROOT, capture_output=True, text=True, timeout=150)
     assert done.returncode == 0, done.stdout + done.stderr
 
-    def per_message(frames):
-        out = {}
-        for m in frames:
-            out.setdefault(m.arbitration_id, []).append(bytes(m.data))
-        return out
     golden = per_message(can.LogReader(str(DATA / "golden_lockstep.log.gz")))
     new = per_message(can.LogReader(str(tmp_path / "trace.log")))
     assert set(new) == set(golden)
     for i, payloads in golden.items():
         assert new[i] == payloads, f"0x{i:03X}: {len(new[i])} frames vs {len(payloads)} in the golden trace; {REGEN}"
+
+
+def per_message(frames) -> dict[int, list[bytes]]:
+    """Each CAN ID's payloads in order (python-can frames)."""
+    out: dict[int, list[bytes]] = {}
+    for m in frames:
+        out.setdefault(m.arbitration_id, []).append(bytes(m.data))
+    return out
 
 
 def lockstep_figure(profile: str, scenario: str, controller: str = "ofb-int") -> float:
