@@ -14,8 +14,9 @@ answered in the idle time after the tick (lockstep: after each step), the DTC me
 in ``--nvm``. XCP (tcu.xcp, docs/xcp.md): commands on 0x7F0 the same way, DTOs on 0x7F1.
 
 At start the TCU compiles (or loads from its cache) the logic, then, once the ``--go-file``
-exists, sends one power-on TCU_ValveCmd (brake A held, clutch B empty); the plant starts
-stepping when it arrives. The run ends after the shift (``--after-shift`` s in 2nd gear),
+exists, sends the power-on TCU_ValveCmd (brake A held, clutch B empty): once in lockstep,
+every period in realtime until the plant's first PLANT_Speeds; the plant starts stepping when the
+first arrives. The run ends after the shift (``--after-shift`` s in 2nd gear),
 at ``--max-duration``, or on SIGINT/SIGTERM; the per-step log (npz) and statistics (json)
 are written on every exit path.
 """
@@ -43,6 +44,17 @@ from .node import SampleAge, TcuNode, breakdown_us
 from .phases import CONTROLLERS, ControllerKind
 
 PROG = "tcu"
+
+
+def first_deadline_ns(now_ns: int, age_ns: int, phase_ns: int) -> int:
+    """The loop's first deadline: ``phase_ns`` after the arrival of the newest PLANT_Speeds
+    (``age_ns`` ago), or now if that is past. A first tick that starts late has no idle time
+    before the second: its review frames and the frames that queued meanwhile fall into the
+    second tick, which then overruns too (measured: the first 2-8 ticks of a run over their
+    deadlines, the loop's whole overrun budget). Not a period later either: the power-on
+    command is the last the plant has, and its timeout runs. Ticking later than the phase
+    asks is safe (the sample is there); the nudging below brings the phase back."""
+    return max(now_ns, now_ns - age_ns + phase_ns)
 
 
 def nvm_path(args) -> Path:
@@ -134,13 +146,23 @@ class TcuProcess:
 
     # --- realtime -----------------------------------------------------------------------
     def wait_first_speeds(self):
+        """Wait for the plant's first PLANT_Speeds, sending the power-on command every period
+        meanwhile: a command is cyclic from power-on, and the plant's timeout of it runs from
+        the first one (the plant takes 1-2 ms to start; one command, then silence until the
+        first tick, came within a millisecond of that timeout)."""
         t_end = time.monotonic() + self.args.start_timeout
+        next_cmd = time.monotonic() + SAMPLE_S
         while not self.flag.stop:
-            left = t_end - time.monotonic()
+            now = time.monotonic()
+            left = t_end - now
             if left <= 0:
                 raise TimeoutError(f"no valid PLANT_Speeds within {self.args.start_timeout:g} s of start "
                                    "(is the plant running on this bus?)")
-            frame = self.bus.recv(min(left, 0.2))
+            if now >= next_cmd:
+                self.send(self.node.power_on_frames())
+                next_cmd += SAMPLE_S * max(1, int((now - next_cmd) / SAMPLE_S) + 1)
+                continue
+            frame = self.bus.recv(min(left, next_cmd - now))
             if frame is not None and self.node.receive(frame, time.monotonic()) == "PLANT_Speeds":
                 return frame
         return None
@@ -166,7 +188,7 @@ class TcuProcess:
         newest = io.latest.speeds_rx_ts or first.timestamp
         age_ns = int((time.time() - newest) * 1e9) if newest else 0
         target_ns = int(self.phase_us * 1000)
-        loop.start(time.monotonic_ns() - max(age_ns, 0) + target_ns)
+        loop.start(first_deadline_ns(time.monotonic_ns(), max(age_ns, 0), target_ns))
         last_step = None
         used_ts, expecting = None, False  # the PLANT_Speeds in use (its receive time)
         sample_age = SampleAge()  # steps between the speeds in use and the tick's own

@@ -456,14 +456,17 @@ def test_fd_secoc_freshness_attacks_realtime_never_move_a_valve(request, tmp_pat
     whose counts a host pause or the recorder disturbed is a miss, tried again; an attack's
     command applied fails at once."""
     from hil_scripts.trace.reader import read_trace
+    from hil_scripts.trace.replay import first_tick_index
     from tests.freshness_oracle import classify
     key = write_key(tmp_path / "key", new_key())
     db, k = FD.database(), load_key(key)
+    CMD_ID = db.get_message_by_name("TCU_ValveCmd").frame_id
 
     def attempt(i):
         out = tmp_path / f"rt{i}"
         s = _attack_run(out, key, "realtime", REALTIME_ATTACKS)
-        cm = classify(read_trace(out / "trace.log").frames, db, k, "TCU_ValveCmd", CMD)
+        frames = read_trace(out / "trace.log").frames
+        cm = classify(frames, db, k, "TCU_ValveCmd", CMD)
         foreign, moved = _applied_check(out, cm, 8)
         assert moved == [], f"try {i}: an attack's command applied at steps {moved}"
         pv = _secoc_of(out, "plant", "TCU_ValveCmd")
@@ -473,8 +476,13 @@ def test_fd_secoc_freshness_attacks_realtime_never_move_a_valve(request, tmp_pat
         # (how many of the TCU's ticks fall in a window moves with the host's pauses)
         if not (cm.count("stale") >= 40 + 1 + 20 + 3 * 30 and cm.count("late") >= 50 and cm.count("forged") == 0):
             why.append(f"attacks on the wire {cm.count('stale')} stale, {cm.count('late')} late")
-        if pv["mac_errors"] + pv["stale"] + pv["late"] != cm.count() or pv["verified"] - len(cm.genuine) not in (0, 1):
-            why.append(f"plant {pv} against {cm.count()} attacks, {len(cm.genuine)} genuine (+ the power-on one)")
+        # + the power-on commands (every period until the plant's first speeds): those before
+        # the trace has a time are not classified, and they share steps with the first ticks
+        first = first_tick_index(frames, CMD_ID, {m.frame_id: m for m in db.messages}) or 0
+        n_on = sum(m.arbitration_id == CMD_ID for m in frames[:first])
+        if pv["mac_errors"] + pv["stale"] + pv["late"] != cm.count() or \
+                not 0 <= pv["verified"] - len(cm.genuine) <= n_on:
+            why.append(f"plant {pv} against {cm.count()} attacks, {len(cm.genuine)} genuine (+ {n_on} power-on)")
         if pv["late"] < 50 or _secoc_seen(s).get("TCU_ValveCmd") != cm.count():
             why.append(f"late {pv['late']}, faults_seen {_secoc_seen(s)}")
         if foreign:

@@ -81,6 +81,40 @@ def test_realtime_style_replay_runs(tmp_path):
     assert rep["recorded_steps_without_replay"] == rep["replayed_steps_without_record"] == 0
 
 
+def test_realtime_replay_takes_every_power_on_command_before_the_first_tick(tmp_path):
+    """A realtime TCU sends its power-on command every period until the plant's first
+    PLANT_Speeds, and the recorder may see the last one after those speeds (two senders'
+    frames interleave). The golden trace on wall-clock time, with two more power-on commands
+    (one of them after the first PLANT_Speeds; every TCU_ValveCmd's E2E counter and CRC
+    renumbered as the TCU would have sent them): each is a power-on command in the replay,
+    not a tick, and every command is still identical."""
+    import can
+    from dbc.codec import Codec
+    from dbc.messages import SPEEDS, VALVE_CMD
+    db = load_database()
+    valve, speeds = db.get_message_by_name(VALVE_CMD), db.get_message_by_name(SPEEDS)
+    frames = list(read_trace(GOLDEN).frames)
+    first_speeds = next(i for i, m in enumerate(frames) if m.arbitration_id == speeds.frame_id)
+    assert frames[0].arbitration_id == valve.frame_id  # the golden run's one power-on command
+    extra = [(1, frames[0]), (first_speeds + 1, frames[0])]
+    for at, like in reversed(extra):
+        frames.insert(at, can.Message(timestamp=frames[at - 1].timestamp, arbitration_id=like.arbitration_id,
+                                      data=like.data, is_extended_id=False))
+    codec = Codec(db)
+    for m in frames:  # the counters and CRCs of the commands as sent
+        if m.arbitration_id == valve.frame_id:
+            m.data = bytearray(codec.encode(VALVE_CMD, valve.decode(bytes(m.data), decode_choices=False)))
+    path = tmp_path / "wall.log"
+    with can.CanutilsLogWriter(str(path)) as w:
+        for m in frames:
+            m.timestamp += 1.7e9
+            w.on_message_received(m)
+    rep = run_replay(path, tmp_path / "out", plots=False)
+    assert rep["mode"] == "realtime"
+    assert rep["valve_cmd_frames_identical"] == rep["valve_cmd_frames_compared"] > 3000
+    assert rep["identical"] and rep["first_divergence_s"] is None
+
+
 def test_cli_exit_codes_and_errors(tmp_path, capsys):
     cal = tmp_path / "gain.toml"
     cal.write_text("[slip_controller]\nkappa2_per_s = 150.0\n")

@@ -266,7 +266,9 @@ def test_tcu_powers_on_only_after_the_go_file(tmp_path):
     r, sent = run(False)
     assert r.returncode == 2 and "no go file" in r.stderr and sent == 0
     r, sent = run(True)
-    assert r.returncode == 2 and "no valid PLANT_Speeds" in r.stderr and sent == 1  # powered on, no plant
+    # powered on, no plant: the power-on command every 1 ms for the 1 s start timeout (a
+    # period the host took is skipped, never caught up in a burst)
+    assert r.returncode == 2 and "no valid PLANT_Speeds" in r.stderr and 500 <= sent <= 1001, sent
 
 
 def test_harden_pins_helper_threads_and_shortens_the_gil_switch_interval():
@@ -310,3 +312,16 @@ def test_enlarge_receive_buffer_goes_past_rmem_max_as_root():
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         got = enlarge_receive_buffer(types.SimpleNamespace(socket=s), want)
     assert got == (2 * want if os.geteuid() == 0 else 2 * rmem_max), (got, want, rmem_max)
+
+
+def test_first_deadline_is_the_phase_after_the_newest_speeds_never_in_the_past():
+    """The loop's first tick: phase_us after the newest PLANT_Speeds' arrival; if that is
+    past already (the TCU took longer to start), now, never a deadline in the past (a late
+    first tick ran the next 2-8 over their deadlines) and never a period later (the plant's
+    command timeout runs from the power-on command)."""
+    from tcu.runner import first_deadline_ns
+    now = 5_000_000_000
+    assert first_deadline_ns(now, 50_000, 200_000) == now + 150_000
+    assert first_deadline_ns(now, 200_000, 200_000) == now
+    assert first_deadline_ns(now, 700_000, 200_000) == now
+    assert first_deadline_ns(now, 0, 200_000) == now + 200_000

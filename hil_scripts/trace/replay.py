@@ -12,8 +12,9 @@ the very MACs the process made (fd-secoc: byte-identical TCU_ValveCmd frames, MA
   ``TcuNode.lockstep_steps``, and the steps it makes due, exactly as tcu.runner does. This
   reproduces the process bit for bit: replaying a lockstep trace with the calibration and
   controller it ran with gives identical TCU_ValveCmd/TCU_Debug/TCU_Status payloads.
-* ``realtime`` (wall-clock timestamps): the process's tick times are not on the bus; each
-  recorded TCU_ValveCmd marks a tick, the plant frames recorded before it are the ones
+* ``realtime`` (wall-clock timestamps): the process's tick times are not on the bus; the
+  TCU_ValveCmd frames before the first tick's (the last before the first TCU_Debug) are
+  the power-on commands, each later one marks a tick, the plant frames recorded before it are the ones
   received at that tick, now = the command's timestamp, k from its time since the first
   tick. An approximation (the recorder's receive order is not the TCU's).
 
@@ -38,7 +39,7 @@ import numpy as np
 from cantools.database.errors import DecodeError
 
 from dbc.bus import own_ids
-from dbc.messages import SAMPLE_S, SPEEDS, STATUS, VALVE_CMD, carrier, diagnostic_ids, xcp_ids
+from dbc.messages import DEBUG, SAMPLE_S, SPEEDS, STATUS, VALVE_CMD, carrier, diagnostic_ids, xcp_ids
 from tcu.calibration import Calibration
 from tcu.diag.transport import RESPONSE_ID
 from tcu.node import TcuNode
@@ -275,24 +276,42 @@ def _diag_report(node: TcuNode, frames, diag_ids, replies) -> dict | None:
             "response_frames_replayed": len(replies)}
 
 
+def first_tick_index(frames, valve_id: int, by_id) -> int | None:
+    """Index of the first tick's TCU_ValveCmd in a realtime trace (None: no tick): the last
+    one before the first TCU_Debug or TCU_Status. The TCU sends its power-on command every
+    period until the plant's first PLANT_Speeds; a tick's review frames follow its command,
+    and frames from one sender reach the recorder in the order sent."""
+    review = {i for i, m in by_id.items() if m.name in (DEBUG, STATUS)}
+    last = None
+    for i, m in enumerate(frames):
+        if m.is_extended_id:
+            continue
+        if m.arbitration_id == valve_id:
+            last = i
+        elif m.arbitration_id in review:
+            return last
+    return None
+
+
 def _replay_realtime(frames, node: TcuNode, own, by_id, diag_ids=frozenset(), replies=None) -> ReplayResult:
     valve_id = next(i for i, m in by_id.items() if m.name == VALVE_CMD)
     t0 = float(frames[0].timestamp or 0.0)
     n = sum(1 for m in frames if m.arbitration_id == valve_id and not m.is_extended_id)
     rec, rep = Steps.empty(max(n, 1)), Steps.empty(max(n, 1))
     times = np.full(max(n, 1), np.nan)
-    for f in node.power_on_frames():
-        rep.put(by_id, 0, f)
-    slot = -1  # slot of the last recorded TCU_ValveCmd; 0 = the power-on command
+    first_tick = first_tick_index(frames, valve_id, by_id)
+    slot = -1  # slot of the last recorded TCU_ValveCmd; the power-on commands come first
     started, t_first = False, None
     pending: list[can.Message] = []
-    for msg in frames:
+    for i, msg in enumerate(frames):
         ts = float(msg.timestamp or 0.0) - t0
         if not msg.is_extended_id and msg.arbitration_id == valve_id:
             slot += 1
             times[slot] = ts
             rec.put(by_id, slot, msg)
-            if slot == 0 or not started:
+            if first_tick is None or i < first_tick or not started:
+                for f in node.power_on_frames():  # sent every period while waiting for the plant
+                    rep.put(by_id, slot, f)
                 continue
             # a tick of tcu.runner.TcuProcess.run_realtime: the frames since the last tick
             # (the process takes them as they arrive, between ticks; judged here at the
