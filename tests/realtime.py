@@ -17,8 +17,8 @@ neither its CPU time nor a sleep it asked for), so a try that missed is judged o
   tick longer than DISTURBED_PAUSE_US); what it saw is recorded with the try.
 
 Overruns the time off the CPU explains (``overruns_off_cpu``: had the loop run, the tick
-would have ended before the deadline) are not the loop's own and do not count against
-OVERRUN_BUDGET. Every try is recorded on the test (``user_properties``: what missed and
+would have ended before the deadline; and the few right after, on the work the pause left
+behind, dbc/node/loop.py) are not the loop's own and do not count against OVERRUN_BUDGET. Every try is recorded on the test (``user_properties``: what missed and
 what the host did, try by try) and the session ends with a table of them
 (tests/conftest.py), so a green suite still says how many runs missed on the way.
 """

@@ -101,6 +101,22 @@ def test_overruns_split_by_time_off_the_cpu(monkeypatch):
     s = st.summary(0.001)
     assert (s["overruns"], s["overruns_off_cpu"]) == (st.overruns, 2)
     assert s["off_cpu"]["ticks_over_span"] == len(s["off_cpu"]["spans"]) == 2
+    # the work a pause leaves behind (frames queued meanwhile): the overruns right after a
+    # 2.5 ms pause's are its own too, for 3 + 1 ticks at most; a tick on time ends that
+    for _ in range(3):
+        tick(work_us=100)
+    n, off = st.overruns, st.overruns_off_cpu
+    tick(work_us=100, pause_us=2500)
+    tick(work_us=1050)
+    tick(work_us=1050)
+    assert (st.overruns - n, st.overruns_off_cpu - off) == (3, 3)
+    for _ in range(6):  # a loop whose own work runs over every period: no pause explains that
+        tick(work_us=1050)
+    assert (st.overruns - n, st.overruns_off_cpu - off) == (9, 5)
+    tick(work_us=100)
+    tick(work_us=100)
+    tick(work_us=1300)  # after a tick on time: its own again
+    assert (st.overruns - n, st.overruns_off_cpu - off) == (10, 5)
     assert s["off_cpu"]["max_us"] >= 1500 and "off CPU 2" in format_stats("tcu", s)
 
 

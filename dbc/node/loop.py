@@ -29,6 +29,11 @@ can be laid beside the pauses that caused it. The whole process's CPU time is us
 thread's, so a wait for the GIL while our own helper thread runs stays ours. A sleep is
 credited for at most what it asked: a timer that wakes the loop late counts as time off the
 CPU, but only the part of the wait's loss that made the tick late can explain an overrun.
+A pause also leaves work behind: the frames that queued while the loop was off its CPU, and
+the review frames its late tick had no idle time for, fall into the next ticks, which may
+overrun on their own CPU time (seen after the host's 2-3 ms pauses: 2-4 ticks in a row at
+1.1-1.3 ms). So the overruns that directly follow an explained one are the pause's too, for
+at most as many ticks as the pause was long in periods, plus one; a tick on time ends that.
 """
 from __future__ import annotations
 
@@ -152,6 +157,7 @@ class RtLoop:
         self._off_late_ns = 0  # the part of this tick's lateness spent off the CPU
         self._off_wait_ns = 0  # time off the CPU in the wait before this tick
         self._carry_ns = 0  # an overrun explained off CPU makes the next tick late: that part
+        self._backlog_ticks = 0  # overruns in a row still explained by the last pause (module doc)
 
     def start(self, t0_ns: int | None = None) -> None:
         self.t0_ns = time.monotonic_ns() if t0_ns is None else t0_ns
@@ -230,12 +236,20 @@ class RtLoop:
         off_work = max(0, (end - self.tick_start_ns) - work_cpu - self.voluntary_ns)
         over = end - (self.t0_ns + (self.k + 1) * self.period_ns)
         self._carry_ns = 0
+        off = self._off_wait_ns + off_work
         if over > 0:
             st.overruns += 1
             if off_work + self._off_late_ns >= over:  # had the loop run, it would have made it
                 st.overruns_off_cpu += 1
                 self._carry_ns = over
-        off = self._off_wait_ns + off_work
+                self._backlog_ticks = max(self._backlog_ticks - 1, -(-off // self.period_ns) + 1)
+            elif self._backlog_ticks > 0:  # the work the pause left behind
+                st.overruns_off_cpu += 1
+                self._backlog_ticks -= 1
+            else:
+                self._backlog_ticks = 0
+        else:
+            self._backlog_ticks = 0
         st.off_cpu_ns += off
         if off > st.off_cpu_max_ns:
             st.off_cpu_max_ns = off
