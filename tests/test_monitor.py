@@ -240,14 +240,16 @@ def timing(s: dict) -> dict:
 
 def monitor_misses(before: dict, with_: dict, after: dict) -> list[str]:
     """What keeps the run with the monitor from the bar, against the runs without it just
-    before and after (alternated: the machine's state drifts from minute to minute)."""
+    before and after (alternated: the machine's state drifts from minute to minute). The
+    runs without it are the yardstick, not under test: their own overruns (the loop's, judged
+    in tests/test_hil_run.py) are not the monitor's, and a try is not missed for them."""
     why = []
     for s, label in ((before, "before"), (with_, "with the monitor"), (after, "after")):
         if "_failed" in s:
             return [f"run {label} failed: {s['_failed']}"]
-        if s["_returncode"] != 0:
-            why.append(f"run {label}: shift not completed ({s.get('end_reason')})")
-        why += [(Disturbance if isinstance(w, Disturbance) else str)(f"{label}: {w}") for w in loop_misses(s)]
+    if with_["_returncode"] != 0:
+        why.append(f"run with the monitor: shift not completed ({with_.get('end_reason')})")
+    why += [(Disturbance if isinstance(w, Disturbance) else str)(f"with the monitor: {w}") for w in loop_misses(with_)]
     a, b, c = timing(before), timing(with_), timing(after)
     for k in ("tcu_p99_us", "plant_p99_us"):
         if b[k] > max(a[k], c[k]) + P99_MARGIN_US:
