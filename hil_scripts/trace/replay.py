@@ -14,9 +14,9 @@ the very MACs the process made (fd-secoc: byte-identical TCU_ValveCmd frames, MA
   controller it ran with gives identical TCU_ValveCmd/TCU_Debug/TCU_Status payloads.
 * ``realtime`` (wall-clock timestamps): the process's tick times are not on the bus; the
   TCU_ValveCmd frames before the first tick's (the last before the first TCU_Debug) are
-  the power-on commands, each later one marks a tick, the plant frames recorded before it are the ones
-  received at that tick, now = the command's timestamp, k from its time since the first
-  tick. An approximation (the recorder's receive order is not the TCU's).
+  the power-on commands, each later one marks a tick, the plant frames recorded before it
+  are the ones received at that tick, now = the command's timestamp, k from its time since
+  the first tick. An approximation (the recorder's receive order is not the TCU's).
 
 Diagnostic requests in the trace go to the node's UDS server as in the process, after each
 step, so a calibration written over UDS takes effect in the replay where it did in the run.
