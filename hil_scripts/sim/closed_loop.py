@@ -37,7 +37,8 @@ from tcu.phases import ControllerKind
 from hil_scripts.results.record import COLUMNS, RunRecord
 
 # the cores (and the frame period) the driver compiles in: numba checks only this file
-drop_stale(__file__, [*tcore.CACHE_SOURCES, tcore.__file__, pcore.__file__, dbc.messages.__file__, str(dbc.DBC_PATH)])
+drop_stale(__file__, [*tcore.CACHE_SOURCES, tcore.__file__, *pcore.CACHE_SOURCES, pcore.__file__,
+                      dbc.messages.__file__, str(dbc.DBC_PATH)])
 
 POWERTRAIN_PERIOD_SAMPLES = period_ticks(POWERTRAIN)  # its signals are held between frames
 RECORD_COLUMNS = COLUMNS + ("loop_gain_scale",)
