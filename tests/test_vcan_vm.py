@@ -200,11 +200,25 @@ FAST_SCENARIO = {"vehicle.mass_kg": 500.0, "integration.substeps": 2, "driver.la
 FAST_UPSHIFT = ("upshift_speed_kmh = [15.0, 18.0, 28.0, 40.0, 42.0]", "upshift_speed_kmh = [8.0, 9.0, 12.0, 15.0, 16.0]")
 
 
+# the downshift line below the fast upshift line by the schedule's hysteresis (4 km/h) and more
+FAST_DOWNSHIFT = ("downshift_speed_kmh = [8.0, 11.0, 18.0, 28.0, 30.0]",
+                  "downshift_speed_kmh = [2.0, 3.0, 5.0, 8.0, 9.0]")
+
+
 def _fast_calibration(path: Path) -> Path:
+    """The shipped calibration with the fast upshift line, and beside it (``fast_schedule``)
+    the shipped shift schedule with a downshift line that fits it: pass both to the TCU."""
     text = (ROOT / "tcu" / "calibration" / "default.toml").read_text()
     assert FAST_UPSHIFT[0] in text, "the shipped shift map changed: update FAST_UPSHIFT"
     path.write_text(text.replace(*FAST_UPSHIFT))
+    sched = (ROOT / "tcu" / "calibration" / "shift_schedule.toml").read_text()
+    assert FAST_DOWNSHIFT[0] in sched, "the shipped downshift line changed: update FAST_DOWNSHIFT"
+    fast_schedule(path).write_text(sched.replace(*FAST_DOWNSHIFT))
     return path
+
+
+def fast_schedule(cal: Path) -> Path:
+    return cal.with_name(cal.stem + "_schedule.toml")
 
 
 def _fast_scenario(path: Path) -> Path:
@@ -237,7 +251,7 @@ def test_tcu_hil_run_on_vcan0_in_guest_candump_equals_trace(vm_ready, tmp_path):
     key = write_key(tmp_path / "secoc.key", new_key())
     script = guest_run_script(
         tmp_path / "guest.sh",
-        f"--scenario {scen} --calibration {cal} --after-shift 0.05 "
+        f"--scenario {scen} --calibration {cal} --shift-schedule {fast_schedule(cal)} --after-shift 0.05 "
         f"--fault stop:PLANT_Speeds@0.1s+30ms --diag {diag} --bus-profile fd-secoc --secoc-key {key}",
         before='candump -L vcan0 > "$R/candump.log" &\nCD=$!\nsleep 0.5',
         after='sleep 0.5\nkill $CD\nlog2asc -I "$R/candump.log" -O "$R/candump.asc" vcan0')
@@ -371,7 +385,8 @@ def test_xcp_on_vcan0_in_guest_pyxcp_over_socketcan(vm_ready, tmp_path):
     # the list runs to 0.15 s after the shift (~2.05 s); the A2L's fetch and the reference page
     # after it take ~0.7 s of the TCU's clock (on the host too): the run goes on 2 s
     xcp.write_text(script(SIGNALS, stop_s=2.2))
-    guest = guest_run_script(tmp_path / "guest.sh", f"--scenario {scen} --calibration {cal} --after-shift 2 "
+    guest = guest_run_script(tmp_path / "guest.sh", f"--scenario {scen} --calibration {cal} "
+                             f"--shift-schedule {fast_schedule(cal)} --after-shift 2 "
                              f"--bus-profile classic-1m --xcp {xcp}")
     proc, times = _run_vm(["--results", str(res), "--", "bash", str(guest)], cwd=ROOT, timeout=1500)
     out = res / "run"
