@@ -15,10 +15,10 @@ in ``--nvm``. XCP (tcu.xcp, docs/xcp.md): commands on 0x7F0 the same way, DTOs o
 
 At start the TCU compiles (or loads from its cache) the logic, then, once the ``--go-file``
 exists, sends the power-on TCU_ValveCmd (brake A held, clutch B empty): once in lockstep,
-every period in realtime until the plant's first PLANT_Speeds; the plant starts stepping when the
-first arrives. The run ends after the shift (``--after-shift`` s in 2nd gear),
-at ``--max-duration``, or on SIGINT/SIGTERM; the per-step log (npz) and statistics (json)
-are written on every exit path.
+every period in realtime until the plant's first PLANT_Speeds; the plant starts stepping
+when the first arrives. The run ends after the shift (``--after-shift`` s in 2nd gear), at
+``--max-duration``, or on SIGINT/SIGTERM; the per-step log (npz) and statistics (json) are
+written on every exit path.
 """
 from __future__ import annotations
 
@@ -160,7 +160,7 @@ class TcuProcess:
                                    "(is the plant running on this bus?)")
             if now >= next_cmd:
                 self.send(self.node.power_on_frames())
-                next_cmd += SAMPLE_S * max(1, int((now - next_cmd) / SAMPLE_S) + 1)
+                next_cmd += SAMPLE_S * (int((now - next_cmd) / SAMPLE_S) + 1)  # a lost period: skipped
                 continue
             frame = self.bus.recv(min(left, next_cmd - now))
             if frame is not None and self.node.receive(frame, time.monotonic()) == "PLANT_Speeds":

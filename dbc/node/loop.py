@@ -246,8 +246,6 @@ class RtLoop:
             elif self._backlog_ticks > 0:  # the work the pause left behind
                 st.overruns_off_cpu += 1
                 self._backlog_ticks -= 1
-            else:
-                self._backlog_ticks = 0
         else:
             self._backlog_ticks = 0
         st.off_cpu_ns += off
