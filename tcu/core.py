@@ -42,7 +42,7 @@ from .shift_schedule import ShiftSchedule
 from .core_layout import (ABORT_RAMP, ABORT_RETURN, CONST_DTYPE, FAULT, FILL, I, IDLE, INERTIA,  # noqa: F401
                           INPUT_FIELDS, LOCKUP, N_TABLES, NO_SHIFT, O, OFB_INT, OUTPUT_FIELDS, POWER_OFF_UP,
                           POWER_ON_UP, SF, STATE_DTYPE, T_DOWN, T_KF, T_MU, T_TR, T_UP, TORQUE, TcuArrays,
-                          _tables, constants, default_schedule)
+                          _tables, constants, default_schedule, table_rows)
 
 # the modules step() compiles in (numba checks only this file against its cache)
 CACHE_SOURCES = [m.__file__ for m in (core_layout, observer, phases, reference, shift_schedule, slip_controller)]
@@ -64,12 +64,10 @@ def build(cals: Sequence[Calibration], kinds: Sequence[ControllerKind],
     for i, d in enumerate(consts):
         for name in CONST_DTYPE.names:
             c[name][i] = d[name]
-    tabs = [_tables(cal, sc) for cal, sc in zip(cals, schedules)]
-    L = max(len(x) for t in tabs for x, _ in t)
+    L = max(len(x) for cal, sc in zip(cals, schedules) for x, _ in _tables(cal, sc))
     tx, ty, tn = np.zeros((n, N_TABLES, L)), np.zeros((n, N_TABLES, L)), np.zeros((n, N_TABLES), np.int64)
-    for i, t in enumerate(tabs):
-        for j, (x, y) in enumerate(t):
-            tx[i, j, :len(x)], ty[i, j, :len(y)], tn[i, j] = x, y, len(x)
+    for i, (cal, sc) in enumerate(zip(cals, schedules)):
+        tx[i], ty[i], tn[i] = table_rows(cal, sc, L)
     uh = np.zeros((n, max(d["delay"] for d in consts) + 1))
     sh = np.zeros((n, max(d["window"] for d in consts) + 1))
     arrays = TcuArrays(c, np.zeros(n, STATE_DTYPE), tx, ty, tn, uh, sh)

@@ -153,3 +153,14 @@ def _tables(cal: Calibration, schedule: ShiftSchedule) -> list[tuple[tuple[float
     return [(cal.clutch_b.mu_slip_rad_s, cal.clutch_b.mu), (tc.speed_ratio, tc.k_factor_rad_s_per_sqrt_nm),
             (tc.torque_ratio_sr, tc.torque_ratio), (cal.shift.upshift_throttle_pct, cal.shift.upshift_speed_kmh),
             (schedule.downshift_pedal_pct, schedule.downshift_speed_kmh)]
+
+
+def table_rows(cal: Calibration, schedule: ShiftSchedule, length: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One variant's lookup tables as the compiled logic reads them: breakpoints and values
+    (N_TABLES, ``length``; zeros past each table's end) and the tables' lengths."""
+    tx, ty, tn = np.zeros((N_TABLES, length)), np.zeros((N_TABLES, length)), np.zeros(N_TABLES, np.int64)
+    for j, (x, y) in enumerate(_tables(cal, schedule)):
+        if len(x) > length:
+            raise ValueError(f"tcu: table {j} has {len(x)} breakpoints, the logic's arrays hold {length}")
+        tx[j, :len(x)], ty[j, :len(y)], tn[j] = x, y, len(x)
+    return tx, ty, tn

@@ -24,6 +24,7 @@ End of the run: ``after_shift_s`` after the shift completed (2nd gear, IDLE), or
 from __future__ import annotations
 
 from collections import Counter, deque
+from typing import NamedTuple
 
 import can
 import numpy as np
@@ -64,6 +65,14 @@ COL = {c: j for j, c in enumerate(LOG_COLUMNS)}
 # lockstep: diagnostic work items after each step (a frame sent, a request answered, ...)
 DIAG_ITEMS_PER_STEP = 16
 _IDLE = int(ShiftPhase.IDLE)
+
+
+class PreparedCalibration(NamedTuple):
+    """A calibration as the compiled logic reads it (TcuNode.prepare_calibration)."""
+    constants: np.ndarray  # (1,) the constants record
+    tx: np.ndarray  # (N_TABLES, L) breakpoints
+    ty: np.ndarray  # (N_TABLES, L) values
+    tn: np.ndarray  # (N_TABLES,) lengths
 
 
 class TcuNode:
@@ -218,18 +227,25 @@ class TcuNode:
         if debug and lockstep:
             yield io.debug_frame(o)
 
-    def prepare_calibration(self, cal: Calibration) -> np.ndarray:
-        """The compiled logic's constants for ``cal`` (one record): computed outside the tick."""
-        row = np.zeros(1, self.logic.arrays.c.dtype)
+    def prepare_calibration(self, cal: Calibration) -> PreparedCalibration:
+        """What the compiled logic reads of ``cal``: its constants (one record) and its lookup
+        tables (the clutch's friction, the converter's, the shift lines), computed outside
+        the tick."""
+        a = self.logic.arrays
+        row = np.zeros(1, a.c.dtype)
         consts = core.constants(cal, self.kind, self.schedule)
         for name in row.dtype.names:
             row[name][0] = consts[name]
-        return row
+        return PreparedCalibration(row, *core.table_rows(cal, self.schedule, a.tx.shape[-1]))
 
-    def set_calibration(self, cal: Calibration, row: np.ndarray | None = None, source: str = "diagnostics") -> None:
-        """Use ``cal`` from the next step (its constants ``row`` from prepare_calibration, or
-        computed here). The diagnostics call this between shifts only."""
-        self.logic.arrays.c[0] = (row if row is not None else self.prepare_calibration(cal))[0]
+    def set_calibration(self, cal: Calibration, prepared: PreparedCalibration | None = None,
+                        source: str = "diagnostics") -> None:
+        """Use ``cal`` from the next step (``prepared`` by prepare_calibration, or here): its
+        constants and its tables, so that a curve written over XCP reaches the logic too. The
+        diagnostics call this between shifts only."""
+        p = prepared if prepared is not None else self.prepare_calibration(cal)
+        a = self.logic.arrays
+        a.c[0], a.tx[0], a.ty[0], a.tn[0] = p.constants[0], p.tx, p.ty, p.tn
         self.cal = cal
         self.calibration_changes.append({"at_step": self.k_next, "source": source})
 

@@ -16,6 +16,7 @@ import pytest
 from dbc.profiles import get_profile
 from hil_scripts.xcp.master import read_entry, write_entry
 from hil_scripts.xcp.session import DaqCollector, Session, XcpRefused, _call
+from tcu import core
 from tcu.calibration import load_calibration
 from tcu.xcp import a2l_for
 from tcu.xcp.memory_map import CAL_BASE, FILE_BASE, MEAS_BASE
@@ -97,6 +98,13 @@ def test_writes_are_checked_and_applied_between_shifts(rig):
     assert rig.node.cal.clutch_b.mu[0] == CAL.clutch_b.mu[0]  # exactly: not re-read from float32
     assert rig.node.cal.replace(slip_controller={"kappa1_per_s": CAL.slip_controller.kappa1_per_s},
                                 clutch_b={"mu": list(CAL.clutch_b.mu)}) == CAL
+    # ... and what the compiled logic reads: the constant, and the curve as its lookup table
+    # (the tables once stayed at the power-on calibration's: a written curve did nothing)
+    a = rig.node.logic.arrays
+    assert a.c[0]["k1"] == 5.0
+    assert tuple(a.ty[0, core.T_MU, :a.tn[0, core.T_MU]]) == (0.11, 0.117, 0.125, 0.131, 0.136, 0.14)
+    slip = CAL.clutch_b.mu_slip_rad_s
+    assert core.lookup(a.tx, a.ty, a.tn, 0, core.T_MU, 0.5 * (slip[2] + slip[3])) == pytest.approx(0.128)
 
 
 def test_reference_page_undoes_and_checksum(rig):

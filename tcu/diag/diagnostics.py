@@ -82,9 +82,9 @@ class Diagnostics:
             out[_O.valve_a_current_a], out[_O.valve_b_current_a] = ov
         if self._prepared is not None and self.live.phase_idle and self._prepared_for == srv.cal_values:
             srv.take_calibration(t_s)
-            cal, row = self._prepared
+            cal, prepared = self._prepared
             self._prepared = None
-            self.node.set_calibration(cal, row)  # a record copy: the calibration was built in idle time
+            self.node.set_calibration(cal, prepared)  # copies: its constants and tables were built in idle time
 
     # --- idle time ----------------------------------------------------------------------
     def work(self, send, now_s: float) -> int:
