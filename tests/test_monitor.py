@@ -71,6 +71,26 @@ def test_decimator_rows_and_cursor():
     assert d.since(cur2)[2] and d.since(cur2)[0]["t_s"] == []
 
 
+def test_decimator_shows_a_gap_not_a_stale_value():
+    """A column with a maximum age: once its message's frames stop coming (or the monitor
+    lost them), its rows are NaN, not the last value drawn on as if current; the next frame
+    brings it back. A column without one keeps its last value."""
+    d = Decimator(["speed", "gear"], bucket_s=0.01, window_s=1.0, max_age_s={"speed": 0.015})
+    for k in range(50):  # 1 ms frames; the speed's stop from 10 to 34 ms
+        t = k * 0.001
+        d.add(t, {"gear": 1.0, **({"speed": float(k)} if not 10 <= k < 35 else {})})
+    d.add(0.051, {"gear": 2.0})
+    cols = d.since(0)[0]
+    assert cols["t_s"] == pytest.approx([0.009, 0.019, 0.029, 0.039, 0.049])
+    # 10 ms old at 0.019: still its value; 20 ms old at 0.029: a gap; then back
+    assert cols["speed"][:2] == [9.0, 9.0] and math.isnan(cols["speed"][2]) and cols["speed"][3:] == [39.0, 49.0]
+    assert cols["gear"] == [1.0] * 5
+    d.restart()
+    d.add(0.001, {"gear": 1.0})
+    d.add(0.011, {"gear": 1.0})
+    assert math.isnan(d.since(0)[0]["speed"][-1])  # nothing seen since the restart
+
+
 def check_rows_against_trace(cols: dict, frames: list[can.Message], db, min_rows: int) -> int:
     """Each (time, value) of the page is a value the trace's message carried within one frame
     period of that time (the traces' virtual time is SimTime + 1 µs a frame). Returns the

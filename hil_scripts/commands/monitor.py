@@ -56,7 +56,7 @@ def run(args) -> int:
     key = node_secoc_key(args) if args.secoc_key is not None else None  # without: E2E only, as a review
     sock = socket.socket(fileno=args.listen_fd) if args.listen_fd is not None else bind(f"{args.address}:{args.port}")
     bus, desc = open_bus(args, profile=profile)
-    enlarge_receive_buffer(bus)
+    enlarge_receive_buffer(bus, 32 << 20)  # as the recorder's: a lockstep run outpaces a starved monitor
     view = BusView(profile, secoc_key=key, window_s=args.window)
     state = MonitorState(view, desc, allow_uds=args.allow_uds, bus_options=args)
 

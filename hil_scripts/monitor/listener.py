@@ -45,6 +45,9 @@ FLAG_PREFIXES = ("Fault_", "ShiftInhibit", "ValveSaturated", "LoopOverruns", "Va
                  "CommandSecOCFailed")
 # The run's time went back by more than this: another run started on the bus
 RESTART_S = 0.5
+# A signal's value is shown for this many of its message's periods after its frame; later, a
+# gap: the message stopped, or the monitor lost frames (a starved monitor beside a lockstep run)
+MAX_AGE_PERIODS = 1.5
 
 
 class BusView(can.Listener):
@@ -67,9 +70,12 @@ class BusView(can.Listener):
         self.flag_names = {m: [s.name for s in db.get_message_by_name(m).signals if s.name.startswith(FLAG_PREFIXES)]
                            for m in FLAG_MESSAGES}
         self.flags = {s: {"value": None, "frames_set": 0} for ss in self.flag_names.values() for s in ss}
-        self.buffer = Decimator(self.columns, bucket_s, window_s)
         self.names = {m.frame_id: m.name for m in db.messages}
         self.periods_ms = {m.name: m.cycle_time for m in db.messages}
+        # a value is current for its message's period and a half; then a gap (buffer doc)
+        self.buffer = Decimator(self.columns, bucket_s, window_s,
+                                {s: MAX_AGE_PERIODS * self.periods_ms[m] / 1000.0
+                                 for m, ss in self.wanted.items() if self.periods_ms.get(m) for s in ss})
         self.bus_time_s = {m.frame_id: self._bus_time(m.length, m.is_fd) for m in db.messages}
         self.frames: Counter[int] = Counter()
         self.bus_s: Counter[int] = Counter()  # seconds of bus time per ID
