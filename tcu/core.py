@@ -42,7 +42,7 @@ from .shift_schedule import ShiftSchedule
 from .core_layout import (ABORT_RAMP, ABORT_RETURN, CONST_DTYPE, FAULT, FILL, I, IDLE, INERTIA,  # noqa: F401
                           INPUT_FIELDS, LOCKUP, N_TABLES, NO_SHIFT, O, OFB_INT, OUTPUT_FIELDS, POWER_OFF_UP,
                           POWER_ON_UP, SF, STATE_DTYPE, T_DOWN, T_KF, T_MU, T_TR, T_UP, TORQUE, TcuArrays,
-                          _tables, constants, default_schedule, table_rows)
+                          _tables, constants, constants_records, default_schedule, table_rows)
 
 # the modules step() compiles in (numba checks only this file against its cache)
 CACHE_SOURCES = [m.__file__ for m in (core_layout, observer, phases, reference, shift_schedule, slip_controller)]
@@ -60,10 +60,7 @@ def build(cals: Sequence[Calibration], kinds: Sequence[ControllerKind],
     if n != len(schedules):
         raise ValueError(f"tcu: {n} calibrations but {len(schedules)} shift schedules")
     consts = [constants(c, k, sc) for c, k, sc in zip(cals, kinds, schedules)]
-    c = np.zeros(n, CONST_DTYPE)
-    for i, d in enumerate(consts):
-        for name in CONST_DTYPE.names:
-            c[name][i] = d[name]
+    c = constants_records(consts)
     L = max(len(x) for cal, sc in zip(cals, schedules) for x, _ in _tables(cal, sc))
     tx, ty, tn = np.zeros((n, N_TABLES, L)), np.zeros((n, N_TABLES, L)), np.zeros((n, N_TABLES), np.int64)
     for i, (cal, sc) in enumerate(zip(cals, schedules)):

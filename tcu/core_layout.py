@@ -148,6 +148,15 @@ def constants(cal: Calibration, kind: ControllerKind, schedule: ShiftSchedule | 
     )
 
 
+def constants_records(consts: list[dict]) -> np.ndarray:
+    """The constants records (CONST_DTYPE) of variants given as ``constants`` dicts."""
+    c = np.zeros(len(consts), CONST_DTYPE)
+    for i, d in enumerate(consts):
+        for name in CONST_DTYPE.names:
+            c[name][i] = d[name]
+    return c
+
+
 def _tables(cal: Calibration, schedule: ShiftSchedule) -> list[tuple[tuple[float, ...], tuple[float, ...]]]:
     tc = cal.torque_converter
     return [(cal.clutch_b.mu_slip_rad_s, cal.clutch_b.mu), (tc.speed_ratio, tc.k_factor_rad_s_per_sqrt_nm),

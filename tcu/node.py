@@ -231,12 +231,8 @@ class TcuNode:
         """What the compiled logic reads of ``cal``: its constants (one record) and its lookup
         tables (the clutch's friction, the converter's, the shift lines), computed outside
         the tick."""
-        a = self.logic.arrays
-        row = np.zeros(1, a.c.dtype)
-        consts = core.constants(cal, self.kind, self.schedule)
-        for name in row.dtype.names:
-            row[name][0] = consts[name]
-        return PreparedCalibration(row, *core.table_rows(cal, self.schedule, a.tx.shape[-1]))
+        row = core.constants_records([core.constants(cal, self.kind, self.schedule)])
+        return PreparedCalibration(row, *core.table_rows(cal, self.schedule, self.logic.arrays.tx.shape[-1]))
 
     def set_calibration(self, cal: Calibration, prepared: PreparedCalibration | None = None,
                         source: str = "diagnostics") -> None:
