@@ -227,27 +227,31 @@ class TcuNode:
         if debug and lockstep:
             yield io.debug_frame(o)
 
-    def prepare_calibration(self, cal: Calibration) -> PreparedCalibration:
-        """What the compiled logic reads of ``cal``: its constants (one record) and its lookup
-        tables (the clutch's friction, the converter's, the shift lines), computed outside
-        the tick."""
-        row = core.constants_records([core.constants(cal, self.kind, self.schedule)])
-        return PreparedCalibration(row, *core.table_rows(cal, self.schedule, self.logic.arrays.tx.shape[-1]))
+    def prepare_calibration(self, cal: Calibration, schedule: ShiftSchedule | None = None) -> PreparedCalibration:
+        """What the compiled logic reads of ``cal`` and a shift schedule (default: the one in
+        use): the constants (one record) and the lookup tables (the clutch's friction, the
+        converter's, the shift lines), computed outside the tick."""
+        schedule = schedule or self.schedule
+        row = core.constants_records([core.constants(cal, self.kind, schedule)])
+        return PreparedCalibration(row, *core.table_rows(cal, schedule, self.logic.arrays.tx.shape[-1]))
 
     def set_calibration(self, cal: Calibration, prepared: PreparedCalibration | None = None,
-                        source: str = "diagnostics") -> None:
-        """Use ``cal`` from the next step (``prepared`` by prepare_calibration, or here): its
-        constants and its tables, so that a curve written over XCP reaches the logic too. The
-        diagnostics call this between shifts only."""
-        p = prepared if prepared is not None else self.prepare_calibration(cal)
+                        source: str = "diagnostics", schedule: ShiftSchedule | None = None) -> None:
+        """Use ``cal`` (and ``schedule``, default: the one in use) from the next step
+        (``prepared`` by prepare_calibration from both, or here): the constants and the
+        tables, so that a curve written over XCP or a shift line written over UDS reaches the
+        logic too. The diagnostics call this between shifts only."""
+        schedule = schedule or self.schedule
+        p = prepared if prepared is not None else self.prepare_calibration(cal, schedule)
         a = self.logic.arrays
         a.c[0], a.tx[0], a.ty[0], a.tn[0] = p.constants[0], p.tx, p.ty, p.tn
-        self.cal = cal
+        self.cal, self.schedule = cal, schedule
         self.calibration_changes.append({"at_step": self.k_next, "source": source})
 
-    def power_on_logic(self, cal: Calibration) -> None:
-        """The logic as at power-on (a hard ECUReset): 1st gear, idle, the power-on calibration."""
-        self.set_calibration(cal)
+    def power_on_logic(self, cal: Calibration, schedule: ShiftSchedule | None = None) -> None:
+        """The logic as at power-on (a hard ECUReset): 1st gear, idle, the power-on calibration
+        (and shift schedule)."""
+        self.set_calibration(cal, schedule=schedule)
         a = self.logic.arrays
         core.power_on(a.c, a.s, a.uh, a.sh, 0)
 

@@ -78,7 +78,7 @@ class ShiftSchedule:
 
 
 # accepted ranges (a file outside them is an error naming the key)
-_BOUNDS = {"downshift_pedal_pct": (0.0, 100.0), "downshift_speed_kmh": (0.0, 300.0),
+BOUNDS = {"downshift_pedal_pct": (0.0, 100.0), "downshift_speed_kmh": (0.0, 300.0),
            "hysteresis_min_kmh": (0.0, 100.0), "min_time_in_gear_s": (0.0, 60.0), "hunting_window_s": (0.0, 60.0),
            "hunting_pedal_band_pct": (0.0, 100.0), "kickdown_pedal_pct": (0.0, 100.0),
            "kickdown_rate_pct_per_s": (1.0, 1e5), "kickdown_release_pct": (0.0, 100.0),
@@ -130,7 +130,7 @@ def check(sched: ShiftSchedule, source, calibration: Calibration | None = None) 
     """Ranges, the down line as a table (equal lengths, increasing pedal), and with a
     calibration the hysteresis against its up line; raises CalibrationError naming the key."""
     for f in dataclasses.fields(sched):
-        v, (lo, hi) = getattr(sched, f.name), _BOUNDS[f.name]
+        v, (lo, hi) = getattr(sched, f.name), BOUNDS[f.name]
         for x in (v if isinstance(v, tuple) else (v,)):
             if not (math.isfinite(x) and lo <= x <= hi):
                 raise _err(source, f"'{SECTION}.{f.name}' must be in [{lo:g}, {hi:g}], got {x!r}")

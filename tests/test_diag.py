@@ -154,6 +154,103 @@ def test_a_gain_written_mid_shift_waits_for_the_shift_to_end():
     assert rig.node.diag.server.writes[0]["applied_s"] > 3.3  # after lock-up
 
 
+# --- the shift schedule's tables and guards over UDS (docs/shift-schedule.md) ----------------
+UP_LINE_HIGH = (80.0, 85.0, 90.0, 100.0, 105.0)  # 2nd gear well below it: 2->1 wanted
+DOWN_LINE_HIGH = (60.0, 65.0, 70.0, 90.0, 95.0)  # 4 km/h or more below UP_LINE_HIGH
+
+
+def _write(rig, name, value):
+    from tcu.diag.dids import BY_NAME
+    d = BY_NAME[name]
+    return rig.request(b"\x2E" + d.did.to_bytes(2, "big") + d.encode(value))
+
+
+def _read(rig, name):
+    from tcu.diag.dids import BY_NAME
+    d = BY_NAME[name]
+    resp = rig.request(b"\x22" + d.did.to_bytes(2, "big"))
+    assert resp[:3] == b"\x62" + d.did.to_bytes(2, "big"), resp
+    return d.decode(resp[3:])
+
+
+def test_every_shift_schedule_field_and_the_up_line_have_a_did():
+    import dataclasses
+
+    from tcu.diag.dids import CAL_DIDS
+    from tcu.shift_schedule import ShiftSchedule
+    keys = {d.cal_key for d in CAL_DIDS}
+    assert {f"shift_schedule.{f.name}" for f in dataclasses.fields(ShiftSchedule)} <= keys
+    assert {"shift.upshift_throttle_pct", "shift.upshift_speed_kmh"} <= keys
+
+
+def test_shift_lines_read_and_write_checked_like_a_file(rig):
+    from tcu.shift_schedule import load_shift_schedule
+    shipped = load_shift_schedule()
+    assert _read(rig, "downshift_speed_kmh") == shipped.downshift_speed_kmh
+    assert _read(rig, "upshift_speed_kmh") == load_calibration().shift.upshift_speed_kmh
+    assert _read(rig, "min_time_in_gear_s") == shipped.min_time_in_gear_s
+    assert nrc(_write(rig, "downshift_speed_kmh", DOWN_LINE_HIGH)) == 0x7F  # default session
+    extended_unlocked(rig)
+    # the down line within 4 km/h of (here: above) the up line at 90 %: the schedule's hysteresis check
+    assert nrc(_write(rig, "downshift_speed_kmh", (8.0, 11.0, 18.0, 37.0, 30.0))) == 0x31
+    assert nrc(_write(rig, "downshift_pedal_pct", (0.0, 50.0, 20.0, 90.0, 100.0))) == 0x31  # not increasing
+    assert nrc(_write(rig, "upshift_speed_kmh", (15.0, 18.0, 28.0, 40.0, 301.0))) == 0x31  # out of range
+    assert nrc(_write(rig, "kickdown_pedal_pct", 101.0)) == 0x31
+    assert nrc(rig.request(b"\x2E\x02\x13" + struct.pack(">f", 20.0))) == 0x13  # one value for a table of 5
+    assert _read(rig, "downshift_speed_kmh") == shipped.downshift_speed_kmh  # nothing refused was kept
+    # in order: the up line first, so that the down line fits under it
+    assert nrc(_write(rig, "downshift_speed_kmh", DOWN_LINE_HIGH)) == 0x31
+    assert _write(rig, "upshift_speed_kmh", UP_LINE_HIGH) == b"\x6E\x02\x11"
+    assert _write(rig, "downshift_speed_kmh", DOWN_LINE_HIGH) == b"\x6E\x02\x13"
+    assert _read(rig, "downshift_speed_kmh") == DOWN_LINE_HIGH
+    assert _write(rig, "hunting_window_s", 1.5) == b"\x6E\x02\x22"
+
+
+def _gears_and_reasons(rig, until_s):
+    from tcu import core
+    out = []
+    while rig.k * 0.001 < until_s and rig.step():
+        o = rig.node.logic.out[0]
+        out.append((rig.k * 0.001, int(o[core.O.current_gear]), int(o[core.O.requested_gear]),
+                    int(o[core.O.shift_reason])))
+    return out
+
+
+def test_shift_lines_written_mid_shift_take_effect_at_the_next_shift_and_ask_for_1st():
+    from tcu import core
+    from tcu.phases import ShiftReason
+    rig = Rig(after_shift_s=-1, max_duration_s=8.0)
+    rig.run_until(2.95)  # in the 1->2 upshift's inertia phase
+    assert rig.node.logic.phase == ShiftPhase.INERTIA
+    extended_unlocked(rig)
+    for name, value in (("upshift_speed_kmh", UP_LINE_HIGH), ("downshift_speed_kmh", DOWN_LINE_HIGH),
+                        ("hunting_window_s", 1.5)):
+        assert _write(rig, name, value)[0] == 0x6E
+    old_down = rig.node.logic.arrays.ty[0, core.T_DOWN].copy()
+    applied_k = None
+    while applied_k is None and rig.step():
+        if not (rig.node.logic.arrays.ty[0, core.T_DOWN] == old_down).all():
+            applied_k = rig.k
+            assert rig.node.logic.phase == ShiftPhase.IDLE and rig.node.logic.out[0][core.O.current_gear] == 2
+    assert applied_k is not None and applied_k * 0.001 > 3.3  # after the lock-up, not within the shift
+    assert rig.node.schedule.downshift_speed_kmh == DOWN_LINE_HIGH
+    assert tuple(rig.node.logic.arrays.ty[0, core.T_UP, :5]) == UP_LINE_HIGH
+    shift_end_s = applied_k * 0.001
+    rows = _gears_and_reasons(rig, 7.0)
+    asked = [t for t, gear, req, why in rows if req == 1 and why == ShiftReason.DOWN_LINE]
+    min_time = [t for t, gear, req, why in rows if why == ShiftReason.HELD_MIN_TIME]
+    hunting = [t for t, gear, req, why in rows if why == ShiftReason.HELD_HUNTING]
+    # 2nd at ~45 km/h, below the new down line at 90 % pedal (90 km/h): 2->1 wanted at once, held
+    # for the minimum time in gear (1 s), then as hunting (the opposite of the last shift, pedal
+    # steady) up to the written 1.5 s window; to the step (1 ms)
+    assert min_time and min_time[0] - shift_end_s < 0.002 and abs(min_time[-1] - shift_end_s - 1.0) < 0.002
+    assert hunting and abs(hunting[-1] - shift_end_s - 1.5) < 0.002, (shift_end_s, hunting[-1:])
+    assert asked and abs(asked[0] - shift_end_s - 1.5) < 0.002, (shift_end_s, asked[:1])
+    # the same run without the writes: 2nd is kept (the shipped down line is far below)
+    default = Rig(after_shift_s=-1, max_duration_s=8.0)
+    assert {req for t, gear, req, why in _gears_and_reasons(default, 7.0) if t > 3.5} == {2}
+
+
 def test_nrcs_for_what_the_tcu_does_not_do(rig):
     assert nrc(rig.request(b"\x23\x00")) == 0x11  # ReadMemoryByAddress: not supported
     assert nrc(rig.request(b"\x10\x05")) == 0x12

@@ -64,8 +64,19 @@ def _cat(*parts):
 _did = _mostly(st.sampled_from(sorted(U.DIDS)), st.integers(0, 0xFFFF)).map(lambda d: d.to_bytes(2, "big"))
 _f32 = st.one_of(st.floats(width=32), st.floats(-60000, 10000, width=32),
                  st.sampled_from([1.135, 454.0, 0.0306, -80.35, -53780.0, float("nan"), float("-inf")]))
-_in_range_write = st.sampled_from(U.CAL_DIDS).flatmap(lambda d: st.floats(  # rounded to float32 when packed
-    U.DIDS[d].lo, U.DIDS[d].hi).map(lambda v: d.to_bytes(2, "big") + struct.pack(">f", v)))
+def _in_range_values(d: int):
+    """Values inside the write range (rounded to float32 when packed); a table's often in
+    increasing order (breakpoints must be)."""
+    spec = U.DIDS[d]
+    v = st.floats(spec.lo, spec.hi)
+    if spec.count == 1:
+        return v.map(lambda x: struct.pack(">f", x))
+    vs = st.lists(v, min_size=spec.count, max_size=spec.count)
+    return st.one_of(vs, vs.map(sorted)).map(lambda xs: struct.pack(f">{spec.count}f", *xs))
+
+
+_in_range_write = st.sampled_from(U.CAL_DIDS).flatmap(lambda d: _in_range_values(d).map(
+    lambda raw: d.to_bytes(2, "big") + raw))
 _any_write = st.tuples(_did, st.one_of(_f32.map(lambda v: struct.pack(">f", v)), st.binary(max_size=6))).map(
     b"".join)
 _dtc = _mostly(st.sampled_from(sorted(U.DTCS)), st.integers(0, 0xFFFFFF)).map(lambda n: n.to_bytes(3, "big"))
@@ -170,6 +181,7 @@ def fresh_rig(params=NOMINAL, start_s=0.05) -> Rig:
     rig = Rig(params=params, max_duration_s=60.0)
     rig.run_until(start_s)
     rig.constants_at_start = rig.node.logic.arrays.c.copy()
+    rig.tables_at_start = (rig.node.logic.arrays.tx.copy(), rig.node.logic.arrays.ty.copy())
     return rig
 
 
@@ -187,10 +199,13 @@ def _check_node_after(rig: Rig, oracle: UdsOracle) -> None:
     for name, value in srv.cal_values.items():  # the documented write ranges, as printed
         spec = next(d for d in U.DIDS.values() if d.name == name)
         tol = U.RANGE_PRINT_RTOL
-        assert spec.lo - abs(spec.lo) * tol <= value <= spec.hi + abs(spec.hi) * tol, (name, value)
+        for v in (value if spec.count > 1 else (value,)):
+            assert spec.lo - abs(spec.lo) * tol <= v <= spec.hi + abs(spec.hi) * tol, (name, value)
     if not oracle.wrote:  # no accepted write: the RAM calibration is the file's, and the logic's
         assert srv.cal_values == srv.base_cal_values
         assert (rig.node.logic.arrays.c == rig.constants_at_start).all()
+        assert all((a == b).all() for a, b in zip((rig.node.logic.arrays.tx, rig.node.logic.arrays.ty),
+                                                  rig.tables_at_start))
     for _ in range(20):  # a written calibration is taken at IDLE: the logic must run with it
         assert rig.step()
 
@@ -230,7 +245,8 @@ def test_unlocked_writes_read_back_and_leave_a_calibration_the_logic_runs(action
     (state,) = oracle.states
     for did, raw in zip(U.CAL_DIDS, state.cal):  # what the oracle saw accepted or read is in the server's RAM
         if raw is not None:
-            assert struct.pack(">f", rig.node.diag.server.cal_values[U.DIDS[did].name]) == raw, hex(did)
+            spec, value = U.DIDS[did], rig.node.diag.server.cal_values[U.DIDS[did].name]
+            assert struct.pack(f">{spec.count}f", *(value if spec.count > 1 else (value,))) == raw, hex(did)
 
 
 # --- the oracle can fail -------------------------------------------------------------------

@@ -180,6 +180,8 @@ LOCKSTEP_SCRIPT = """\
 wait 0.3
 write kappa1 10
 read kappa1
+write downshift_speed_kmh 9,12,19,29,31
+read downshift_speed_kmh
 """
 
 
@@ -200,6 +202,7 @@ def test_lockstep_run_with_a_written_gain_replays_identically(tmp_path):
     s = hil_run(out, mode="lockstep", scenario=str(scen), extra=("--diag", str(script)))
     r = by_line(s)
     assert r[2]["ok"] and r[3]["values"]["kappa1"] == 10.0, r
+    assert r[4]["ok"] and r[5]["values"]["downshift_speed_kmh"] == [9.0, 12.0, 19.0, 29.0, 31.0], r
     cal_new = load_calibration().replace(slip_controller={"kappa1_per_s": 10.0})
     ref = summarize(simulate(load_scenario(scen), cal_new, "ofb-int"))
     assert s["max_abs_slip_error_rad_s"] == pytest.approx(ref["max_abs_slip_error_rad_s"], abs=0.05)
@@ -211,7 +214,8 @@ def test_lockstep_run_with_a_written_gain_replays_identically(tmp_path):
     assert res["identical"], res["first_divergence_by_signal_s"]
     assert res["valve_cmd_frames_identical"] == res["valve_cmd_frames_compared"] > 3000
     d = res["diagnostics"]
-    assert [w["name"] for w in d["calibration_writes"]] == ["kappa1"] and d["calibration_writes"][0]["applied_s"]
+    assert [w["name"] for w in d["calibration_writes"]] == ["kappa1", "downshift_speed_kmh"]
+    assert all(w["applied_s"] for w in d["calibration_writes"])
 
 
 def test_a_late_answer_to_an_earlier_request_does_not_end_the_script():

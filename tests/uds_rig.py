@@ -26,7 +26,8 @@ T = SAMPLE_S
 
 class Rig:
     def __init__(self, scenario="nominal", controller="ofb-int", *, cal=None, nvm=None, launch_delay_s=None,
-                 diagnostics=True, padding=None, seed=1, params=None, max_duration_s=12.0, driver=False):
+                 diagnostics=True, padding=None, seed=1, params=None, max_duration_s=12.0, driver=False,
+                 after_shift_s=0.3):
         params = params or load_scenario(scenario)
         if launch_delay_s is not None:
             params = dataclasses.replace(params, driver=dataclasses.replace(params.driver,
@@ -35,7 +36,7 @@ class Rig:
         # driver: the plant sends DRIVER_Demand and the TCU takes the driver's demand from it
         self.pio = PlantCanIO(start_s=0.0, driver=driver)
         self.node = TcuNode(cal or load_calibration(), controller, mode="lockstep", max_duration_s=max_duration_s,
-                            after_shift_s=0.3, diagnostics=diagnostics, nvm_path=nvm, diag_rng=random.Random(seed),
+                            after_shift_s=after_shift_s, diagnostics=diagnostics, nvm_path=nvm, diag_rng=random.Random(seed),
                             driver=driver)
         tp = {"tx_padding": padding, "tx_data_min_length": 8 if padding is not None else None, "blocking_send": False}
         self.to_tester, self.tester = queued_layer(0x7E9, 0x7E1, self._tester_tx, tp)

@@ -37,7 +37,7 @@ class State:
     attempts: int = 0
     lockout_until_s: float = -math.inf
     routine: int | None = None  # None: never run; RUNNING; a final status; -1: ended, status not seen
-    cal: tuple = (None,) * len(U.CAL_DIDS)  # RAM value (4 raw bytes) of each cal DID, None: not seen
+    cal: tuple = (None,) * len(U.CAL_DIDS)  # RAM value (its raw bytes) of each cal DID, None: not seen
     file_cal: tuple = (None,) * len(U.CAL_DIDS)  # the calibration file's value, once read
     dirty: frozenset = frozenset()  # cal DIDs written since the last hard reset (RAM is not the file)
     last_request_s: float = 0.0
@@ -161,8 +161,9 @@ def _check_read(s: State, ok: list[int], p: bytes) -> str | None:
             known = s.cal[U.CAL_DIDS.index(did)]
             if known is not None and data != known:
                 return f"{spec.name} reads {data.hex()} where {known.hex()} is in RAM (last written or read)"
-            if _outside(struct.unpack(">f", data)[0], spec) is True:
-                return f"{spec.name} = {struct.unpack('>f', data)[0]!r}: outside its write range"
+            vals = _floats(data, spec)
+            if any(_outside(v, spec) is True for v in vals):
+                return f"{spec.name} = {vals!r}: outside its write range"
     return None
 
 
@@ -175,6 +176,49 @@ def _learn(s: State, ok: list[int], p: bytes) -> State:
             if did not in s.dirty:
                 file_cal[i] = data
     return replace(s, cal=tuple(cal), file_cal=tuple(file_cal))
+
+
+def _floats(data: bytes, spec: U.DidSpec) -> tuple[float, ...]:
+    return struct.unpack(f">{spec.count}f", data[:4 * spec.count])
+
+
+def _any(conds) -> bool | None:
+    """True if any is True, else None if any is None, else False."""
+    conds = list(conds)
+    return True if any(c is True for c in conds) else None if any(c is None for c in conds) else False
+
+
+HYSTERESIS_TOL_KMH = 1e-3  # float32 values: a margin this small may fall either side
+
+
+def _down_line_too_high(s: State, did: int, vals: tuple) -> bool | None:
+    """Whether the write leaves the down line less than hysteresis_min_kmh below the up line
+    (None: a value it needs was never seen, or too close to tell)."""
+    names = (*U.UP_LINE, *U.DOWN_LINE, U.HYSTERESIS)
+    if did not in names:
+        return False
+    known = {}
+    for d in names:
+        raw = s.cal[U.CAL_DIDS.index(d)]
+        if d == did:
+            known[d] = vals
+        elif raw is None:
+            return None
+        else:
+            known[d] = _floats(raw, U.DIDS[d])
+    (ux, uy), (dx, dy), (h,) = (known[d] for d in U.UP_LINE), (known[d] for d in U.DOWN_LINE), known[U.HYSTERESIS]
+    if any(b <= a for xs in (ux, dx) for a, b in zip(xs, xs[1:])):
+        return None  # the other axis is not a table (cannot be: it was accepted or read)
+
+    def at(xs, ys, x):  # linear, held beyond the ends
+        if x <= xs[0]:
+            return ys[0]
+        for (x0, y0), (x1, y1) in zip(zip(xs, ys), zip(xs[1:], ys[1:])):
+            if x <= x1:
+                return y0 + (y1 - y0) * (x - x0) / (x1 - x0)
+        return ys[-1]
+    margins = [at(ux, uy, x) - h - at(dx, dy, x) for x in sorted(set(ux) | set(dx))]
+    return _any(True if m < -HYSTERESIS_TOL_KMH else None if m < HYSTERESIS_TOL_KMH else False for m in margins)
 
 
 def _outside(v: float, spec: U.DidSpec):
@@ -199,11 +243,16 @@ def _write_data(e: _Eval) -> None:
         return
     if e.group((0x33, not s.unlocked), (0x13, len(r) != 3 + spec.size)):
         return
-    if e.fail(0x31, _outside(struct.unpack(">f", r[3:7])[0], spec)):
+    vals = _floats(r[3:], spec)
+    if e.fail(0x31, _any(_outside(v, spec) for v in vals)):
+        return
+    if e.fail(0x31, did in U.AXES and any(b <= a for a, b in zip(vals, vals[1:]))):
+        return
+    if e.fail(0x31, _down_line_too_high(s, did, vals)):
         return
     i = U.CAL_DIDS.index(did)
     e.positive(_exact(b"\x6E" + r[1:3]), lambda p: (replace(
-        s, cal=s.cal[:i] + (bytes(r[3:7]),) + s.cal[i + 1:], dirty=s.dirty | {did}),))
+        s, cal=s.cal[:i] + (bytes(r[3:3 + spec.size]),) + s.cal[i + 1:], dirty=s.dirty | {did}),))
 
 
 def _security(e: _Eval, sub: int) -> None:

@@ -50,6 +50,7 @@ class DidSpec:
     lo: float | None = None  # write range (cal), as the document prints it
     hi: float | None = None
     values: int | None = None  # enumerations: the number of values the document lists
+    count: int = 1  # a table (`>5f`): that many float32 values, the write range for each
 
 
 # docs/diagnostics.md "Data identifiers"
@@ -79,8 +80,27 @@ DIDS: dict[int, DidSpec] = {d.did: d for d in (
     DidSpec(0x0204, "tau2", 4, "cal", 7.65e-05, 0.0306),
     DidSpec(0x0205, "observer_l1", 4, "cal", -32140.0, -80.35),
     DidSpec(0x0206, "observer_l2", 4, "cal", -53780.0, -134.45),
+    DidSpec(0x0210, "upshift_pedal_pct", 20, "cal", 0.0, 100.0, count=5),
+    DidSpec(0x0211, "upshift_speed_kmh", 20, "cal", 0.0, 300.0, count=5),
+    DidSpec(0x0212, "downshift_pedal_pct", 20, "cal", 0.0, 100.0, count=5),
+    DidSpec(0x0213, "downshift_speed_kmh", 20, "cal", 0.0, 300.0, count=5),
+    DidSpec(0x0220, "hysteresis_min_kmh", 4, "cal", 0.0, 100.0),
+    DidSpec(0x0221, "min_time_in_gear_s", 4, "cal", 0.0, 60.0),
+    DidSpec(0x0222, "hunting_window_s", 4, "cal", 0.0, 60.0),
+    DidSpec(0x0223, "hunting_pedal_band_pct", 4, "cal", 0.0, 100.0),
+    DidSpec(0x0224, "kickdown_pedal_pct", 4, "cal", 0.0, 100.0),
+    DidSpec(0x0225, "kickdown_rate_pct_per_s", 4, "cal", 1.0, 1e5),
+    DidSpec(0x0226, "kickdown_release_pct", 4, "cal", 0.0, 100.0),
+    DidSpec(0x0227, "kickdown_speed_max_kmh", 4, "cal", 0.0, 300.0),
+    DidSpec(0x0228, "pedal_rate_filter_s", 4, "cal", 0.002, 5.0),
+    DidSpec(0x0229, "power_on_pedal_min_pct", 4, "cal", 0.0, 100.0),
 )}
 CAL_DIDS = tuple(d for d in DIDS if DIDS[d].kind == "cal")
+# docs/diagnostics.md 0x2E and docs/shift-schedule.md: a table's breakpoints strictly
+# increasing; the down line at least hysteresis_min_kmh below the up line at every breakpoint
+# of either line (linear between breakpoints, held beyond)
+AXES = frozenset((0x0210, 0x0212))
+UP_LINE, DOWN_LINE, HYSTERESIS = (0x0210, 0x0211), (0x0212, 0x0213), 0x0220
 # the document prints the write ranges to 6 significant digits: a value this close to a
 # printed bound may fall either side of the true one
 RANGE_PRINT_RTOL = 1e-5

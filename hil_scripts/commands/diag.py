@@ -5,6 +5,8 @@
   tcu-hil diag clear                clear all DTCs
   tcu-hil diag read kappa1 0x0104   read DIDs by name or number
   tcu-hil diag write kappa1 24      write a calibration DID (unlocks first; applied at the next shift)
+  tcu-hil diag write downshift_speed_kmh 8,11,18,28,30
+                                    a table DID: all its values, separated by commas
   tcu-hil diag session extended     change session
   tcu-hil diag reset hard           ECUReset
   tcu-hil diag routine              the neutral idle check (standstill, 1st gear, throttle closed)

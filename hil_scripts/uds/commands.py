@@ -27,9 +27,10 @@ def add_commands(sub) -> None:
     sub.add_parser("clear", help="clear all DTCs (0x14 0xFFFFFF)")
     p = sub.add_parser("read", help="read DIDs by name or number (0x22)")
     p.add_argument("dids", nargs="+", metavar="DID")
-    p = sub.add_parser("write", help="write a calibration DID (extended session, unlocked first) (0x2E)")
+    p = sub.add_parser("write", help="write a calibration DID (extended session, unlocked first) (0x2E); "
+                                     "a table as its values separated by commas, e.g. 8,11,18,28,30")
     p.add_argument("did", metavar="DID")
-    p.add_argument("value", type=float)
+    p.add_argument("value", metavar="VALUE")
     p.add_argument("--no-unlock", action="store_true", help="enter the extended session but do not unlock (the TCU must refuse: 0x33)")
     p = sub.add_parser("session", help="change the diagnostic session (0x10)")
     p.add_argument("name", choices=sorted(SESSIONS))
@@ -119,9 +120,10 @@ def _run(client, a) -> dict:
             positive(client.change_session(SESSIONS["extended"]), "DiagnosticSessionControl extended")
         else:
             unlock(client)
-        resp = client.write_data_by_identifier(d.did, a.value)
+        value = write_value(d, a.value)
+        resp = client.write_data_by_identifier(d.did, value)
         positive(resp, f"WriteDataByIdentifier {d.name}")
-        return {"did": d.name, "value": a.value}
+        return {"did": d.name, "value": list(value) if isinstance(value, tuple) else value}
     if a.cmd == "session":
         resp = positive(client.change_session(SESSIONS[a.name]), f"DiagnosticSessionControl {a.name}")
         return {"session": a.name, "p2_ms": resp.service_data.p2_server_max * 1000
@@ -150,6 +152,19 @@ def _run(client, a) -> dict:
     if a.cmd == "poll":
         return _poll(client, a)
     raise ValueError(f"diag command {a.cmd!r}: unknown")
+
+
+def write_value(d, text: str):
+    """The value of a write from the command line: a number, or a table's numbers separated by
+    commas (as many as the DID holds)."""
+    try:
+        vals = tuple(float(w) for w in str(text).split(","))
+    except ValueError:
+        vals = ()
+    if len(vals) != d.count:
+        what = f"{d.count} numbers separated by commas" if d.count > 1 else "a number"
+        raise ValueError(f"diag write {d.name}: expected {what}, got {text!r}")
+    return vals if d.count > 1 else vals[0]
 
 
 def _poll(client, a) -> dict:

@@ -48,13 +48,14 @@ class Diagnostics:
         self.memory.start_cycle()  # this power-on is a new operation cycle
         self.writer = NvmWriter(self.nvm_path, prog) if self.nvm_path is not None else None
         self.live = LiveData(node)
-        self.base_cal = node.cal
-        self.server = DiagServer(self.memory, self.live, cal_values_of(node.cal), rng=rng or random.Random(),
-                                 validate=lambda values: apply_cal_values(self.base_cal, values))
+        self.base_cal, self.base_schedule = node.cal, node.schedule
+        self.server = DiagServer(self.memory, self.live, cal_values_of(node.cal, node.schedule),
+                                 rng=rng or random.Random(),
+                                 validate=lambda values: apply_cal_values(self.base_cal, self.base_schedule, values))
         self.transport = ServerTransport()
         self.monitors = Monitors(node, self.memory, self.live)
         self.resets: list[dict] = []
-        self._prepared = None  # (calibration, constants record) of the written values, made in idle time
+        self._prepared = None  # (calibration, schedule, prepared) of the written values, made in idle time
         self._prepared_for: dict | None = None  # the written values it was made from
 
     def start(self) -> None:
@@ -82,9 +83,10 @@ class Diagnostics:
             out[_O.valve_a_current_a], out[_O.valve_b_current_a] = ov
         if self._prepared is not None and self.live.phase_idle and self._prepared_for == srv.cal_values:
             srv.take_calibration(t_s)
-            cal, prepared = self._prepared
+            cal, schedule, prepared = self._prepared
             self._prepared = None
-            self.node.set_calibration(cal, prepared)  # copies: its constants and tables were built in idle time
+            # copies: its constants and tables were built in idle time
+            self.node.set_calibration(cal, prepared, schedule=schedule)
 
     # --- idle time ----------------------------------------------------------------------
     def work(self, send, now_s: float) -> int:
@@ -103,8 +105,10 @@ class Diagnostics:
                 tr.send(resp)
             return 1
         if srv.cal_pending and (self._prepared is None or self._prepared_for != srv.cal_values):
-            cal = apply_cal_values(self.base_cal, srv.cal_values)  # checked at the write: never raises
-            self._prepared, self._prepared_for = (cal, self.node.prepare_calibration(cal)), dict(srv.cal_values)
+            # checked at the write: never raises
+            cal, schedule = apply_cal_values(self.base_cal, self.base_schedule, srv.cal_values)
+            self._prepared = (cal, schedule, self.node.prepare_calibration(cal, schedule))
+            self._prepared_for = dict(srv.cal_values)
             return 1
         if srv.reset_request and not tr.busy:
             self._reset(srv.reset_request == "hard", now_s)
@@ -116,7 +120,7 @@ class Diagnostics:
         self.server.reset(hard)
         if hard:
             self._prepared = None
-            self.node.power_on_logic(self.base_cal)
+            self.node.power_on_logic(self.base_cal, self.base_schedule)
             self.memory.start_cycle()
 
     # --- end ----------------------------------------------------------------------------

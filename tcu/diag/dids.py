@@ -8,8 +8,9 @@ import struct
 from dataclasses import dataclass
 from importlib import metadata
 
-from ..calibration import envelope
+from ..calibration import Calibration, TABLE_BOUNDS, envelope
 from ..phases import ControllerKind, ShiftPhase
+from ..shift_schedule import BOUNDS as SCHEDULE_BOUNDS, SECTION as SCHEDULE, ShiftSchedule
 
 __all__ = ["Did", "DIDS", "BY_ID", "CAL_DIDS", "SNAPSHOT_DIDS", "IDENTIFICATION", "did_table_markdown"]
 
@@ -18,12 +19,12 @@ __all__ = ["Did", "DIDS", "BY_ID", "CAL_DIDS", "SNAPSHOT_DIDS", "IDENTIFICATION"
 class Did:
     did: int
     name: str
-    fmt: str  # struct format of the raw value ('>h', '>f', ...) or 'ascii:N' (N characters)
+    fmt: str  # struct format of the raw value ('>h', '>f', '>5f' a table of 5, ...) or 'ascii:N' (N characters)
     scale: float = 1.0
     unit: str = ""
     kind: str = "live"  # 'ident' | 'live' | 'cal' (writable with 0x2E)
-    cal_key: str | None = None  # 'section.field' of the calibration, for 'cal'
-    lo: float = -math.inf  # the range a write must fall in (cal)
+    cal_key: str | None = None  # 'section.field' of the calibration or 'shift_schedule.field', for 'cal'
+    lo: float = -math.inf  # the range a write must fall in (cal; each value of a table)
     hi: float = math.inf
     choices: tuple[str, ...] = ()  # enumerated values, index = raw
 
@@ -31,13 +32,26 @@ class Did:
     def size(self) -> int:
         return int(self.fmt.split(":")[1]) if self.fmt.startswith("ascii:") else struct.calcsize(self.fmt)
 
+    @property
+    def count(self) -> int:
+        """How many values: 1, or a table's length (a fixed-size map, as in a real ECU)."""
+        return 1 if self.fmt.startswith("ascii:") else self.size // struct.calcsize(">" + self.fmt[-1])
+
+    def in_range(self, value) -> bool:
+        """A write's value (a table's every value) is finite and within the write range."""
+        vals = value if self.count > 1 else (value,)
+        return all(isinstance(v, float) and math.isfinite(v) and self.lo <= v <= self.hi for v in vals)
+
     def encode(self, value) -> bytes:
         """The raw bytes of a physical value (clamped into the raw range, never raising for a
         live value that ran outside it: a diagnostic read must not fail on a wild value)."""
         if self.fmt.startswith("ascii:"):
             return str(value).encode("ascii", "replace")[: self.size].ljust(self.size, b" ")
         if self.fmt.endswith("f"):
-            return struct.pack(self.fmt, float(value))
+            vals = tuple(value) if self.count > 1 else (value,)
+            if len(vals) != self.count:
+                raise ValueError(f"DID 0x{self.did:04X} {self.name}: expected {self.count} values, got {len(vals)}")
+            return struct.pack(self.fmt, *(float(v) for v in vals))
         raw = 0 if value != value else round(float(value) / self.scale)
         bits = 8 * self.size
         lo, hi = (-(1 << (bits - 1)), (1 << (bits - 1)) - 1) if self.fmt[-1].islower() else (0, (1 << bits) - 1)
@@ -48,6 +62,8 @@ class Did:
             raise ValueError(f"DID 0x{self.did:04X} {self.name}: expected {self.size} bytes, got {len(data)}")
         if self.fmt.startswith("ascii:"):
             return data.decode("ascii", "replace").rstrip()
+        if self.count > 1:
+            return tuple(float(v) for v in struct.unpack(self.fmt, data))
         (raw,) = struct.unpack(self.fmt, data)
         if self.choices:
             return self.choices[raw] if raw < len(self.choices) else raw
@@ -106,6 +122,25 @@ DIDS: tuple[Did, ...] = (
         (0x0204, "tau2", "s", "slip_controller.tau2_s"),
         (0x0205, "observer_l1", "", "observer.l1"),
         (0x0206, "observer_l2", "", "observer.l2"))),
+    # the shift schedule (docs/shift-schedule.md): the up line is the calibration's, the down
+    # line and the guards the schedule's; tables as fixed-size maps of the shipped length
+    *(Did(did, name, f">{len(getattr(obj, key.split('.')[1]))}f", 1.0, unit, "cal", key, *bounds)
+      for did, name, unit, key, obj, bounds in (
+        (0x0210, "upshift_pedal_pct", "%", "shift.upshift_throttle_pct", Calibration().shift,
+         TABLE_BOUNDS["upshift_throttle_pct"]),
+        (0x0211, "upshift_speed_kmh", "km/h", "shift.upshift_speed_kmh", Calibration().shift,
+         TABLE_BOUNDS["upshift_speed_kmh"]),
+        (0x0212, "downshift_pedal_pct", "%", f"{SCHEDULE}.downshift_pedal_pct", ShiftSchedule(),
+         SCHEDULE_BOUNDS["downshift_pedal_pct"]),
+        (0x0213, "downshift_speed_kmh", "km/h", f"{SCHEDULE}.downshift_speed_kmh", ShiftSchedule(),
+         SCHEDULE_BOUNDS["downshift_speed_kmh"]))),
+    *(Did(did, name, ">f", 1.0, unit, "cal", f"{SCHEDULE}.{name}", *SCHEDULE_BOUNDS[name])
+      for did, name, unit in (
+        (0x0220, "hysteresis_min_kmh", "km/h"), (0x0221, "min_time_in_gear_s", "s"),
+        (0x0222, "hunting_window_s", "s"), (0x0223, "hunting_pedal_band_pct", "%"),
+        (0x0224, "kickdown_pedal_pct", "%"), (0x0225, "kickdown_rate_pct_per_s", "%/s"),
+        (0x0226, "kickdown_release_pct", "%"), (0x0227, "kickdown_speed_max_kmh", "km/h"),
+        (0x0228, "pedal_rate_filter_s", "s"), (0x0229, "power_on_pedal_min_pct", "%"))),
 )
 BY_ID = {d.did: d for d in DIDS}
 BY_NAME = {d.name: d for d in DIDS}

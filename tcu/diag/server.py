@@ -9,8 +9,10 @@ freeze frame and the conditions of the routine, programming session and reset.
 """
 from __future__ import annotations
 
+import dataclasses
 import random
 
+from ..shift_schedule import SECTION as SCHEDULE, check as check_schedule
 from .dids import BY_NAME, CAL_DIDS, IDENTIFICATION, Did, Identification
 from .dtc_memory import DtcMemory
 from .routine import NeutralIdleCheck
@@ -102,7 +104,11 @@ class DiagServer:
             self.memory.setting_on = True
         self.session = session
 
-    def acceptable(self, d: Did, value: float) -> bool:
+    def available(self, d: Did) -> bool:
+        """A DID this TCU answers: every one but a table the calibration has another length of."""
+        return d.kind != "cal" or d.name in self.cal_values
+
+    def acceptable(self, d: Did, value) -> bool:
         """The calibration as it would be after this write passes the calibration's checks."""
         if self.validate is None:
             return True
@@ -112,14 +118,14 @@ class DiagServer:
         except ValueError:
             return False
 
-    def write_calibration(self, d: Did, value: float, now_s: float) -> None:
+    def write_calibration(self, d: Did, value, now_s: float) -> None:
         self.cal_values[d.name] = value
         self.cal_pending = True
         # stamped in SimTime (the plant's, as the trace and the fault specs), not the node's clock
         self.writes.append({"did": f"0x{d.did:04X}", "name": d.name, "key": d.cal_key, "value": value,
                             "written_s": self._sim_time(), "applied_s": None})
 
-    def take_calibration(self, now_s: float) -> dict[str, float] | None:
+    def take_calibration(self, now_s: float) -> dict | None:
         """The written values, once, when they are to be applied (the node calls this between
         shifts only); their keys are DID names."""
         if not self.cal_pending:
@@ -150,7 +156,7 @@ class DiagServer:
         if d.kind == "ident":
             return self.session if d.name == "active_session" else self.ident.value(d.name)
         if d.kind == "cal":
-            return self.cal_values[d.name]
+            return self.cal_values[d.name]  # (the services ask only for DIDs it has: available())
         if d.name == "calibration_pending":
             return int(self.cal_pending)
         if d.name == "calibration_applied_at":
@@ -158,19 +164,35 @@ class DiagServer:
         return self.live.value(d.name)
 
 
-def cal_values_of(cal) -> dict[str, float]:
-    """The calibration DIDs' values in a calibration (tcu.calibration.Calibration)."""
+def cal_values_of(cal, schedule) -> dict:
+    """The calibration DIDs' values in a calibration (tcu.calibration.Calibration) and a shift
+    schedule (tcu.shift_schedule.ShiftSchedule): floats, tables as tuples. A table whose
+    length is not the DID's (a calibration file with a longer map) is left out: that DID is
+    then not available (a read skips it, a write answers 0x31)."""
     out = {}
     for d in CAL_DIDS:
         sec, key = d.cal_key.split(".")
-        out[d.name] = float(getattr(getattr(cal, sec), key))
+        v = getattr(schedule if sec == SCHEDULE else getattr(cal, sec), key)
+        if isinstance(v, tuple):
+            if len(v) == d.count:
+                out[d.name] = tuple(float(x) for x in v)
+        else:
+            out[d.name] = float(v)
     return out
 
 
-def apply_cal_values(cal, values: dict[str, float]):
-    """A calibration with the calibration DIDs' values put in (a new frozen object)."""
+def apply_cal_values(cal, schedule, values: dict):
+    """(calibration, schedule) with the calibration DIDs' values put in (new frozen objects),
+    checked as a file would be: the calibration's envelope and tables, the schedule's ranges
+    and its down line against the up line. Raises ValueError (CalibrationError) naming the key."""
     sections: dict[str, dict] = {}
     for name, v in values.items():
         sec, key = BY_NAME[name].cal_key.split(".")
-        sections.setdefault(sec, {})[key] = v
-    return cal.replace(**sections)
+        # a table as a file gives it (Calibration.replace takes arrays as lists)
+        sections.setdefault(sec, {})[key] = list(v) if isinstance(v, tuple) and sec != SCHEDULE else v
+    sched_values = sections.pop(SCHEDULE, {})
+    cal = cal.replace(**sections) if sections else cal
+    if sched_values:
+        schedule = dataclasses.replace(schedule, **sched_values)
+    check_schedule(schedule, "written over UDS", cal)
+    return cal, schedule

@@ -12,7 +12,6 @@ conditions (0x22).
 """
 from __future__ import annotations
 
-import math
 import struct
 from dataclasses import dataclass
 
@@ -98,7 +97,7 @@ class ReadDataByIdentifier(Service):
         for i in range(0, len(req.data), 2):
             did = int.from_bytes(req.data[i:i + 2], "big")
             d = BY_ID.get(did)
-            if d is None or (srv.session == PROGRAMMING and d.kind != "ident"):
+            if d is None or not srv.available(d) or (srv.session == PROGRAMMING and d.kind != "ident"):
                 continue
             out += req.data[i:i + 2] + d.encode(srv.did_value(d))
         _need(bool(out), C.RequestOutOfRange)
@@ -114,12 +113,14 @@ class WriteDataByIdentifier(Service):
         _need(len(req.data) >= 3, C.IncorrectMessageLengthOrInvalidFormat)
         did = int.from_bytes(req.data[:2], "big")
         d = BY_ID.get(did)
-        _need(d is not None and d.kind == "cal", C.RequestOutOfRange)
+        _need(d is not None and d.kind == "cal" and srv.available(d), C.RequestOutOfRange)
         _need(len(req.data) == 2 + d.size, C.IncorrectMessageLengthOrInvalidFormat)
         _need(srv.security.unlocked, C.SecurityAccessDenied)
         value = d.decode(req.data[2:])
-        _need(math.isfinite(value) and d.lo <= value <= d.hi, C.RequestOutOfRange)
-        _need(srv.acceptable(d, value), C.RequestOutOfRange)  # the calibration's own envelope
+        _need(d.in_range(value), C.RequestOutOfRange)
+        # the calibration's own checks: its envelope, a table's increasing breakpoints, the
+        # shift schedule's down line below the up line
+        _need(srv.acceptable(d, value), C.RequestOutOfRange)
         srv.write_calibration(d, value, now_s)
         return req.data[:2]
 
