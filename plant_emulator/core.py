@@ -166,6 +166,14 @@ def init(K, S, TX, TY, TSL, TN, DBUF, DPOS, i):
     s.E_tire_loss = 0.0
     s.E_road_work = 0.0
     s.E_pe = 0.0
+    s.E_brk_loss = 0.0
+    # no input from outside yet: the scenario's throttle, no brake, D, the scenario's grade
+    s.pedal = -1.0
+    s.brake_bar = 0.0
+    s.selector = SELECTOR_D
+    s.fgrade_v = k.fgrade
+    s.froll_v = k.froll0
+    s.dfz_v = k.DFz
     evaluate(k, s, tx, ty, tsl, tn)
 
 
@@ -173,9 +181,10 @@ def init(K, S, TX, TY, TSL, TN, DBUF, DPOS, i):
 def evaluate(k, s, tx, ty, tsl, tn):
     """Algebraic part at the current state. May unlock elements (updates lock/dir)."""
     t = s.t
-    # driver throttle
-    thr = k.thr_pct * _clip((t - k.t_launch) * k.inv_ramp, 0.0, 1.0)
+    # driver throttle: the pedal set from outside, else the scenario's drive-away profile
+    thr = s.pedal if s.pedal >= 0.0 else k.thr_pct * _clip((t - k.t_launch) * k.inv_ramp, 0.0, 1.0)
     s.thr = thr
+    s.tbrk = k.brk_nm_per_bar * s.brake_bar
     # engine
     we = s.we
     tfull = _interp(we, tx, ty, tsl, tn, T_FULL)
@@ -309,18 +318,18 @@ def evaluate(k, s, tx, ty, tsl, tn):
     # tyre and road
     v = s.v
     Bk = k.B * s.kap
-    fx = k.DFz * math.sin(k.C * math.atan(Bk - k.E * (Bk - math.atan(Bk))))
+    fx = s.dfz_v * math.sin(k.C * math.atan(Bk - k.E * (Bk - math.atan(Bk))))
     vs = k.r * ww - v
     fx = fx + k.clow * _max(1.0 - abs(v) * k.inv_vlow, 0.0) * vs
     x = v * k.inv_vreg
     # tanh rounds to exactly +-1 beyond |x| = 22 (glibc returns 1 there without computing)
     th = 1.0 if x >= 22.0 else (-1.0 if x <= -22.0 else math.tanh(x))
-    froad = k.froll0 * th + k.hrcda * v * abs(v)
+    froad = s.froll_v * th + k.hrcda * v * abs(v)
     s.fx = fx
     s.vs = vs
     s.froad = froad
     s.aw = (ts - fx * k.r) / k.Jw
-    s.av = (fx - froad - k.fgrade) * k.inv_m
+    s.av = (fx - froad - s.fgrade_v) * k.inv_m
 
 
 @njit(cache=True, inline="always")
@@ -360,6 +369,18 @@ def advance(k, s, tx, ty, tsl, tn, dbuf, dpos, dlen, pcA, pcB, h, alphaA, alphaB
     wt1 = wt0 + h * s.qd1
     wc1 = wc0 + h * s.qd2
     ww1 = ww0 + h * s.aw
+    tb = 0.0
+    if s.tbrk > 0.0:  # service brakes: friction at the wheel, which they hold rather than reverse
+        dw = h * s.tbrk / k.Jw
+        if ww1 > dw:
+            tb = s.tbrk
+            ww1 = ww1 - dw
+        elif ww1 < -dw:
+            tb = -s.tbrk
+            ww1 = ww1 + dw
+        else:
+            tb = ww1 * k.Jw / h
+            ww1 = 0.0
     v1 = v0 + h * s.av
     # energy (sub-step mean speeds, pre-projection)
     wr0 = s.wr
@@ -377,7 +398,8 @@ def advance(k, s, tx, ty, tsl, tn, dbuf, dpos, dlen, pcA, pcB, h, alphaA, alphaB
     s.E_damp_loss = s.E_damp_loss + k.cs * s.dws * dwsm
     s.E_tire_loss = s.E_tire_loss + s.fx * hh * (s.vs + vs1)
     s.E_road_work = s.E_road_work + s.froad * vm
-    s.E_pe = s.E_pe + k.fgrade * vm
+    s.E_pe = s.E_pe + s.fgrade_v * vm
+    s.E_brk_loss = s.E_brk_loss + tb * hh * (ww0 + ww1)
     s.th = s.th + dwsm
     s.x = s.x + vm
     s.kap = s.kap + h * k.inv_sigma * (s.vs - abs(v0) * s.kap)
@@ -479,8 +501,8 @@ def outputs(K, S, i, y):
     y[20] = s.TB * s.slB
     y[21] = 0.0
     y[22] = s.thr
-    y[23] = 0.0
-    y[24] = SELECTOR_D
+    y[23] = s.brake_bar
+    y[24] = s.selector
 
 
 @njit(cache=True)
@@ -493,12 +515,29 @@ def energy(K, S, i, e):
     e[3] = s.E_b_loss
     e[4] = s.E_damp_loss
     e[5] = s.E_tire_loss
-    e[6] = s.E_road_work
-    e[7] = s.E_pe
+    e[6] = s.E_brk_loss
+    e[7] = s.E_road_work
+    e[8] = s.E_pe
     wt, wc = s.wt, s.wc
-    e[8] = 0.5 * (k.Je * s.we * s.we
+    e[9] = 0.5 * (k.Je * s.we * s.we
                   + k.m11 * wt * wt + 2.0 * k.m12 * wt * wc + k.m22 * wc * wc
                   + k.Jw * s.ww * s.ww + k.m * s.v * s.v + k.ks * s.th * s.th)
+
+
+@njit(cache=True)
+def set_inputs(K, S, TX, TY, TSL, TN, i, pedal_pct, brake_bar, selector, grade_rad):
+    """Variant i's inputs from outside, held until set again: the accelerator pedal (%; < 0:
+    back to the scenario's throttle profile), the service brake pressure (bar), the selector
+    (DBC value) and the road's grade (rad: its weight, the tyre's load and rolling force)."""
+    k, s = K[i], S[i]
+    s.pedal = pedal_pct
+    s.brake_bar = _max(brake_bar, 0.0)
+    s.selector = selector
+    c = math.cos(grade_rad)
+    s.fgrade_v = k.mg * math.sin(grade_rad)
+    s.froll_v = k.froll_cos * c
+    s.dfz_v = k.dfz_cos * c
+    evaluate(k, s, TX[i], TY[i], TSL[i], TN[i])
 
 
 @njit(cache=True)
@@ -522,4 +561,5 @@ def warm_up() -> None:
     outputs(a.k, a.s, 0, np.zeros(N_OUT))
     energy(a.k, a.s, 0, np.zeros(len(ENERGY_FIELDS)))
     evaluate_at(a.k, a.s, a.tx, a.ty, a.tsl, a.tn, 0)
+    set_inputs(a.k, a.s, a.tx, a.ty, a.tsl, a.tn, 0, -1.0, 0.0, SELECTOR_D, 0.0)
     lookup(a.tx, a.ty, a.tsl, a.tn, 0, T_MUB, 1.0)

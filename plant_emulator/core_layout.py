@@ -31,6 +31,8 @@ _CONST_FIELDS = (
     "alphaB", "tauB",
     "ks", "cs", "B", "C", "E", "DFz", "inv_sigma", "clow", "inv_vlow", "m", "inv_m", "r", "Jw",
     "froll0", "fgrade", "hrcda", "inv_vreg", "t_launch", "inv_ramp", "thr_pct", "h_nom",
+    # a grade set while running (set_inputs): m g, and the tyre's load and rolling force per cos(grade)
+    "mg", "dfz_cos", "froll_cos", "brk_nm_per_bar",
 )
 CONST_DTYPE = np.dtype([(n, np.float64) for n in _CONST_FIELDS] + [("substeps", np.int64)])
 
@@ -39,10 +41,14 @@ _STATE_FIELDS = (
     "t", "we", "wt", "wc", "ww", "v", "th", "kap", "x", "pvA", "sA", "pvB", "sB", "gov",
     "lockA", "lockB", "dirA", "dirB",
     "E_engine_work", "E_tc_loss", "E_a_loss", "E_b_loss", "E_damp_loss", "E_tire_loss", "E_road_work", "E_pe",
+    "E_brk_loss",
+    # inputs from outside (set_inputs): the driver's pedal (%, < 0: the scenario's throttle
+    # profile), brake pressure (bar), selector (DBC value), and the road forces of the grade
+    "pedal", "brake_bar", "selector", "fgrade_v", "froll_v", "dfz_v",
     # evaluated at the current state
     "thr", "gov_err", "te", "sr", "timp", "tt", "dws", "ts", "tload", "pA", "pB", "wr", "slB",
     "capAs", "capBs", "TA2", "TB2", "TA1", "TB1", "TA", "TB", "qd1", "qd2", "ae", "fx", "vs", "froad",
-    "aw", "av",
+    "aw", "av", "tbrk",
 )
 STATE_DTYPE = np.dtype([(n, np.float64) for n in _STATE_FIELDS])
 
@@ -55,7 +61,7 @@ OUTPUT_FIELDS = ("t_s", "throttle_pct", "engine_speed_rad_s", "engine_torque_nm"
                  # the driver's demand (DRIVER_Demand; selector as the DBC's value: 3 = D)
                  "pedal_pct", "brake_pressure_bar", "selector")
 ENERGY_FIELDS = ("engine_work_j", "tc_loss_j", "brake_a_loss_j", "clutch_b_loss_j", "shaft_damping_loss_j",
-                 "tire_slip_loss_j", "road_load_work_j", "potential_energy_j", "kinetic_energy_j")
+                 "tire_slip_loss_j", "service_brake_loss_j", "road_load_work_j", "potential_energy_j", "kinetic_energy_j")
 # column index of each output by name, a constant the compiled code can read (Y.t_s == 0)
 Y = NamedTuple("OutputIndex", [(name, int) for name in OUTPUT_FIELDS])(*range(len(OUTPUT_FIELDS)))
 N_OUT = len(OUTPUT_FIELDS)
@@ -164,6 +170,10 @@ def derive(p: PlantParams, h: float) -> dict:
     d["froll0"] = r.rolling_coeff * mg * math.cos(grade)
     d["fgrade"] = mg * math.sin(grade)
     d["hrcda"] = 0.5 * r.air_density_kg_m3 * r.cd_a_m2
+    d["mg"] = mg
+    d["dfz_cos"] = t.magic_d * t.normal_load_fraction * mg
+    d["froll_cos"] = r.rolling_coeff * mg
+    d["brk_nm_per_bar"] = v.service_brake_nm_per_bar
     d["inv_vreg"] = 1.0 / r.rolling_reg_speed_m_s
     # driver
     dr = p.driver

@@ -168,6 +168,10 @@ class VehicleParams:
     mass_kg: float = _f(1500.0)
     wheel_radius_m: float = _f(0.30)
     wheel_inertia_kg_m2: float = _f(1.8)       # two driven wheels + tyres + discs
+    # service brakes: wheel torque per bar of brake pressure (DRIVER_Demand.BrakePressure),
+    # all of it on the one wheel of the model (the driven axle's, through its tyre): 60 Nm/bar
+    # decelerates the 1500 kg car by about 1.3 m/s^2 per 10 bar
+    service_brake_nm_per_bar: float = _f(60.0)
 
 
 @dataclass(frozen=True)

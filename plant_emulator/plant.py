@@ -2,6 +2,7 @@
 wrappers around the compiled model in plant_emulator.core (written once, N = 1 included)."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields
 from typing import Sequence
 
@@ -31,13 +32,14 @@ class EnergyLedger:
     clutch_b_loss_j: float
     shaft_damping_loss_j: float
     tire_slip_loss_j: float
+    service_brake_loss_j: float
     road_load_work_j: float
     potential_energy_j: float
     kinetic_energy_j: float
 
     def losses_j(self):
         return (self.tc_loss_j + self.brake_a_loss_j + self.clutch_b_loss_j
-                + self.shaft_damping_loss_j + self.tire_slip_loss_j)
+                + self.shaft_damping_loss_j + self.tire_slip_loss_j + self.service_brake_loss_j)
 
 
 @dataclass(frozen=True)
@@ -160,9 +162,9 @@ class Plant:
     """One vehicle (see BatchPlant). ``step(cmd, dt_s) -> PlantOutputs``; the real-time plant
     uses ``step_raw`` and reads the output row ``y`` (core.OUTPUT_FIELDS order) instead."""
 
-    def __init__(self, params: PlantParams):
+    def __init__(self, params: PlantParams, arrays: core.PlantArrays | None = None):
         self.params = params
-        self.arrays = core.build([params])
+        self.arrays = arrays if arrays is not None else core.build([params])  # (a state to go on from)
         self.y = np.zeros(core.N_OUT)
         self._e = np.zeros(len(core.ENERGY_FIELDS))
         core.outputs(self.arrays.k, self.arrays.s, 0, self.y)
@@ -181,6 +183,15 @@ class Plant:
     def step(self, cmd: ValveCommand, dt_s: float = NOMINAL_DT_S) -> PlantOutputs:
         self.step_raw(cmd.valve_a_current_a, cmd.valve_b_current_a, dt_s)
         return self.outputs()
+
+    def set_inputs(self, pedal_pct: float, brake_bar: float = 0.0, selector: float = core.SELECTOR_D,
+                   grade_deg: float = 0.0) -> None:
+        """The driver's inputs and the road's grade from outside (a driver model, a drive
+        cycle), held until set again; pedal < 0 returns to the scenario's throttle profile."""
+        a = self.arrays
+        core.set_inputs(a.k, a.s, a.tx, a.ty, a.tsl, a.tn, 0, float(pedal_pct), float(brake_bar), float(selector),
+                        math.radians(grade_deg))
+        core.outputs(a.k, a.s, 0, self.y)
 
     @property
     def state(self):

@@ -75,6 +75,66 @@ def test_drive_away_reasonable(name):
     assert 0 < o.engine_torque_nm < 1.15 * 198 + 1
 
 
+# --- inputs from outside: pedal, service brakes, grade (a driver model, a drive cycle) ------
+def test_grade_set_while_running_is_the_scenarios_grade_bit_for_bit():
+    from plant_emulator.params import RoadParams
+    base = load_scenario("nominal")
+    graded = _with(base, road=dataclasses.replace(base.road, grade_deg=3.0))
+    a, b = Plant(graded), Plant(base)
+    b.set_inputs(-1.0, 0.0, grade_deg=3.0)
+    assert [o.vehicle_speed_m_s for o in _run(a, FIRST, 2.0)] == [o.vehicle_speed_m_s for o in _run(b, FIRST, 2.0)]
+    assert isinstance(RoadParams().grade_deg, float)
+
+
+def test_pedal_from_outside_replaces_the_throttle_profile():
+    plant = Plant(load_scenario("nominal"))
+    plant.set_inputs(35.0)
+    outs = _run(plant, FIRST, 0.5)
+    assert {o.throttle_pct for o in outs} == {35.0} and {o.pedal_pct for o in outs} == {35.0}
+    plant.set_inputs(-1.0)  # back to the scenario's (90 % after its launch ramp)
+    assert _run(plant, FIRST, 0.01)[-1].throttle_pct == 90.0
+
+
+def test_service_brakes_hold_the_car_downhill_and_the_ledger_books_them():
+    p = _with(load_scenario("nominal"), road=dataclasses.replace(load_scenario("nominal").road, grade_deg=-8.0))
+    rolling = Plant(p)
+    rolling.set_inputs(0.0, 0.0, grade_deg=-8.0)
+    assert _run(rolling, FIRST, 3.0)[-1].vehicle_speed_m_s > 2.0  # idle creep and the slope: it rolls
+    held = Plant(p)
+    ke0 = held.outputs().energy.kinetic_energy_j
+    held.set_inputs(0.0, 30.0, grade_deg=-8.0)  # 1800 Nm: the slope's 614 Nm and the creep's
+    outs = _run(held, FIRST, 3.0)
+    # held: the tyre's relaxation spring rings out (4 Hz, lightly damped), then it stands
+    assert max(abs(o.vehicle_speed_m_s) for o in outs[2000:]) < 0.005
+    assert sum(o.wheel_speed_rad_s == 0.0 for o in outs) > 0.9 * len(outs)
+    assert outs[-1].brake_pressure_bar == 30.0
+    e = outs[-1].energy
+    assert abs(ledger_residual(e, ke0)) < 1e-4 * max(e.engine_work_j, 1.0)
+
+
+def test_service_brakes_decelerate_as_their_torque_says_and_balance_the_ledger():
+    plant = Plant(load_scenario("nominal"))
+    ke0 = plant.outputs().energy.kinetic_energy_j
+    _run(plant, FIRST, 2.5)  # 90 % in 1st, to 10 m/s
+    plant.set_inputs(0.0)
+    _run(plant, ValveCommand(0.0, 0.0), 0.5)  # neutral: the wheel free of the engine
+    coast = Plant(plant.params, plant.arrays.take([0]))  # the same state, brakes off
+    v0 = plant.outputs().vehicle_speed_m_s
+    plant.set_inputs(0.0, 20.0)
+    outs = _run(plant, ValveCommand(0.0, 0.0), 1.0)
+    extra = (_run(coast, ValveCommand(0.0, 0.0), 1.0)[-1].vehicle_speed_m_s - outs[-1].vehicle_speed_m_s) / 1.0
+    # 60 Nm/bar x 20 bar at 0.3 m over 1500 kg: 2.67 m/s^2 more than coasting, a little less
+    # for the wheel's and the output's inertia (within 5 %)
+    assert 0.95 * 2.67 < extra < 2.67, extra
+    assert 8.0 < v0 and outs[-1].vehicle_speed_m_s < v0 - 2.5
+    e = outs[-1].energy
+    assert e.service_brake_loss_j > 1e4
+    assert abs(ledger_residual(e, ke0)) < 1e-4 * e.engine_work_j
+    plant.set_inputs(0.0, 0.0)  # released: no brake torque, no more loss
+    loss = plant.outputs().energy.service_brake_loss_j
+    assert _run(plant, FIRST, 0.2)[-1].energy.service_brake_loss_j == loss
+
+
 def _shift(params, t_shift=2.6, extra=0.4, script=None):
     sc = script or UpshiftScript(t_shift_s=t_shift)
     return sc, run_open_loop(Plant(params), sc, sc.end_s + extra)
