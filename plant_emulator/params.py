@@ -193,12 +193,30 @@ class DriverParams:
 
 
 @dataclass(frozen=True)
+class DriverModelParams:
+    """The driver model of a drive cycle (plant_emulator.driver_model): pedal and brake from
+    the trace's feed-forward and a PI on the speed error, in percent of the engine's torque."""
+    kp_pct_per_kmh: float = _f(10.0)
+    ki_pct_per_kmh_s: float = _f(3.0, "nonneg")
+    preview_s: float = _f(0.5)                 # the trace's acceleration read this far ahead
+    ff_accel_pct_per_m_s2: float = _f(45.0, "nonneg")
+    ff_speed_pct_per_kmh: float = _f(0.5, "nonneg")  # road load: the pedal that holds a speed
+    coast_band_pct: float = _f(5.0, "nonneg")  # a negative demand this small is the engine's drag
+    brake_bar_per_pct: float = _f(0.25)
+    brake_max_bar: float = _f(80.0)
+    hold_brake_bar: float = _f(15.0)           # at a standstill of the trace
+    standstill_kmh: float = _f(0.5)
+    pedal_rate_pct_per_s: float = _f(300.0)
+    brake_rate_bar_per_s: float = _f(150.0)
+
+
+@dataclass(frozen=True)
 class IntegrationParams:
     substeps: int = _i(10)                     # fixed sub-steps per 1 ms
 
 
 SECTIONS = ("engine", "torque_converter", "driveline", "brake_a", "clutch_b", "valve_a",
-            "valve_b", "shaft", "tire", "vehicle", "road", "driver", "integration")
+            "valve_b", "shaft", "tire", "vehicle", "road", "driver", "driver_model", "integration")
 
 # (breakpoints field, values field) per section
 TABLES = {
@@ -225,6 +243,7 @@ class PlantParams:
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     road: RoadParams = field(default_factory=RoadParams)
     driver: DriverParams = field(default_factory=DriverParams)
+    driver_model: DriverModelParams = field(default_factory=DriverModelParams)
     integration: IntegrationParams = field(default_factory=IntegrationParams)
 
     def get(self, dotted: str) -> Any:

@@ -27,12 +27,12 @@ T = SAMPLE_S
 class Rig:
     def __init__(self, scenario="nominal", controller="ofb-int", *, cal=None, nvm=None, launch_delay_s=None,
                  diagnostics=True, padding=None, seed=1, params=None, max_duration_s=12.0, driver=False,
-                 after_shift_s=0.3):
+                 after_shift_s=0.3, plant=None):
         params = params or load_scenario(scenario)
         if launch_delay_s is not None:
             params = dataclasses.replace(params, driver=dataclasses.replace(params.driver,
                                                                             launch_delay_s=launch_delay_s))
-        self.plant = Plant(params)
+        self.plant = plant if plant is not None else Plant(params)  # (a CyclePlant: a drive cycle)
         # driver: the plant sends DRIVER_Demand and the TCU takes the driver's demand from it
         self.pio = PlantCanIO(start_s=0.0, driver=driver)
         self.node = TcuNode(cal or load_calibration(), controller, mode="lockstep", max_duration_s=max_duration_s,
