@@ -37,6 +37,8 @@ from .plant_frames import PlantCanIO, plant_receives
 from .lockstep import LockstepPlant
 from .plant import Plant, ValveCommand
 from .scenario import load_scenario
+from .cycle import load_cycle, shipped_cycles
+from .driver_model import CyclePlant
 
 PROG = "plant-emulator"
 LOG_COLUMNS = ("step", "wall_s", "cmd_a_a", "cmd_b_a", "deenergized") + core.OUTPUT_FIELDS + (
@@ -55,6 +57,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--driver", action="store_true",
                    help="act as the driver node too: send DRIVER_Demand every 10 ms (the scenario's throttle as "
                         "the pedal, no brake, selector D; docs/architecture.md)")
+    p.add_argument("--cycle", metavar="NAME|FILE",
+                   help="drive a drive cycle (a shipped one: " + ", ".join(shipped_cycles()) + "; or a CSV file "
+                        "time_s,speed_kmh[,grade_deg]) with the driver model, as the driver node (implies "
+                        "--driver; docs/drive-cycles.md)")
     p.add_argument("--secoc-epoch-file", type=Path, metavar="FILE",
                    help="SecOC: the plant's boot counter (read, incremented and written at start: a "
                         "restarted plant's freshness values stay ahead of its earlier ones; default: epoch 0)")
@@ -75,12 +81,13 @@ def next_epoch(path: Path | None) -> int:
 
 
 class PlantProcess:
-    def __init__(self, args, bus, params, secoc_key=None, epoch: int = 0) -> None:
+    def __init__(self, args, bus, params, secoc_key=None, epoch: int = 0, cycle=None) -> None:
         self.args, self.bus = args, bus
-        self.plant = Plant(params)
+        # a drive cycle: the plant with the driver model in it (plant_emulator.driver_model)
+        self.plant = CyclePlant(params, cycle) if cycle is not None else Plant(params)
         self.profile = get_profile(args.bus_profile)
         self.io = PlantCanIO(timeout_periods=args.timeout_periods, db=self.profile.database(),
-                             secoc_key=secoc_key, secoc_epoch=epoch, driver=args.driver)
+                             secoc_key=secoc_key, secoc_epoch=epoch, driver=args.driver or cycle is not None)
         self.n_max = int(round(args.max_duration / SAMPLE_S))
         self.stats = LoopStats(self.n_max + 1000)
         self.log = TickLog(LOG_COLUMNS, self.n_max + 2)
@@ -246,14 +253,15 @@ def main(argv: list[str] | None = None, wrap_bus=None) -> int:
 def _main(args, wrap_bus) -> int:
     check_node_arguments(args)
     params = load_scenario(args.scenario)
+    cycle = load_cycle(args.cycle) if args.cycle else None
     key = node_secoc_key(args)
     core.warm_up()  # compiled (or loaded from the cache) before the bus opens: never in a tick
     profile = get_profile(args.bus_profile)
     epoch = next_epoch(args.secoc_epoch_file) if key is not None else 0
     bus, desc = open_node_bus(args, "PLANT", plant_receives(args.mode, profile.step_marker), wrap_bus)
-    print(f"{PROG}: bus {desc}; profile {profile.name}; scenario {params.name}; mode {args.mode}",
-          file=sys.stderr, flush=True)
-    proc = PlantProcess(args, bus, params, key, epoch)
+    print(f"{PROG}: bus {desc}; profile {profile.name}; scenario {params.name}; mode {args.mode}"
+          + (f"; cycle {cycle.name} ({cycle.duration_s:g} s)" if cycle is not None else ""), file=sys.stderr, flush=True)
+    proc = PlantProcess(args, bus, params, key, epoch, cycle)
     rt = {}
     try:
         if args.mode == "realtime" and not args.no_rt:

@@ -48,18 +48,18 @@ _O = core.O
 # command's send time (wall clock, for the sensor-to-command latency), outputs, the inputs
 # that matter for review, where the tick's time went (receive + decode, logic, encode + send,
 # logging), the idle-time work before it and how late it woke (realtime), and the age of the
-# speeds used
+# speeds used, the shift type running and the gear the schedule asks for
 LOG_COLUMNS = ("t_s", "sample_step", "cmd_wall_s", "valve_a_current_a", "valve_b_current_a", "phase", "gear",
                "target_gear", "slip_ref_rad_s", "slip_error_rad_s", "pressure_b_est_kpa", "pressure_b_des_kpa",
                "integral_state", "speeds_valid", "in_slip_rad_s", "in_turbine_speed_rad_s",
                "rx_us", "logic_us", "tx_us", "log_us", "idle_us", "late_us", "codec_us", "secoc_us",
-               "secoc_tick_us", "sample_age_s")
+               "secoc_tick_us", "sample_age_s", "shift_type", "requested_gear")
 _OUT_TO_LOG = np.array([(LOG_COLUMNS.index(c), getattr(_O, f)) for c, f in (
     ("valve_a_current_a", "valve_a_current_a"), ("valve_b_current_a", "valve_b_current_a"),
     ("phase", "shift_phase"), ("gear", "current_gear"), ("target_gear", "target_gear"),
     ("slip_ref_rad_s", "slip_ref_rad_s"), ("slip_error_rad_s", "slip_error_rad_s"),
     ("pressure_b_est_kpa", "pressure_b_est_kpa"), ("pressure_b_des_kpa", "pressure_b_des_kpa"),
-    ("integral_state", "integral_state"))])
+    ("integral_state", "integral_state"), ("shift_type", "shift_type"), ("requested_gear", "requested_gear"))])
 _LOG_J, _OUT_J = _OUT_TO_LOG[:, 0], _OUT_TO_LOG[:, 1]
 COL = {c: j for j, c in enumerate(LOG_COLUMNS)}
 # lockstep: diagnostic work items after each step (a frame sent, a request answered, ...)

@@ -56,6 +56,8 @@ def check(summary: dict, mode: str) -> None:
         held("Each entry of `shifts`", set(sh) - top, "shift entry")
     for f in summary["faults"]:
         held("Each entry of `faults`", f, "fault entry")
+    if "cycle" in summary:
+        held("`cycle`", summary["cycle"], "cycle")
     if "loop" in summary:
         allowed = documented("`loop`", mode)[1]
         for label, lp in (("loop", summary["loop"]), ("loop.plant", summary["loop"].get("plant") or {})):

@@ -42,7 +42,8 @@ OPTIONS: tuple[Option, ...] = (
     _opt("mode", default="lockstep", choices=("realtime", "lockstep")),
     _opt("calibration", path=True, help="TCU calibration TOML (default: the shipped one)"),
     _opt("out", path=True, type=Path, default=Path("runs/hil"), help="output directory"),
-    _opt("max_duration", type=float, default=12.0, help="give up after this many seconds of run time"),
+    _opt("max_duration", type=float, help="give up after this many seconds of run time (default 12 s; with --cycle "
+                                          "the cycle's length)"),
     _opt("after_shift", type=float, default=0.6, help="keep running this long after lock-up (s)"),
     _opt("no_plots", action="store_true", help="skip the PNG plots"),
     _opt("no_netns", action="store_true", help="never create a private network namespace"),
@@ -69,6 +70,10 @@ OPTIONS: tuple[Option, ...] = (
          help="a bus with the driver's frame: the plant process sends DRIVER_Demand as the rest of the vehicle "
               "(the scenario's throttle as the pedal) and the TCU takes the pedal and selector from it "
               "(docs/architecture.md)"),
+    _opt("cycle", metavar="NAME|FILE",
+         help="drive a drive cycle with the plant's driver model: a shipped one (urban, nedc) or a CSV file "
+              "time_s,speed_kmh[,grade_deg]; implies --driver, and the run lasts the cycle, every shift "
+              "included (docs/drive-cycles.md)"),
     _opt("shift_schedule", path=True, type=Path, metavar="FILE",
          help="the TCU's shift schedule TOML (default: the shipped one; docs/shift-schedule.md)"),
     _opt("secoc_key", path=True, type=Path, metavar="FILE",
@@ -95,7 +100,7 @@ class RunConfig:
     mode: str = "lockstep"
     calibration: Path | None = None
     out: Path = Path("runs/hil")
-    max_duration: float = 12.0  # s
+    max_duration: float | None = None  # s; None: 12, or the cycle's length
     after_shift: float = 0.6  # s
     no_plots: bool = False
     no_netns: bool = False
@@ -109,6 +114,7 @@ class RunConfig:
     nvm: Path | None = None
     xcp: Path | None = None
     driver: bool = False
+    cycle: str | None = None  # a shipped cycle's name or a CSV file
     shift_schedule: Path | None = None
     secoc_key: Path | None = None
     trace_format: str = "log"
@@ -149,6 +155,30 @@ class RunConfig:
         return specs
 
     @cached_property
+    def drive_cycle(self):
+        """The drive cycle (plant_emulator.cycle.DriveCycle), None without --cycle."""
+        from plant_emulator.cycle import load_cycle
+        return load_cycle(self.cycle) if self.cycle is not None else None
+
+    @property
+    def duration_s(self) -> float:
+        """How long the TCU runs: --max-duration, else the cycle's length, else 12 s."""
+        if self.max_duration is not None:
+            return self.max_duration
+        return self.drive_cycle.duration_s if self.drive_cycle is not None else 12.0
+
+    @property
+    def with_driver(self) -> bool:
+        """The bus has DRIVER_Demand and the TCU takes its pedal from it (--driver, --cycle)."""
+        return self.driver or self.cycle is not None
+
+    def cycle_argv(self) -> list[str]:
+        """--cycle for a node: a file as an absolute path (the node may run elsewhere), a name as is."""
+        if self.cycle is None:
+            return []
+        return ["--cycle", str(Path(self.cycle).resolve()) if Path(self.cycle).is_file() else self.cycle]
+
+    @cached_property
     def trace_formats(self) -> tuple[str, ...]:
         from hil_scripts.nodes.recorder import parse_formats
         return _one_line(parse_formats, self.trace_format, "--trace-format")
@@ -162,8 +192,9 @@ class RunConfig:
         from tcu.shift_schedule import load_shift_schedule
         load_shift_schedule(self.shift_schedule, load_calibration(self.calibration))
         ControllerKind.parse(self.controller)
-        if not self.max_duration > 0:
+        if self.max_duration is not None and not self.max_duration > 0:
             raise ValueError(f"--max-duration: expected > 0 s, got {self.max_duration}")
+        self.drive_cycle  # noqa: B018  (a bad cycle file: one clear error before any node starts)
         self.fault_specs, self.kill_specs, self.trace_formats  # noqa: B018  (parse now: one clear error)
         if self.rotate is not None:
             from hil_scripts.nodes.recorder import parse_rotate
@@ -197,6 +228,8 @@ class RunConfig:
                 argv += [o.flag] if v else []
             elif o.kwargs.get("action") == "append":
                 argv += [x for item in v for x in (o.flag, item)]
+            elif o.name == "cycle":
+                argv += self.cycle_argv()
             elif v is not None:
                 argv += [o.flag, str(Path(v).resolve()) if o.path else str(v)]
         return argv + ["--bus-profile", self.bus_profile, "--inside-netns"] + self.bus_argv()

@@ -139,6 +139,15 @@ def build_summary(out: Path, a: RunConfig, bus_desc: str, wall_s: float, *, kill
     loop["sensor_to_command_us"] = sensor_to_command_us(tcu, plant) if rec is not None else None
     loop["plant"] = pstats.get("loop")
     summary["loop"] = loop
+    if rec is not None and a.drive_cycle is not None:
+        from hil_scripts.results.cycle import cycle_figures
+        from tcu.shift_schedule import load_shift_schedule
+        window = load_shift_schedule(a.shift_schedule).hunting_window_s
+        cy = summary["cycle"] = cycle_figures(a.drive_cycle, tcu, plant, window)
+        # ran to the cycle's end (not a node's early end), every shift it started complete
+        cy["completed"] = bool(tstats.get("end_reason") == "max duration"
+                               and float(tcu["t_s"][-1]) >= a.duration_s - 2e-3)
+        cy["all_shifts_completed"] = all(sh["shift_completed"] for sh in summary["shifts"])
     summary["frames"] = frames_table(tstats.get("frames", {}), pstats.get("frames", {}), rcounts)
     if rec is not None:
         # The plant outlives the TCU until the launcher stops it: the command timeout that

@@ -267,21 +267,22 @@ class HilRun:
                              *([] if lock or a.no_rt else ["--rt"])])
             if a.xcp is not None:
                 self._spawn(xcp_run.PROCESS, *xcp_run.spawn(a, nodes, start_timeout, prof), mf4=True)  # DAQ into MF4
-            plant_max_s = plant_max_duration_s(a.max_duration, self.restarts.get("tcu"))
+            plant_max_s = plant_max_duration_s(a.duration_s, self.restarts.get("tcu"))
             self._spawn("plant", *self._node("plant", "plant_emulator.runner", [
                 "--scenario", str(a.scenario), "--mode", a.mode, "--log", str(nodes / "plant.npz"),
                 "--stats", str(nodes / "plant.json"), "--max-duration", str(plant_max_s), *rt, *start_timeout,
                 *prof, *key, *(["--secoc-epoch-file", str(work / "plant.epoch")] if key else []),
-                *(["--driver"] if a.driver else [])],
+                *(["--driver"] if a.with_driver else []), *a.cycle_argv()],
                 fault_argv))
             cal = ["--calibration", str(a.calibration)] if a.calibration else []
             cal += ["--shift-schedule", str(Path(a.shift_schedule).resolve())] if a.shift_schedule else []
-            cal += ["--driver"] if a.driver else []
+            cal += ["--driver"] if a.with_driver else []
             go = work / "go"
             self._spawn("tcu", *self._node("tcu", "tcu.runner", [
                 "--controller", a.controller, "--mode", a.mode, "--log", str(nodes / "tcu.npz"),
-                "--stats", str(nodes / "tcu.json"), "--max-duration", str(a.max_duration),
-                "--after-shift", str(a.after_shift), "--go-file", str(go), *start_timeout, *cal, *rt, *prof, *key,
+                "--stats", str(nodes / "tcu.json"), "--max-duration", str(a.duration_s),
+                # a cycle runs to its end, every shift included
+                "--after-shift", str(-1.0 if a.cycle is not None else a.after_shift), "--go-file", str(go), *start_timeout, *cal, *rt, *prof, *key,
                 "--nvm", str(Path(a.nvm) if a.nvm else out / "dtc_memory.json")], fault_argv))
             for name in list(self.procs):
                 self._wait_ready(name)
@@ -340,7 +341,11 @@ class HilRun:
                   file=sys.stderr)
             return 130
         # 0: the shift completed (a fault run too: through the faults, or through the abort
-        # ramp that finishes it); 1: it did not (aborted back to 1st, a node killed, timed out)
+        # ramp that finishes it); 1: it did not (aborted back to 1st, a node killed, timed out).
+        # A cycle: 0 when it ran to its end and every shift it started completed.
+        cy = summary.get("cycle")
+        if a.cycle is not None:
+            return 0 if cy and cy["completed"] and cy["all_shifts_completed"] else 1
         return 0 if summary["shift_completed"] else 1
 
 

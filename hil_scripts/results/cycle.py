@@ -1,0 +1,58 @@
+"""A drive cycle's figures (summary.json ``cycle``, docs/summary.md) from the two nodes' per-step
+logs: how well the vehicle followed the trace, the time in each gear, the gear changes by
+shift type, hunting, and the downshifts the schedule asked for that the TCU held."""
+from __future__ import annotations
+
+from collections import Counter
+
+import numpy as np
+
+from dbc.messages import SAMPLE_S
+from tcu.phases import ShiftPhase, ShiftType
+
+_IDLE = int(ShiftPhase.IDLE)
+
+
+def _type_name(v: float) -> str:
+    try:
+        return ShiftType(int(v)).name.lower()
+    except ValueError:
+        return str(int(v))
+
+
+def cycle_figures(cycle, tcu: dict, plant: dict, hunting_window_s: float) -> dict:
+    """``tcu`` and ``plant``: the nodes' logs (columns by name, as in nodes/*.npz)."""
+    t = plant["step"].astype(float) * SAMPLE_S  # the plant's state at step k is at k ms
+    on = t <= cycle.duration_s + 1e-9
+    v = plant["vehicle_speed_m_s"][on] * 3.6
+    err = np.interp(t[on], cycle.time_s, cycle.speed_kmh) - v
+    i = int(np.argmax(np.abs(err))) if len(err) else 0
+    gear, phase, ts = tcu["gear"], tcu["phase"], tcu["t_s"]
+    shift_type = tcu.get("shift_type", np.zeros_like(gear))
+    requested = tcu.get("requested_gear", gear)
+    # gear changes: a shift's end in another gear than it started in, typed as it ran
+    changes = []  # (time s, from gear, to gear, type)
+    active = phase != _IDLE
+    starts = np.flatnonzero(active & ~np.r_[False, active[:-1]])
+    for s0 in starts:
+        e = s0 + int(np.argmax(~active[s0:])) if (~active[s0:]).any() else len(gear)
+        if e < len(gear) and gear[e] != gear[max(s0 - 1, 0)]:
+            changes.append((float(ts[e]), int(gear[max(s0 - 1, 0)]), int(gear[e]), _type_name(shift_type[s0])))
+    hunting = sum(1 for a, b in zip(changes, changes[1:])
+                  if b[2] == a[1] and b[0] - a[0] < hunting_window_s)
+    # between shifts, the schedule asking for a gear below the one engaged: a downshift held
+    held = (~active) & (requested > 0) & (requested < gear)
+    held_onsets = int(np.sum(held & ~np.r_[False, held[:-1]]))
+    dt = float(np.median(np.diff(ts))) if len(ts) > 1 else SAMPLE_S
+    return {
+        "name": cycle.name, "duration_s": cycle.duration_s, "distance_km": round(cycle.distance_m / 1e3, 3),
+        "driven_km": round(float(np.sum(plant["vehicle_speed_m_s"][on]) * SAMPLE_S / 1e3), 3),
+        "speed_error_kmh": {"rms": round(float(np.sqrt(np.mean(err ** 2))), 3) if len(err) else None,
+                            "max": round(float(abs(err[i])), 3) if len(err) else None,
+                            "max_at_s": round(float(t[on][i]), 3) if len(err) else None},
+        "time_in_gear_s": {str(g): round(float(np.sum(gear == g)) * dt, 3) for g in sorted(set(gear.astype(int)))},
+        "gear_changes": len(changes),
+        "gear_changes_by_type": dict(Counter(c[3] for c in changes)),
+        "hunting_events": hunting,
+        "downshifts_held": held_onsets,
+    }

@@ -1,0 +1,65 @@
+"""`tcu-hil run --cycle`: the plant process drives a drive cycle with its driver model as the
+driver node, the TCU takes the pedal from DRIVER_Demand and shifts on its schedule, and the
+run lasts the cycle (lockstep, processes over udp_multicast in a private network namespace).
+The figures go into summary.json's ``cycle`` (docs/summary.md), and the trace replays to the
+very commands."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from dbc.netns import netns_command, netns_unavailable_reason
+from tests import summary_schema
+
+pytestmark = pytest.mark.skipif(netns_unavailable_reason() is not None,
+                                reason=f"needs a private network namespace: {netns_unavailable_reason()}")
+ROOT = Path(__file__).resolve().parents[1]
+# a launch to 30 km/h up a 2 deg slope, a cruise, a braked stop on the level: 16 s
+SHORT = "# a test cycle\ntime_s,speed_kmh,grade_deg\n0,0,2\n2,0,2\n9,30,2\n11,30,0\n13,30,0\n16,0,0\n"
+
+
+def run(tmp_path, *extra):
+    argv = [sys.executable, "-m", "hil_scripts.cli", "run", "--mode", "lockstep", "--no-netns", "--no-plots", *extra]
+    return subprocess.run(netns_command(argv), cwd=ROOT, capture_output=True, text=True, timeout=300)
+
+
+def test_a_short_cycle_in_lockstep_runs_to_its_end_and_replays_identically(tmp_path):
+    cycle = tmp_path / "short.csv"
+    cycle.write_text(SHORT)
+    out = tmp_path / "run"
+    done = run(tmp_path, "--cycle", str(cycle), "--out", str(out))
+    assert done.returncode == 0, done.stdout + done.stderr
+    s = json.loads((out / "summary.json").read_text())
+    summary_schema.check(s, "run")
+    cy = s["cycle"]
+    assert cy["completed"] and cy["all_shifts_completed"] and s["end_reason"] == "max duration"
+    assert cy["name"] == "short" and cy["duration_s"] == 16.0
+    # the driver model on this trace (tests/test_drive_cycle.py tunes nothing here): within 2 km/h
+    assert cy["speed_error_kmh"]["rms"] < 2.0 and cy["speed_error_kmh"]["max"] < 4.0, cy
+    assert cy["gear_changes_by_type"] == {"power_on_up": 1} and cy["hunting_events"] == 0
+    assert sum(cy["time_in_gear_s"].values()) == pytest.approx(16.0, abs=0.01)
+    assert cy["driven_km"] == pytest.approx(cy["distance_km"], rel=0.05)
+    assert "cycle short" in done.stdout and s["frames"]["DRIVER_Demand"]["timeouts"] == 0
+    assert s["frames"]["DRIVER_Demand"]["received"] >= 1590  # every 10 ms for 16 s, at the TCU
+    from dbc import load_database
+    from hil_scripts.trace.reader import read_trace
+    from hil_scripts.trace.replay import replay
+    from tcu.calibration import load_calibration
+    from tcu.phases import ControllerKind
+    res = replay(read_trace(out / "trace.log"), load_calibration(), ControllerKind.OFB_INT, load_database()).report()
+    assert res["identical"], res["first_divergence_by_signal_s"]
+    assert res["valve_cmd_frames_identical"] == res["valve_cmd_frames_compared"] > 15000
+
+
+def test_a_bad_cycle_file_is_one_line_before_any_node_starts(tmp_path):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("time_s,speed_kmh\n0,0\n1,-5\n")
+    done = run(tmp_path, "--cycle", str(bad), "--out", str(tmp_path / "out"))
+    assert done.returncode == 2
+    assert done.stderr.strip() == (f"tcu-hil run: error: drive cycle {bad} line 3: expected speed_kmh a number in "
+                                   "[0, 250], got '-5'"), done.stderr
+    assert not (tmp_path / "out").exists()
