@@ -34,18 +34,20 @@ from numba import njit
 
 from dbc.numba_cache import drop_stale
 
-from . import core_layout, observer, phases, reference, shift_schedule, slip_controller
+from . import core_layout, downshift, observer, phases, reference, shift_schedule, slip_controller
 from .calibration import Calibration
 from .phases import ControllerKind
 from .shift_schedule import ShiftSchedule
 # the data layout (tcu.core_layout), re-exported: callers read it from here
-from .core_layout import (ABORT_RAMP, ABORT_RETURN, CONST_DTYPE, FAULT, FILL, I, IDLE, INERTIA,  # noqa: F401
+from .core_layout import (ABORT_RAMP, ABORT_RETURN, COAST_DOWN, CONST_DTYPE, FAULT, FILL, I, IDLE,  # noqa: F401
+                          INERTIA, POWER_ON_DOWN,
                           INPUT_FIELDS, LOCKUP, N_TABLES, NO_SHIFT, O, OFB_INT, OUTPUT_FIELDS, POWER_OFF_UP,
                           POWER_ON_UP, SF, STATE_DTYPE, T_DOWN, T_KF, T_MU, T_TR, T_UP, TORQUE, TcuArrays,
                           _tables, constants, constants_records, default_schedule, table_rows)
 
 # the modules step() compiles in (numba checks only this file against its cache)
-CACHE_SOURCES = [m.__file__ for m in (core_layout, observer, phases, reference, shift_schedule, slip_controller)]
+CACHE_SOURCES = [m.__file__ for m in (core_layout, downshift, observer, phases, reference, shift_schedule,
+                                         slip_controller)]
 drop_stale(__file__, CACHE_SOURCES)
 
 
@@ -124,6 +126,7 @@ def power_on(C, S, UH, SH, i):
     s.u_b = 0.0
     s.lock_count = 0
     s.ramp_from = 0.0
+    s.ramp_from2 = 0.0
     s.flare_int = 0.0
     s.osc_lp = 0.0
     s.osc_lp2 = 0.0
@@ -239,18 +242,21 @@ def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
     # sensor faults and recovery, before the sequence
     ph = s.phase
     if not valid:
-        if ph == FILL or ph == TORQUE:
+        if ph == FILL or ph == TORQUE:  # back to the gear the shift started in
             s.shift_aborted = 1
-            s.target_gear = 1
+            s.target_gear = s.gear
             s.engaged = 0
             s.phase, s.phase_t0 = ABORT_RETURN, t
-        elif ph == INERTIA or ph == LOCKUP:
+        elif ph == INERTIA or ph == LOCKUP:  # on into the new gear, open loop
             s.shift_aborted = 1 if ph == INERTIA else 0   # a fault in lock-up aborts nothing
-            s.ramp_from = s.u_b
+            if s.target_gear < s.gear:  # a downshift ramps A in and B out
+                s.ramp_from, s.ramp_from2 = s.u_a, s.u_b
+            else:
+                s.ramp_from = s.u_b
             s.phase, s.phase_t0 = ABORT_RAMP, t
         elif ph == IDLE:
             s.phase, s.phase_t0 = FAULT, t
-    elif ph == FAULT or ph == ABORT_RETURN or (ph == ABORT_RAMP and s.gear == 2):
+    elif ph == FAULT or ph == ABORT_RETURN or (ph == ABORT_RAMP and s.gear == s.target_gear):
         s.phase, s.phase_t0 = IDLE, t
 
     t_in = t - s.phase_t0
@@ -265,8 +271,8 @@ def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
     shift_schedule.decide(c, s, t, pedal, v_kmh, row[12], valid and driver_ok, running,
                           _interp(pedal, tx, ty, tn, T_UP), _interp(pedal, tx, ty, tn, T_DOWN))
 
-    # IDLE: hold the gear; in 1st, an upshift asked for starts the sequence. A 2->1 asked for
-    # has no sequence yet: the request shows in TCU_Status, the gear is held.
+    # IDLE: hold the gear; a shift the schedule asks for starts its sequence: in 1st the
+    # upshift, in 2nd the downshift (tcu/downshift.py)
     if s.phase == IDLE:
         first = s.gear == 1
         u_a = c.hold_a if first else 0.0
@@ -274,11 +280,19 @@ def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
         if first and s.sc_req == 2:
             s.target_gear = 2
             s.shift_aborted = 0
-            # the one sequence so far is the paper's power-on upshift; the type tells them apart
+            # the one upshift sequence is the paper's power-on one; the type tells them apart
             s.shift_type = POWER_ON_UP if pedal >= c.sc_power_on else POWER_OFF_UP
             shift_schedule.shift_started(s, pedal)
             s.phase, s.phase_t0 = FILL, t
             t_in = 0.0
+        elif not first and s.sc_req == 1:
+            s.target_gear = 1
+            s.shift_aborted = 0
+            s.shift_type = POWER_ON_DOWN if pedal >= c.sc_power_on else COAST_DOWN
+            shift_schedule.shift_started(s, pedal)
+            s.phase, s.phase_t0 = FILL, t
+            t_in = 0.0
+    down = s.target_gear < s.gear
 
     # hand-over torque: the engine's reported torque x the converter torque ratio
     if c.handover_engine:
@@ -286,8 +300,14 @@ def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
     else:
         tt_ho = tt
 
+    if down and (s.phase == FILL or s.phase == TORQUE or s.phase == INERTIA or s.phase == LOCKUP):
+        u_a, u_b, ref, x2d, _ = downshift.step(c, s, t, t_in, x1, w_out, mu, f2, z_hat,
+                                               _b_pressure_for_torque(c, tt_ho, mu))
+        if s.gear == 1:
+            s.phase, s.phase_t0 = IDLE, t
+
     # FILL: fast fill, then hold just above the kiss point; A lowered to a margin
-    if s.phase == FILL:
+    if s.phase == FILL and not down:
         u_a = _current_for_kpa(c, _a_pressure_for_torque(c, c.a_release_margin * tt_ho / c.gamma))
         hold_b = _current_for_kpa(c, c.kiss_b + c.fill_hold_margin)
         u_b = c.fast_fill_current if t_in < c.fast_fill_s else hold_b
@@ -298,7 +318,7 @@ def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
 
     # TORQUE: B's torque ramps up to overlap x turbine torque, A follows what is left;
     # a flare (brake A's ring turning backwards) adds to B and stops A's release
-    if s.phase == TORQUE:
+    if s.phase == TORQUE and not down:
         r = _min(t_in / c.torque_phase_s, 1.0)
         tb = r * c.overlap * tt_ho
         ring = wt_in - c.one_plus_gamma * x1
@@ -333,7 +353,7 @@ def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
             t_in = 0.0
 
     # INERTIA: the paper's controller tracks the no-lurch reference to lock-up
-    if s.phase == INERTIA:
+    if s.phase == INERTIA and not down:
         ref_i, ref_dot_i, _ = reference.evaluate(c, s, t_in)
         if c.kind == SF:
             if p_true != p_true:
@@ -399,7 +419,11 @@ def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
 
     # LOCKUP ramps B to full; ABORT_RAMP does the same, three times slower, open loop
     ph = s.phase
-    if ph == LOCKUP or ph == ABORT_RAMP:
+    if down and ph == ABORT_RAMP:
+        u_a, u_b = downshift.abort_ramp(c, s, t - s.phase_t0)
+        if s.gear == 1:
+            s.phase, s.phase_t0 = (IDLE if valid else FAULT), t
+    elif not down and (ph == LOCKUP or ph == ABORT_RAMP):
         if ph == LOCKUP:
             r = _min(t_in / c.lockup_ramp_s, 1.0)
         else:
@@ -412,8 +436,8 @@ def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
                 s.phase, s.phase_t0 = IDLE, t
             else:
                 s.phase, s.phase_t0 = FAULT, t
-    if s.phase == ABORT_RETURN:
-        u_a, u_b = c.hold_a, 0.0
+    if s.phase == ABORT_RETURN:  # the gear the shift started in
+        u_a, u_b = (c.hold_a, 0.0) if s.gear == 1 else (0.0, c.u_max)
     if s.phase == FAULT:
         first = s.gear == 1
         u_a = c.hold_a if first else 0.0

@@ -18,7 +18,8 @@ from .shift_schedule import ShiftSchedule, load_shift_schedule, schedule_constan
 
 IDLE, FILL, TORQUE, INERTIA, LOCKUP, ABORT_RAMP, FAULT, ABORT_RETURN = (int(p) for p in ShiftPhase)
 SF, OFB, OFB_INT = (int(k) for k in ControllerKind)
-NO_SHIFT, POWER_ON_UP, POWER_OFF_UP = (int(k) for k in (ShiftType.NONE, ShiftType.POWER_ON_UP, ShiftType.POWER_OFF_UP))
+NO_SHIFT, POWER_ON_UP, POWER_OFF_UP, COAST_DOWN, POWER_ON_DOWN = (int(k) for k in (
+    ShiftType.NONE, ShiftType.POWER_ON_UP, ShiftType.POWER_OFF_UP, ShiftType.COAST_DOWN, ShiftType.POWER_ON_DOWN))
 
 # tables (T_DOWN: the shift schedule's downshift line)
 T_MU, T_KF, T_TR, T_UP, T_DOWN = range(5)
@@ -50,14 +51,14 @@ _CONST_FLOATS = (
     "adapt_forget", "adapt_min", "adapt_max", "adapt_blank", "adapt_prior", "age_max",
     # the shift schedule (tcu.shift_schedule.schedule_constants)
     "sc_min_gear_s", "sc_hunt_s", "sc_hunt_band", "sc_kick_pct", "sc_kick_rate", "sc_kick_release", "sc_kick_vmax",
-    "sc_rate_tau", "sc_rate_alpha", "sc_power_on",
+    "sc_rate_tau", "sc_rate_alpha", "sc_power_on", "dn_gain",
 )
 _CONST_INTS = ("adapt", "kind", "integral", "delay", "window", "predict", "without_flare", "handover_engine",
                "osc_reversals", "predict_age")
 CONST_DTYPE = np.dtype([(n, np.float64) for n in _CONST_FLOATS] + [(n, np.int64) for n in _CONST_INTS])
 
 _STATE_FLOATS = (
-    "phase_t0", "u_a", "u_b", "ramp_from", "flare_int", "osc_lp", "osc_lp2", "osc_env", "gain_scale",
+    "phase_t0", "u_a", "u_b", "ramp_from", "ramp_from2", "flare_int", "osc_lp", "osc_lp2", "osc_env", "gain_scale",
     "z_hat", "p_wt", "p_x1", "p_f1", "p_f2", "p_g1", "p_g2",
     "x0", "v0", "c2", "c3",
     "theta", "zm", "sxx", "sxy",

@@ -67,6 +67,8 @@ class ShiftSchedule:
     kickdown_speed_max_kmh: float = 35.0
     pedal_rate_filter_s: float = 0.05
     power_on_pedal_min_pct: float = 5.0  # at or above: a power-on shift; below: power-off / coast
+    # the 2->1 sequence (tcu/downshift.py): its pressure loop's gain against the upshift's kappa2
+    downshift_gain_scale: float = 0.3
 
     def line_speeds_kmh(self, cal: Calibration) -> list[tuple[float, float, float]]:
         """(pedal, up line, down line) at every breakpoint of either line."""
@@ -83,7 +85,7 @@ BOUNDS = {"downshift_pedal_pct": (0.0, 100.0), "downshift_speed_kmh": (0.0, 300.
            "hunting_pedal_band_pct": (0.0, 100.0), "kickdown_pedal_pct": (0.0, 100.0),
            "kickdown_rate_pct_per_s": (1.0, 1e5), "kickdown_release_pct": (0.0, 100.0),
            "kickdown_speed_max_kmh": (0.0, 300.0), "pedal_rate_filter_s": (0.002, 5.0),
-           "power_on_pedal_min_pct": (0.0, 100.0)}
+           "power_on_pedal_min_pct": (0.0, 100.0), "downshift_gain_scale": (0.05, 1.0)}
 
 
 def _err(source, msg) -> CalibrationError:
@@ -154,7 +156,7 @@ def schedule_constants(sched: ShiftSchedule, sample_s: float) -> dict:
         sc_kick_rate=sched.kickdown_rate_pct_per_s, sc_kick_release=sched.kickdown_release_pct,
         sc_kick_vmax=sched.kickdown_speed_max_kmh, sc_rate_tau=sched.pedal_rate_filter_s,
         sc_rate_alpha=1.0 - math.exp(-sample_s / sched.pedal_rate_filter_s),
-        sc_power_on=sched.power_on_pedal_min_pct,
+        sc_power_on=sched.power_on_pedal_min_pct, dn_gain=sched.downshift_gain_scale,
     )
 
 

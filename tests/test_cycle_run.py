@@ -40,7 +40,9 @@ def test_a_short_cycle_in_lockstep_runs_to_its_end_and_replays_identically(tmp_p
     assert cy["name"] == "short" and cy["duration_s"] == 16.0
     # the driver model on this trace (tests/test_drive_cycle.py tunes nothing here): within 2 km/h
     assert cy["speed_error_kmh"]["rms"] < 2.0 and cy["speed_error_kmh"]["max"] < 4.0, cy
-    assert cy["gear_changes_by_type"] == {"power_on_up": 1} and cy["hunting_events"] == 0
+    # up on the launch, down near standstill in the braked stop
+    assert cy["gear_changes_by_type"] == {"power_on_up": 1, "coast_down": 1} and cy["hunting_events"] == 0
+    assert cy["downshifts_held"] == 0 and s["n_shifts"] == 2
     assert sum(cy["time_in_gear_s"].values()) == pytest.approx(16.0, abs=0.01)
     assert cy["driven_km"] == pytest.approx(cy["distance_km"], rel=0.05)
     assert "cycle short" in done.stdout and s["frames"]["DRIVER_Demand"]["timeouts"] == 0

@@ -94,6 +94,7 @@ DIDS: dict[int, DidSpec] = {d.did: d for d in (
     DidSpec(0x0227, "kickdown_speed_max_kmh", 4, "cal", 0.0, 300.0),
     DidSpec(0x0228, "pedal_rate_filter_s", 4, "cal", 0.002, 5.0),
     DidSpec(0x0229, "power_on_pedal_min_pct", 4, "cal", 0.0, 100.0),
+    DidSpec(0x022A, "downshift_gain_scale", 4, "cal", 0.05, 1.0),
 )}
 CAL_DIDS = tuple(d for d in DIDS if DIDS[d].kind == "cal")
 # docs/diagnostics.md 0x2E and docs/shift-schedule.md: a table's breakpoints strictly

@@ -67,8 +67,9 @@ def shift_metrics(rec: RunRecord, seg: ShiftSegment) -> dict:
     out = {
         "shift_start_s": float(t[seg.start]),
         "shift_end_s": float(t[seg.end - 1]),
-        "shift_completed": bool(seg.end < len(t) and rec["gear"][seg.end] == 2
-                                and rec["phase"][seg.end] == ShiftPhase.IDLE),
+        # idle again in another gear than before it (a 2->1 too; an abort back is not complete)
+        "shift_completed": bool(seg.end < len(t) and rec["phase"][seg.end] == ShiftPhase.IDLE
+                                and rec["gear"][seg.end] != (rec["gear"][seg.start - 1] if seg.start > 0 else 1)),
         "shift_aborted": bool(np.isin(phase, [ShiftPhase.ABORT_RAMP, ShiftPhase.ABORT_RETURN]).any()),
     }
     inertia = np.flatnonzero(phase == ShiftPhase.INERTIA)
