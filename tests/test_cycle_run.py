@@ -23,7 +23,7 @@ SHORT = "# a test cycle\ntime_s,speed_kmh,grade_deg\n0,0,2\n2,0,2\n9,30,2\n11,30
 
 
 def run(tmp_path, *extra):
-    argv = [sys.executable, "-m", "hil_scripts.cli", "run", "--mode", "lockstep", "--no-netns", "--no-plots", *extra]
+    argv = [sys.executable, "-m", "hil_scripts.cli", "run", "--mode", "lockstep", "--no-netns", *extra]
     return subprocess.run(netns_command(argv), cwd=ROOT, capture_output=True, text=True, timeout=300)
 
 
@@ -31,7 +31,7 @@ def test_a_short_cycle_in_lockstep_runs_to_its_end_and_replays_identically(tmp_p
     cycle = tmp_path / "short.csv"
     cycle.write_text(SHORT)
     out = tmp_path / "run"
-    done = run(tmp_path, "--cycle", str(cycle), "--out", str(out))
+    done = run(tmp_path, "--cycle", str(cycle), "--out", str(out), "--plots", "all")
     assert done.returncode == 0, done.stdout + done.stderr
     s = json.loads((out / "summary.json").read_text())
     summary_schema.check(s, "run")
@@ -43,6 +43,15 @@ def test_a_short_cycle_in_lockstep_runs_to_its_end_and_replays_identically(tmp_p
     # up on the launch, down near standstill in the braked stop
     assert cy["gear_changes_by_type"] == {"power_on_up": 1, "coast_down": 1} and cy["hunting_events"] == 0
     assert cy["downshifts_held"] == 0 and s["n_shifts"] == 2
+    up, down = s["shifts"]
+    assert (up["type"], up["from_gear"], up["to_gear"]) == ("power_on_up", 1, 2)
+    assert (down["type"], down["from_gear"], down["to_gear"]) == ("coast_down", 2, 1)
+    assert cy["by_type"]["coast_down"]["n"] == cy["by_type"]["coast_down"]["completed"] == 1
+    assert cy["by_type"]["coast_down"]["max_abs_slip_error_rad_s"] < 10.0  # the issue's bound, other types'
+    assert cy["by_type"]["power_on_up"]["max_abs_slip_error_rad_s"] < 5.0  # and the power-on upshift's
+    # the overview and a detail figure per shift (--plots all), listed and written
+    assert s["figures"] == ["cycle.png", "shift_001_power_on_up.png", "shift_002_coast_down.png"]
+    assert all((out / f).stat().st_size > 20_000 for f in s["figures"])
     assert sum(cy["time_in_gear_s"].values()) == pytest.approx(16.0, abs=0.01)
     assert cy["driven_km"] == pytest.approx(cy["distance_km"], rel=0.05)
     assert "cycle short" in done.stdout and s["frames"]["DRIVER_Demand"]["timeouts"] == 0
@@ -60,7 +69,7 @@ def test_a_short_cycle_in_lockstep_runs_to_its_end_and_replays_identically(tmp_p
 def test_a_bad_cycle_file_is_one_line_before_any_node_starts(tmp_path):
     bad = tmp_path / "bad.csv"
     bad.write_text("time_s,speed_kmh\n0,0\n1,-5\n")
-    done = run(tmp_path, "--cycle", str(bad), "--out", str(tmp_path / "out"))
+    done = run(tmp_path, "--cycle", str(bad), "--out", str(tmp_path / "out"), "--no-plots")
     assert done.returncode == 2
     assert done.stderr.strip() == (f"tcu-hil run: error: drive cycle {bad} line 3: expected speed_kmh a number in "
                                    "[0, 250], got '-5'"), done.stderr

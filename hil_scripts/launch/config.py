@@ -46,6 +46,8 @@ OPTIONS: tuple[Option, ...] = (
                                           "the cycle's length)"),
     _opt("after_shift", type=float, default=0.6, help="keep running this long after lock-up (s)"),
     _opt("no_plots", action="store_true", help="skip the PNG plots"),
+    _opt("plots", default="first", choices=("first", "all"),
+         help="with --cycle: a detail figure of the first shift of each type (default), or of every shift"),
     _opt("no_netns", action="store_true", help="never create a private network namespace"),
     _opt("no_rt", action="store_true", help="no SCHED_FIFO/affinity/mlockall in the processes"),
     _opt("fault", action="append", default=[], metavar="SPEC",
@@ -103,6 +105,7 @@ class RunConfig:
     max_duration: float | None = None  # s; None: 12, or the cycle's length
     after_shift: float = 0.6  # s
     no_plots: bool = False
+    plots: str = "first"
     no_netns: bool = False
     no_rt: bool = False
     fault: tuple[str, ...] = ()

@@ -35,8 +35,31 @@ def write_results(out: Path, cfg, bus_desc: str, wall_s: float, *, killed=(), re
         from hil_scripts.results.plots import plot_shift
         first = summary["shifts"][0] if summary["shifts"] else None
         plot_shift(rec, first, out / "shift.png", f"{summary['scenario']} / {cfg.controller} ({cfg.mode}, CAN)")
+        if cfg.drive_cycle is not None:
+            summary["figures"] = cycle_plots(out, cfg, summary, rec)
+            (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print_summary(summary, out)
     return summary
+
+
+def cycle_plots(out: Path, cfg, summary: dict, rec: RunRecord) -> list[str]:
+    """A cycle run's figures: cycle.png, and a detail figure of the first shift of each type
+    (shift_TYPE.png), or of every shift with --plots all (shift_NNN_TYPE.png)."""
+    from hil_scripts.results.plots import plot_cycle, plot_shift
+    plant = load_npz(out / NODES_DIR / "plant.npz")
+    names = [plot_cycle(cfg.drive_cycle, plant, summary["shifts"], out / "cycle.png",
+                        f"{cfg.drive_cycle.name} / {summary['scenario']} / {cfg.controller} ({cfg.mode})").name]
+    seen = set()
+    for sh in summary["shifts"]:
+        kind = sh.get("type") or "unknown"
+        if cfg.plots != "all" and kind in seen:
+            continue
+        seen.add(kind)
+        name = f"shift_{sh['index']:03d}_{kind}.png" if cfg.plots == "all" else f"shift_{kind}.png"
+        plot_shift(rec, sh, out / name, f"shift {sh['index']}: {kind}, {sh['from_gear']}->{sh['to_gear']} at "
+                                        f"{sh['shift_start_s']:.2f} s ({cfg.drive_cycle.name}, {cfg.mode})")
+        names.append(name)
+    return names
 
 
 def load_npz(path: Path) -> dict[str, np.ndarray]:
@@ -66,7 +89,10 @@ def build_record(tcu: dict, plant: dict, meta: dict) -> RunRecord:
     for c in ("valve_a_current_a", "valve_b_current_a", "phase", "gear", "target_gear", "slip_ref_rad_s",
               "slip_error_rad_s", "pressure_b_est_kpa", "pressure_b_des_kpa", "integral_state"):
         cols[c] = tcu[c].astype(float)
-    return RunRecord({c: np.asarray(cols[c], dtype=float) for c in COLUMNS}, meta)
+    out = {c: np.asarray(cols[c], dtype=float) for c in COLUMNS}
+    if "shift_type" in tcu:  # TCU_Status.ShiftType (a log of before it has none)
+        out["shift_type"] = tcu["shift_type"].astype(float)
+    return RunRecord(out, meta)
 
 
 def _read_json(path: Path) -> dict:
@@ -148,6 +174,7 @@ def build_summary(out: Path, a: RunConfig, bus_desc: str, wall_s: float, *, kill
         cy["completed"] = bool(tstats.get("end_reason") == "max duration"
                                and float(tcu["t_s"][-1]) >= a.duration_s - 2e-3)
         cy["all_shifts_completed"] = all(sh["shift_completed"] for sh in summary["shifts"])
+        cy["by_type"] = by_type(summary["shifts"])
     summary["frames"] = frames_table(tstats.get("frames", {}), pstats.get("frames", {}), rcounts)
     if rec is not None:
         # The plant outlives the TCU until the launcher stops it: the command timeout that
@@ -180,6 +207,22 @@ def build_summary(out: Path, a: RunConfig, bus_desc: str, wall_s: float, *, kill
         summary["faults"] = [{"kind": "trace-unreadable", "message": str(exc), "first_detected_s": None,
                               "flag": None, "recovered_s": None}]
     return summary, rec
+
+
+def by_type(shifts: list[dict]) -> dict:
+    """Per shift type: how many, how many completed, and the worst of each figure."""
+    out: dict[str, dict] = {}
+    for sh in shifts:
+        row = out.setdefault(sh.get("type") or "unknown", {"n": 0, "completed": 0})
+        row["n"] += 1
+        row["completed"] += int(sh["shift_completed"])
+        for key, worst in (("max_abs_slip_error_rad_s", max), ("inertia_phase_s", max),
+                           ("lockup_jerk_max_m_s3", max), ("clutch_b_energy_kj", max),
+                           ("max_turbine_flare_rad_s", max), ("min_output_torque_nm", min)):
+            v = sh.get(key)
+            if v is not None:
+                row[key] = v if key not in row else worst(row[key], v)
+    return out
 
 
 def _deenergized_after(tcu: dict, plant: dict) -> int:

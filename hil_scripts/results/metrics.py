@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tcu.phases import ShiftPhase
+from tcu.phases import ShiftPhase, ShiftType
 
 from hil_scripts.results.record import RunRecord
 
@@ -60,6 +60,22 @@ def _moving_average(x: np.ndarray, n: int) -> np.ndarray:
     return np.convolve(np.pad(x, (n // 2, n - 1 - n // 2), mode="edge"), k, mode="valid")
 
 
+def _shift_type(rec: RunRecord, sl: slice) -> str | None:
+    """The shift's type as TCU_Status said it (the most frequent non-zero value over the shift:
+    the status frame comes every 10 ms); None where the record has no type."""
+    if "shift_type" not in rec:
+        return None
+    v = rec["shift_type"][sl]
+    v = v[np.isfinite(v) & (v > 0)].astype(int)
+    if not len(v):
+        return None
+    k = int(np.bincount(v).argmax())
+    try:
+        return ShiftType(k).name.lower()
+    except ValueError:
+        return str(k)
+
+
 def shift_metrics(rec: RunRecord, seg: ShiftSegment) -> dict:
     t = rec["t_s"]
     phase = rec["phase"][seg.start:seg.end]
@@ -71,6 +87,9 @@ def shift_metrics(rec: RunRecord, seg: ShiftSegment) -> dict:
         "shift_completed": bool(seg.end < len(t) and rec["phase"][seg.end] == ShiftPhase.IDLE
                                 and rec["gear"][seg.end] != (rec["gear"][seg.start - 1] if seg.start > 0 else 1)),
         "shift_aborted": bool(np.isin(phase, [ShiftPhase.ABORT_RAMP, ShiftPhase.ABORT_RETURN]).any()),
+        "from_gear": int(rec["gear"][seg.start - 1]) if seg.start > 0 else 1,
+        "to_gear": int(rec["gear"][min(seg.end, len(t) - 1)]),
+        "type": _shift_type(rec, sl),
     }
     inertia = np.flatnonzero(phase == ShiftPhase.INERTIA)
     keys = ("inertia_phase_s", "max_abs_slip_error_rad_s", "rms_slip_error_rad_s",

@@ -134,3 +134,48 @@ def plot_replay(res, path: Path, title: str) -> Path:
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return path
+
+
+TYPE_COLORS = {"power_on_up": "C0", "power_off_up": "C2", "coast_down": "C1", "power_on_down": "C3"}
+
+
+def plot_cycle(cycle, plant: dict, shifts: list[dict], path: Path, title: str) -> Path:
+    """A drive cycle's overview: the vehicle's speed against the trace, the pedal and the brake
+    the driver model gave, and the gear, each shift marked by its type. ``plant``: the plant's
+    per-step log (nodes/plant.npz columns)."""
+    t = plant["step"].astype(float) * 1e-3
+    fig, axs = plt.subplots(3, 1, figsize=(13, 9), sharex=True, gridspec_kw={"height_ratios": [3, 2, 1]})
+    fig.suptitle(title)
+    ax = axs[0]
+    ax.plot(cycle.time_s, cycle.speed_kmh, color="k", lw=1.0, label=f"trace ({cycle.name})")
+    ax.plot(t, plant["vehicle_speed_m_s"] * 3.6, color="C4", lw=1.2, label="vehicle")
+    ax.set_ylabel("speed [km/h]")
+    ax = axs[1]
+    ax.plot(t, plant["pedal_pct"], color="C2", label="accelerator pedal [%]")
+    ax.plot(t, plant["brake_pressure_bar"], color="C3", label="brake pressure [bar]")
+    ax.set_ylabel("pedal [%], brake [bar]")
+    ax = axs[2]
+    gear = np.full(len(t), np.nan)
+    if len(shifts):
+        gear[:] = shifts[0]["from_gear"]
+        for sh in shifts:
+            gear[t >= sh["shift_end_s"]] = sh["to_gear"]
+    ax.step(t, gear, where="post", color="k", label="gear")
+    ax.set_ylabel("gear")
+    ax.set_yticks([1, 2])
+    seen = set()
+    for sh in shifts:
+        kind = sh.get("type") or "unknown"
+        for a in axs:
+            a.axvline(sh["shift_start_s"], color=TYPE_COLORS.get(kind, "C7"), lw=0.8, alpha=0.7,
+                      label=kind if (a is axs[0] and kind not in seen) else None)
+        seen.add(kind)
+    for a in axs:
+        a.grid(alpha=0.3)
+        a.legend(loc="upper right", fontsize=8)
+    axs[-1].set_xlabel("time [s]  (lines: shifts, by type)")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path

@@ -223,6 +223,9 @@ def build_record(dec: Decoded, cal, meta: dict | None = None) -> RunRecord:
                                          f"estimate, not the plant's internal figure")}
     rec_meta.update(meta or {})
     cols = {k: np.asarray(c[k], dtype=float) for k in COLUMNS}
+    shift_type = H("TCU_Status", "ShiftType")  # (0 on a bus without DRIVER_Demand)
+    if np.isfinite(shift_type).any():
+        cols["shift_type"] = shift_type
     return RunRecord(cols, rec_meta)
 
 
