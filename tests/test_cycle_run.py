@@ -74,3 +74,47 @@ def test_a_bad_cycle_file_is_one_line_before_any_node_starts(tmp_path):
     assert done.stderr.strip() == (f"tcu-hil run: error: drive cycle {bad} line 3: expected speed_kmh a number in "
                                    "[0, 250], got '-5'"), done.stderr
     assert not (tmp_path / "out").exists()
+
+
+def _shift_rows(s):
+    return [(sh["type"], sh["from_gear"], sh["to_gear"]) for sh in s["shifts"]]
+
+
+@pytest.mark.realtime
+def test_the_short_cycle_in_realtime_makes_the_lockstep_shifts(request, tmp_path):
+    """The same cycle free-running at 1 ms: the same shifts (type and gears, in order) as in
+    lockstep, each with its max slip error within 1 rad/s of lockstep's, no timeout, the loop
+    within its overrun budget (tests/realtime.py: retried, each miss reported)."""
+    from tests.realtime import loop_misses, retry
+    cycle = tmp_path / "short.csv"
+    cycle.write_text(SHORT)
+    done = run(tmp_path, "--cycle", str(cycle), "--out", str(tmp_path / "lockstep"), "--no-plots")
+    assert done.returncode == 0, done.stdout + done.stderr
+    ref = json.loads((tmp_path / "lockstep" / "summary.json").read_text())
+
+    def attempt(i):
+        out = tmp_path / f"try{i}"
+        argv = [sys.executable, "-m", "hil_scripts.cli", "run", "--mode", "realtime", "--no-netns", "--no-plots",
+                "--cycle", str(cycle), "--out", str(out)]
+        d = subprocess.run(netns_command(argv), cwd=ROOT, capture_output=True, text=True, timeout=300)
+        if not (out / "summary.json").exists():
+            return None, [f"run failed ({d.returncode}): {(d.stderr.strip().splitlines() or ['no output'])[-1]}"]
+        s = json.loads((out / "summary.json").read_text())
+        why = [] if d.returncode == 0 else [f"exit {d.returncode}: cycle {s.get('cycle')}"]
+        if _shift_rows(s) != _shift_rows(ref):
+            why.append(f"shifts {_shift_rows(s)}, lockstep {_shift_rows(ref)}")
+        else:
+            for a, b in zip(s["shifts"], ref["shifts"]):
+                if abs(a["max_abs_slip_error_rad_s"] - b["max_abs_slip_error_rad_s"]) > 1.0:
+                    why.append(f"{a['type']} max slip error {a['max_abs_slip_error_rad_s']:.2f}, lockstep "
+                               f"{b['max_abs_slip_error_rad_s']:.2f} rad/s")
+        timeouts = {n: r["timeouts"] for n, r in s["frames"].items() if not n.startswith("_") and r.get("timeouts")}
+        if timeouts:
+            why.append(f"timeouts {timeouts}")
+        return s, why + loop_misses(s)
+    s = retry(request, attempt)
+    print("\nrealtime short cycle: " + ", ".join(
+        f"{a['type']} {a['max_abs_slip_error_rad_s']:.2f} (lockstep {b['max_abs_slip_error_rad_s']:.2f})"
+        for a, b in zip(s["shifts"], ref["shifts"])) + " rad/s")
+    summary_schema.check(s, "run")
+    assert s["cycle"]["completed"] and s["cycle"]["speed_error_kmh"]["rms"] < 2.0
