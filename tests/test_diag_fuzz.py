@@ -231,7 +231,9 @@ def test_at_standstill_with_the_programming_session(actions):
 
 _writes = st.lists(st.one_of(
     _cat(st.just(0x2E), st.one_of(_in_range_write, _in_range_write, _any_write)).map(lambda p: ("req", p, False)),
-    _cat(st.just(0x2E), _in_range_write).map(lambda p: ("req", p, True)),
+    # functionally addressed: single frames only (ISO 15765-2; the tester's stack would wait for
+    # a flow control that a functional first frame never gets): a table's write is 23 bytes
+    _cat(st.just(0x2E), _in_range_write).filter(lambda p: len(p) <= 7).map(lambda p: ("req", p, True)),
     st.lists(st.sampled_from(U.CAL_DIDS), min_size=1, max_size=3).map(
         lambda ds: ("req", b"\x22" + b"".join(d.to_bytes(2, "big") for d in ds), False))), min_size=2, max_size=10)
 
