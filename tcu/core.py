@@ -277,18 +277,15 @@ def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
         first = s.gear == 1
         u_a = c.hold_a if first else 0.0
         u_b = 0.0 if first else c.u_max
-        if first and s.sc_req == 2:
-            s.target_gear = 2
+        if s.sc_req != s.gear:
+            s.target_gear = s.sc_req
             s.shift_aborted = 0
-            # the one upshift sequence is the paper's power-on one; the type tells them apart
-            s.shift_type = POWER_ON_UP if pedal >= c.sc_power_on else POWER_OFF_UP
-            shift_schedule.shift_started(s, pedal)
-            s.phase, s.phase_t0 = FILL, t
-            t_in = 0.0
-        elif not first and s.sc_req == 1:
-            s.target_gear = 1
-            s.shift_aborted = 0
-            s.shift_type = POWER_ON_DOWN if pedal >= c.sc_power_on else COAST_DOWN
+            # the type by the pedal (the one upshift sequence is the paper's power-on one)
+            power = pedal >= c.sc_power_on
+            if s.sc_req > s.gear:
+                s.shift_type = POWER_ON_UP if power else POWER_OFF_UP
+            else:
+                s.shift_type = POWER_ON_DOWN if power else COAST_DOWN
             shift_schedule.shift_started(s, pedal)
             s.phase, s.phase_t0 = FILL, t
             t_in = 0.0
