@@ -145,6 +145,7 @@ def power_on(C, S, UH, SH, i):
     s.v0 = 0.0
     s.c2 = 0.0
     s.c3 = 0.0
+    s.ref_T = c.ref_duration
     s.chi = 0.0
     s.x2d = 0.0
     s.initialized = 0
@@ -303,12 +304,23 @@ def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
         if s.gear == 1:
             s.phase, s.phase_t0 = IDLE, t
 
-    # FILL: fast fill, then hold just above the kiss point; A lowered to a margin
+    # FILL: fast fill, then hold just above the kiss point; A lowered to a margin. The
+    # power-off upshift has no torque to hand over: A keeps a margin over the engine's drag,
+    # B waits just above its kiss point (the power-on margin would already pull the turbine
+    # down), and the inertia phase follows the fill (docs/controller.md)
+    power_off = s.shift_type == POWER_OFF_UP
+    start_inertia = False
     if s.phase == FILL and not down:
-        u_a = _current_for_kpa(c, _a_pressure_for_torque(c, c.a_release_margin * tt_ho / c.gamma))
-        hold_b = _current_for_kpa(c, c.kiss_b + c.fill_hold_margin)
+        if power_off:
+            u_a = _current_for_kpa(c, _a_pressure_for_torque(c, c.a_release_margin * abs(te_in) / c.gamma))
+            hold_b = _current_for_kpa(c, c.kiss_b + c.po_fill_margin)
+        else:
+            u_a = _current_for_kpa(c, _a_pressure_for_torque(c, c.a_release_margin * tt_ho / c.gamma))
+            hold_b = _current_for_kpa(c, c.kiss_b + c.fill_hold_margin)
         u_b = c.fast_fill_current if t_in < c.fast_fill_s else hold_b
-        if t_in >= c.fill_s:
+        if t_in >= c.fill_s and power_off:
+            start_inertia = True
+        elif t_in >= c.fill_s:
             s.phase, s.phase_t0 = TORQUE, t
             s.flare_int = 0.0
             t_in = 0.0
@@ -327,27 +339,32 @@ def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
         ua_t = _current_for_kpa(c, _a_pressure_for_torque(c, ta)) if r < 1.0 else 0.0
         u_a = _max(ua_t, s.u_a) if (flare > 0.0 and r < 1.0) else ua_t
         u_b = ub_t
-        if r >= 1.0:
-            # inertia-phase start: the cubic from the slip and its rate over the window
-            first_x = sh[s.sh_start]
-            last_x = sh[(s.sh_start + s.sh_count - 1) % w1]
-            v0 = (last_x - first_x) / ((s.sh_count - 1) * T) if s.sh_count > 1 else 0.0 * x1
-            reference.start(c, s, x1, v0)
-            slip_controller.reset(s)   # integral reset at the inertia-phase start
-            s.engaged = 1        # the observer runs eq. (5) from here
-            s.osc_lp = s.u_b
-            s.osc_lp2 = 0.0
-            s.osc_env = 0.0
-            s.osc_sign = 0
-            s.osc_rev = 0
-            s.gain_scale = 1.0
-            s.theta = 1.0        # input-gain estimate: starts at the design model's
-            s.zm = z_hat
-            s.sxx = 0.0
-            s.sxy = 0.0
-            s.lock_count = 0
-            s.phase, s.phase_t0 = INERTIA, t
-            t_in = 0.0
+        start_inertia = r >= 1.0
+    if start_inertia:
+        # inertia-phase start: the cubic from the slip and its rate over the window
+        first_x = sh[s.sh_start]
+        last_x = sh[(s.sh_start + s.sh_count - 1) % w1]
+        v0 = (last_x - first_x) / ((s.sh_count - 1) * T) if s.sh_count > 1 else 0.0 * x1
+        # the power-off upshift's own reference: longer, so that B pulls the turbine (and
+        # the engine behind it) down gently: its torque pushes the coasting car forward
+        reference.start(c, s, x1, v0, c.po_ref_T if power_off else c.ref_duration)
+        slip_controller.reset(s)   # integral reset at the inertia-phase start
+        s.engaged = 1        # the observer runs eq. (5) from here
+        s.osc_lp = s.u_b
+        s.osc_lp2 = 0.0
+        s.osc_env = 0.0
+        s.osc_sign = 0
+        s.osc_rev = 0
+        # the power-off upshift's pressure loop detuned like the downshift's: B just above
+        # its kiss point at the full kappa2 sticks and breaks away (docs/controller.md)
+        s.gain_scale = c.dn_gain if power_off else 1.0
+        s.theta = 1.0        # input-gain estimate: starts at the design model's
+        s.zm = z_hat
+        s.sxx = 0.0
+        s.sxy = 0.0
+        s.lock_count = 0
+        s.phase, s.phase_t0 = INERTIA, t
+        t_in = 0.0
 
     # INERTIA: the paper's controller tracks the no-lurch reference to lock-up
     if s.phase == INERTIA and not down:
@@ -406,7 +423,7 @@ def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
         u_b = u_i
         ref = ref_i
         s.lock_count = s.lock_count + 1 if x1 <= c.lockup_slip else 0
-        if s.lock_count >= 3 or t_in >= c.ref_duration + c.inertia_overrun_s:
+        if s.lock_count >= 3 or t_in >= s.ref_T + c.inertia_overrun_s:
             s.frozen = 1         # integral stops at lock-up
             s.engaged = 0        # locked: the slip model no longer holds; valve model from here
             s.ramp_from = u_b
@@ -490,7 +507,7 @@ def warm_up() -> None:
     step_all(*a, x, y)
     lookup(a.tx, a.ty, a.tn, 0, T_MU, 1.0)
     observer.update_at(a.c, a.s, 0, 1.0, 1.0, 0.1, 1.0, 1.0, 0.0)
-    reference.start_at(a.c, a.s, 0, 1.0, 0.0)
+    reference.start_at(a.c, a.s, 0, 1.0, 0.0, 0.3)
     reference.evaluate_at(a.c, a.s, 0, 0.0)
     slip_controller.law_at(a.c, a.s, 0, 1.0, 1.0, 0.0, 0.1, 0.0, 0.0, 1.0)
     power_on(a.c, a.s, a.uh, a.sh, 0)

@@ -66,14 +66,14 @@ def step(c, s, t, t_in, x1, w_out, mu, f2, x2, b_hold_kpa):
         u_a = a_kiss
         u_b = s.ramp_from2 + r * (_current_for_kpa(c, b_hold_kpa) - s.ramp_from2)
         if r >= 1.0:
-            reference.start(c, s, sync_distance(c, x1, w_out), 0.0)
+            reference.start(c, s, sync_distance(c, x1, w_out), 0.0, c.ref_duration)
             slip_controller.reset(s)
             s.engaged = 1  # the observer runs eq. (5): B slips from here
             s.lock_count = 0
             s.phase, s.phase_t0 = INERTIA, t
             t_in = 0.0
     if s.phase == INERTIA or s.phase == LOCKUP:
-        d_ref, d_ref_dot, _ = reference.evaluate(c, s, t_in if s.phase == INERTIA else c.ref_duration)
+        d_ref, d_ref_dot, _ = reference.evaluate(c, s, t_in if s.phase == INERTIA else s.ref_T)
         ref = w_out / c.gamma - d_ref
         # the pressure loop detuned (shift_schedule.downshift_gain_scale): B near its kiss
         # point at full kappa2 sticks and breaks away in a 25 Hz limit cycle
@@ -83,7 +83,7 @@ def step(c, s, t, t_in, x1, w_out, mu, f2, x2, b_hold_kpa):
     if s.phase == INERTIA:
         u_a = a_kiss
         s.lock_count = s.lock_count + 1 if abs(sync_distance(c, x1, w_out)) <= c.lockup_slip else 0
-        if s.lock_count >= 3 or t_in >= c.ref_duration + c.inertia_overrun_s:
+        if s.lock_count >= 3 or t_in >= s.ref_T + c.inertia_overrun_s:
             s.frozen = 1
             s.ramp_from = a_kiss
             s.phase, s.phase_t0 = LOCKUP, t

@@ -35,6 +35,7 @@ class ShiftReason(IntEnum):
     HELD_HUNTING = 5  # the opposite shift came too recently, with a steady pedal
     HELD_SELECTOR = 6  # selector in N, P or R: no upshift
     HELD_FAULT = 7  # the driver's demand is invalid or missing (or the speeds are)
+    HELD_LIFT_FOOT = 8  # an upshift waits while the pedal falls fast: typed where it settles
 
 
 class ControllerKind(IntEnum):

@@ -20,6 +20,10 @@ with), and the guards real TCUs have:
   ``kickdown_rate_pct_per_s`` latches a 2->1 request (below ``kickdown_speed_max_kmh``, the
   1st-gear overspeed limit) until the pedal falls ``kickdown_release_pct`` below that; it is
   not held as hunting (the driver asked for it);
+- lift-foot: an upshift the up line asks for while the pedal falls faster than
+  ``liftfoot_rate_pct_per_s`` waits until the pedal has settled (reason held_lift_foot), so
+  that it is typed by where the pedal comes to rest: a driver who lifts off at 35 km/h in 1st
+  gets the power-off upshift, not a power-on one started on the way down;
 - no upshift with the selector in P, R or N; the driver's demand invalid or missing: no
   request at all (the gear is held, reason held_fault).
 
@@ -69,6 +73,11 @@ class ShiftSchedule:
     power_on_pedal_min_pct: float = 5.0  # at or above: a power-on shift; below: power-off / coast
     # the 2->1 sequence (tcu/downshift.py): its pressure loop's gain against the upshift's kappa2
     downshift_gain_scale: float = 0.3
+    liftfoot_rate_pct_per_s: float = 100.0  # an upshift waits while the pedal falls faster than this
+    # the power-off upshift (docs/controller.md): clutch B's hold above its kiss point in the
+    # fill, and the inertia phase's no-lurch reference's duration
+    power_off_fill_margin_kpa: float = 20.0
+    power_off_ref_duration_s: float = 0.6
 
     def line_speeds_kmh(self, cal: Calibration) -> list[tuple[float, float, float]]:
         """(pedal, up line, down line) at every breakpoint of either line."""
@@ -85,7 +94,9 @@ BOUNDS = {"downshift_pedal_pct": (0.0, 100.0), "downshift_speed_kmh": (0.0, 300.
            "hunting_pedal_band_pct": (0.0, 100.0), "kickdown_pedal_pct": (0.0, 100.0),
            "kickdown_rate_pct_per_s": (1.0, 1e5), "kickdown_release_pct": (0.0, 100.0),
            "kickdown_speed_max_kmh": (0.0, 300.0), "pedal_rate_filter_s": (0.002, 5.0),
-           "power_on_pedal_min_pct": (0.0, 100.0), "downshift_gain_scale": (0.05, 1.0)}
+           "power_on_pedal_min_pct": (0.0, 100.0), "downshift_gain_scale": (0.05, 1.0),
+           "liftfoot_rate_pct_per_s": (1.0, 1e5), "power_off_fill_margin_kpa": (0.0, 500.0),
+           "power_off_ref_duration_s": (0.05, 5.0)}
 
 
 def _err(source, msg) -> CalibrationError:
@@ -157,14 +168,16 @@ def schedule_constants(sched: ShiftSchedule, sample_s: float) -> dict:
         sc_kick_vmax=sched.kickdown_speed_max_kmh, sc_rate_tau=sched.pedal_rate_filter_s,
         sc_rate_alpha=1.0 - math.exp(-sample_s / sched.pedal_rate_filter_s),
         sc_power_on=sched.power_on_pedal_min_pct, dn_gain=sched.downshift_gain_scale,
+        sc_lift_rate=sched.liftfoot_rate_pct_per_s, po_ref_T=sched.power_off_ref_duration_s,
+        po_fill_margin=sched.power_off_fill_margin_kpa,
     )
 
 
 _NONE, _UP, _DOWN, _KICK = (int(r) for r in (ShiftReason.NONE, ShiftReason.UP_LINE, ShiftReason.DOWN_LINE,
                                              ShiftReason.KICKDOWN))
-_HELD_TIME, _HELD_HUNT, _HELD_SEL, _HELD_FAULT = (int(r) for r in (ShiftReason.HELD_MIN_TIME,
-                                                                   ShiftReason.HELD_HUNTING,
-                                                                   ShiftReason.HELD_SELECTOR, ShiftReason.HELD_FAULT))
+_HELD_TIME, _HELD_HUNT, _HELD_SEL, _HELD_FAULT, _HELD_LIFT = (
+    int(r) for r in (ShiftReason.HELD_MIN_TIME, ShiftReason.HELD_HUNTING, ShiftReason.HELD_SELECTOR,
+                     ShiftReason.HELD_FAULT, ShiftReason.HELD_LIFT_FOOT))
 
 
 @njit(cache=True, inline="always")
@@ -209,6 +222,8 @@ def decide(c, s, t, pedal, v_kmh, selector, ok, running, up_kmh, down_kmh):
     elif (why != _KICK and s.sc_last_dir == -d and in_gear < c.sc_hunt_s
           and abs(pedal - s.sc_last_pedal) < c.sc_hunt_band):
         s.sc_reason = _HELD_HUNT
+    elif d > 0 and rate <= -c.sc_lift_rate:
+        s.sc_reason = _HELD_LIFT
     else:
         s.sc_req, s.sc_reason = want, why
 

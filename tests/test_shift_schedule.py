@@ -191,6 +191,33 @@ def test_kickdown_on_a_fast_pedal_rise_only():
     assert {r for r, _ in got} == {2}
 
 
+def test_lift_foot_holds_the_upshift_until_the_pedal_settles():
+    """In 1st at 34 km/h (above the up line below 70 %): the pedal falls from 100 % to 0 at
+    300 %/s. While it falls faster than liftfoot_rate_pct_per_s the upshift waits (reason
+    held_lift_foot); once it rests the upshift is asked for, typed by the pedal at rest. A
+    pedal falling slower than that rate is not held."""
+    v = 34.0
+    s = Schedule(gear=1)
+    assert s.up(70.0) == pytest.approx(v)
+    s.hold(0.5, 100.0, v)
+    fall_s = 100.0 / 300.0
+    got = [s.step(max(100.0 - 300.0 * j * T, 0.0), v) for j in range(round(0.6 / T))]
+    asked = next(j for j, g in enumerate(got) if g[0] == 2)
+    held = [j for j, g in enumerate(got) if g[1] is ShiftReason.HELD_LIFT_FOOT]
+    # held from where the line is crossed to after the pedal reached 0 (the rate's lag settles
+    # within a few pedal_rate_filter_s): the request comes at pedal 0
+    assert held and held[0] * T < 0.11 and held[-1] + 1 == asked
+    assert fall_s < asked * T < fall_s + 3 * SCHED.pedal_rate_filter_s
+    assert got[asked] == (2, ShiftReason.UP_LINE)
+    # the same fall at 50 %/s: never held, asked where the line is crossed (70 %, at 0.6 s)
+    s = Schedule(gear=1)
+    s.hold(0.5, 100.0, v)
+    got = [s.step(max(100.0 - 50.0 * j * T, 0.0), v) for j in range(round(1.0 / T))]
+    assert ShiftReason.HELD_LIFT_FOOT not in {r for _, r in got}
+    asked = next(j for j, g in enumerate(got) if g[0] == 2)
+    assert 0.59 < asked * T < 0.61
+
+
 def test_kickdown_is_not_held_as_hunting():
     s = Schedule(gear=1)
     s.shift(2, pedal=30.0)

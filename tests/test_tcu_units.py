@@ -62,7 +62,7 @@ def test_table_rejects_bad_breakpoints():
 @given(st.floats(20.0, 500.0), st.floats(-300.0, 300.0), st.floats(0.2, 0.8))
 def test_reference_boundary_conditions(x0, v0, T):
     a = arrays(ref_duration=T)
-    reference.start_at(a.c, a.s, 0, x0, v0)
+    reference.start_at(a.c, a.s, 0, x0, v0, T)
 
     def r(t):
         return reference.evaluate_at(a.c, a.s, 0, t)
@@ -76,7 +76,7 @@ def test_reference_boundary_conditions(x0, v0, T):
 
 def test_reference_derivative_is_consistent():
     a = arrays(ref_duration=0.4)
-    reference.start_at(a.c, a.s, 0, 300.0, 50.0)
+    reference.start_at(a.c, a.s, 0, 300.0, 50.0, 0.4)
     h = 1e-6
     for s in (0.05, 0.2, 0.35):
         ev = lambda t: reference.evaluate_at(a.c, a.s, 0, t)  # noqa: E731

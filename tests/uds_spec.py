@@ -95,6 +95,9 @@ DIDS: dict[int, DidSpec] = {d.did: d for d in (
     DidSpec(0x0228, "pedal_rate_filter_s", 4, "cal", 0.002, 5.0),
     DidSpec(0x0229, "power_on_pedal_min_pct", 4, "cal", 0.0, 100.0),
     DidSpec(0x022A, "downshift_gain_scale", 4, "cal", 0.05, 1.0),
+    DidSpec(0x022B, "liftfoot_rate_pct_per_s", 4, "cal", 1.0, 1e5),
+    DidSpec(0x022C, "power_off_ref_duration_s", 4, "cal", 0.05, 5.0),
+    DidSpec(0x022D, "power_off_fill_margin_kpa", 4, "cal", 0.0, 500.0),
 )}
 CAL_DIDS = tuple(d for d in DIDS if DIDS[d].kind == "cal")
 # docs/diagnostics.md 0x2E and docs/shift-schedule.md: a table's breakpoints strictly
