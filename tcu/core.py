@@ -291,6 +291,21 @@ def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
             s.phase, s.phase_t0 = FILL, t
             t_in = 0.0
     down = s.target_gear < s.gear
+    power_off = s.shift_type == POWER_OFF_UP
+    start_inertia = False
+    # the driver's change of mind: a 2->1 the schedule has called off (the pedal released, 2nd
+    # above the up line: tcu/shift_schedule.py) before its lock-up goes back to 2nd. From the
+    # fill or the torque phase at once (B still holds 2nd); from the inertia phase under slip
+    # control, B's law tracking a no-lurch reference back to zero slip as in an upshift
+    returning = down and s.sc_req == s.gear and s.phase != LOCKUP
+    if returning:
+        s.target_gear = s.gear
+        down = False
+        if s.phase == INERTIA:
+            start_inertia = True
+        else:
+            s.phase, s.phase_t0 = IDLE, t
+            u_a, u_b = 0.0, c.u_max
 
     # hand-over torque: the engine's reported torque x the converter torque ratio
     if c.handover_engine:
@@ -308,8 +323,6 @@ def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
     # power-off upshift has no torque to hand over: A keeps a margin over the engine's drag,
     # B waits just above its kiss point (the power-on margin would already pull the turbine
     # down), and the inertia phase follows the fill (docs/controller.md)
-    power_off = s.shift_type == POWER_OFF_UP
-    start_inertia = False
     if s.phase == FILL and not down:
         if power_off:
             u_a = _current_for_kpa(c, _a_pressure_for_torque(c, c.a_release_margin * abs(te_in) / c.gamma))
@@ -355,9 +368,9 @@ def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
         s.osc_env = 0.0
         s.osc_sign = 0
         s.osc_rev = 0
-        # the power-off upshift's pressure loop detuned like the downshift's: B just above
-        # its kiss point at the full kappa2 sticks and breaks away (docs/controller.md)
-        s.gain_scale = c.dn_gain if power_off else 1.0
+        # the power-off upshift's pressure loop (and a called-off downshift's) detuned like the
+        # downshift's: B just above its kiss point at the full kappa2 sticks and breaks away
+        s.gain_scale = c.dn_gain if (power_off or returning) else 1.0
         s.theta = 1.0        # input-gain estimate: starts at the design model's
         s.zm = z_hat
         s.sxx = 0.0

@@ -11,7 +11,9 @@ source of truth); the schedule adds the downshift line below it, at least
 ``hysteresis_min_kmh`` lower at every pedal (checked at load against the calibration it goes
 with), and the guards real TCUs have:
 
-- no new request while a shift runs (the request is that shift's target);
+- no new request while a shift runs (the request is that shift's target), except the driver's
+  change of mind: a 2->1 whose kickdown is no longer latched, with 2nd above the up line at
+  the pedal now (the pedal released), is called off (the request back to 2nd, reason up_line);
 - a minimum time in a gear reached by a shift (``min_time_in_gear_s``; not after power-on nor
   after an aborted shift, which returns at once as before);
 - no hunting: the opposite of the last shift is held for ``hunting_window_s`` after it ended
@@ -197,6 +199,10 @@ def decide(c, s, t, pedal, v_kmh, selector, ok, running, up_kmh, down_kmh):
         s.sc_kick = 0
     if running:
         s.sc_req = s.target_gear
+        # a 2->1 called off: no kickdown latched, and at this pedal 2nd is above the up line (the
+        # driver lifted off); the sequencer goes back to 2nd if it has not begun to lock up
+        if ok and s.target_gear < s.gear and s.sc_kick == 0 and v_kmh >= up_kmh:
+            s.sc_req, s.sc_reason = s.gear, _UP
         return
     gear = s.gear
     s.sc_req = gear

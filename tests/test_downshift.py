@@ -13,9 +13,9 @@ from plant_emulator.cycle import DriveCycle
 from plant_emulator.driver_model import CyclePlant
 from plant_emulator.scenario import load_scenario
 from tcu import core
-from tcu.phases import ShiftPhase, ShiftType
+from tcu.phases import ShiftPhase, ShiftReason, ShiftType
 
-from .uds_rig import Rig
+from .uds_rig import PedalScript, Rig
 
 SPEEDS_ID = 0xA0
 # launch, 2nd at 30 km/h, then a braked stop (1.1 m/s^2): the coast downshift at the down line (8 km/h)
@@ -110,3 +110,55 @@ def test_a_speed_timeout_in_each_phase_of_the_coast_downshift(stop, phase, lands
         assert r[last + 1, 2] in (ShiftPhase.IDLE, ShiftPhase.FAULT) and r[last + 1, 1] == 1
         assert (r[last + 50, 8], r[last + 50, 7]) == (1.0, 0.0)
     assert (r[-1000:, 1] == 1).all() and r[-1, 8] == 1.0  # and 1st at the stop, whichever way
+
+
+# --- the driver's change of mind -------------------------------------------------------------
+# 25 % to 2nd, 5 % to 29 km/h, then the pedal floored (a kickdown at 4.22 s); the knots after
+# it lift off again at 300 %/s in its inertia phase (4.6 s) or in its fill (4.3 s)
+KICK = ((0.0, 25.0), (2.2, 25.0), (2.4, 5.0), (4.0, 5.0), (4.25, 100.0))
+LIFT_IN_INERTIA = KICK + ((4.6, 100.0), (4.933, 0.0))
+LIFT_IN_FILL = KICK + ((4.3, 100.0), (4.633, 0.0))
+
+
+def manoeuvre(knots, until_s=6.5):
+    plant = PedalScript(knots)
+    rig = Rig(plant=plant, driver=True, diagnostics=False, after_shift_s=-1, max_duration_s=until_s)
+    rows = []
+    while rig.step():
+        o, y = rig.node.logic.out[0], plant.y
+        rows.append((rig.k * 1e-3, o[core.O.current_gear], o[core.O.shift_phase], o[core.O.shift_type],
+                     o[core.O.slip_error_rad_s], o[core.O.requested_gear], o[core.O.shift_reason],
+                     y[Y.clutch_b_locked], y[Y.brake_a_locked]))
+    return np.array(rows)
+
+
+def test_the_kickdown_without_a_lift_reaches_1st():
+    r = manoeuvre(KICK, 5.5)
+    (j, k, typ), = downshifts(r[:, (0, 1, 2, 3)])
+    assert typ == ShiftType.POWER_ON_DOWN and r[j, 6] == ShiftReason.KICKDOWN and r[k, 1] == 1
+
+
+def test_a_lift_in_the_kickdowns_inertia_phase_calls_it_off_back_to_2nd():
+    """The pedal released: at 61 % and 32 km/h 2nd is above the up line, the kickdown is no
+    longer latched, and the schedule asks for 2nd again (reason up_line). B's law takes the
+    slip back to zero on a no-lurch reference, B locks, and 2nd stays: no abort, no 1st."""
+    r = manoeuvre(LIFT_IN_INERTIA)
+    (j, k, typ), = downshifts(r[:, (0, 1, 2, 3)])
+    assert typ == ShiftType.POWER_ON_DOWN
+    called = j + int(np.argmax(r[j:k, 5] == 2))
+    assert r[called, 2] == ShiftPhase.INERTIA and r[called, 6] == ShiftReason.UP_LINE
+    assert set(r[j:k, 2].astype(int)) <= {ShiftPhase.FILL, ShiftPhase.TORQUE, ShiftPhase.INERTIA, ShiftPhase.LOCKUP}
+    assert (r[k:, 1] == 2).all() and (r[k + 50, 7], r[k + 50, 8]) == (1.0, 0.0)  # 2nd: B locked, A open
+    assert r[k, 0] - r[called, 0] < 0.6  # back within the reference's 0.3 s + lock-up (measured 0.5 s)
+    # the way back: measured 4.8 rad/s (without the call-off the slip error ran to 60-85 rad/s
+    # as the freed turbine was no longer driven up, docs/controller.md); before it, the
+    # kickdown's own (15.1 here, the power-on downshift's B break-away: the bound of the test above)
+    assert np.abs(r[called:k, 4]).max() < 6.0 and np.abs(r[j:called, 4]).max() < 20.0
+
+
+def test_a_lift_in_the_kickdowns_fill_returns_at_once():
+    r = manoeuvre(LIFT_IN_FILL, 5.5)
+    (j, k, _), = downshifts(r[:, (0, 1, 2, 3)])
+    assert set(r[j:k, 2].astype(int)) <= {ShiftPhase.FILL, ShiftPhase.TORQUE}
+    assert r[k, 0] - r[j, 0] < 0.3 and (r[k:, 1] == 2).all()
+    assert (r[j:, 7] == 1.0).all()  # B never let go of 2nd

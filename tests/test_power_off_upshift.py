@@ -12,31 +12,23 @@ import numpy as np
 import pytest
 
 from plant_emulator.core import Y
-from plant_emulator.plant import Plant
-from plant_emulator.scenario import load_scenario
 from tcu import core
 from tcu.phases import ShiftPhase, ShiftReason, ShiftType
 from tcu.shift_schedule import load_shift_schedule
 
-from .uds_rig import Rig
+from .uds_rig import PedalScript, Rig
 
 SPEEDS_ID = 0xA0
 LIFT_S, PEDAL_PCT, RATE_PCT_PER_S = 1.2, 60.0, 300.0
 SCHED = load_shift_schedule()
 
 
-class LiftFoot(Plant):
-    """The plant with its pedal scripted: PEDAL_PCT, then released from LIFT_S at RATE."""
-
-    def step_raw(self, ia, ib, dt_s=1e-3):
-        t = self.t_s
-        pedal = PEDAL_PCT if t < LIFT_S else max(0.0, PEDAL_PCT - RATE_PCT_PER_S * (t - LIFT_S))
-        self.set_inputs(pedal, 0.0, 3, 0.0)
-        return super().step_raw(ia, ib, dt_s)
+# 60 %, released at 300 %/s from LIFT_S (the driver model's rate limit)
+LIFT = ((0.0, PEDAL_PCT), (LIFT_S, PEDAL_PCT), (LIFT_S + PEDAL_PCT / RATE_PCT_PER_S, 0.0))
 
 
 def drive(until_s=3.0, drop=None, schedule=None):
-    plant = LiftFoot(load_scenario("nominal"))
+    plant = PedalScript(LIFT)
     rig = Rig(plant=plant, driver=True, diagnostics=False, after_shift_s=-1, max_duration_s=until_s)
     if schedule is not None:
         rig.node.set_calibration(rig.node.cal, schedule=schedule)

@@ -10,6 +10,7 @@ import random
 from collections import deque
 
 import isotp
+import numpy as np
 from udsoncan import Response
 
 from dbc.messages import SAMPLE_S
@@ -22,6 +23,21 @@ from tcu.diag.transport import queued_layer
 from tcu.node import TcuNode
 
 T = SAMPLE_S
+SELECTOR_D = 3
+
+
+class PedalScript(Plant):
+    """The plant with the driver's pedal scripted: linear between (time s, pedal %) knots, held
+    beyond the last; no brake, selector D (a manoeuvre, where a drive cycle's driver model
+    would choose its own pedal)."""
+
+    def __init__(self, knots, params=None) -> None:
+        super().__init__(params if params is not None else load_scenario("nominal"))
+        self.knot_t, self.knot_pedal = (tuple(float(x) for x in col) for col in zip(*knots))
+
+    def step_raw(self, ia, ib, dt_s=1e-3):
+        self.set_inputs(float(np.interp(self.t_s, self.knot_t, self.knot_pedal)), 0.0, SELECTOR_D, 0.0)
+        return super().step_raw(ia, ib, dt_s)
 
 
 class Rig:

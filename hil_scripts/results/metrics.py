@@ -91,6 +91,9 @@ def shift_metrics(rec: RunRecord, seg: ShiftSegment) -> dict:
         "to_gear": int(rec["gear"][min(seg.end, len(t) - 1)]),
         "type": _shift_type(rec, sl),
     }
+    # the driver's change of mind: idle again in the gear it started in, without an abort
+    out["shift_called_off"] = bool(seg.end < len(t) and rec["phase"][seg.end] == ShiftPhase.IDLE
+                                   and not out["shift_aborted"] and out["to_gear"] == out["from_gear"])
     inertia = np.flatnonzero(phase == ShiftPhase.INERTIA)
     keys = ("inertia_phase_s", "max_abs_slip_error_rad_s", "rms_slip_error_rad_s",
             "max_abs_pressure_est_error_kpa", "lockup_jerk_max_m_s3", "inertia_start_s", "lockup_s",
