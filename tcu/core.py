@@ -171,6 +171,14 @@ def power_on(C, S, UH, SH, i):
 
 
 @njit(cache=True, inline="always")
+def _window_rate(sh, s, w1, T):
+    """The slip's rate over the start-rate window (its oldest and newest samples)."""
+    first_x = sh[s.sh_start]
+    last_x = sh[(s.sh_start + s.sh_count - 1) % w1]
+    return (last_x - first_x) / ((s.sh_count - 1) * T) if s.sh_count > 1 else 0.0
+
+
+@njit(cache=True, inline="always")
 def _current_for_kpa(c, p):
     return _clip(p / c.valve_gain, c.u_min, c.u_max)
 
@@ -355,9 +363,7 @@ def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
         start_inertia = r >= 1.0
     if start_inertia:
         # inertia-phase start: the cubic from the slip and its rate over the window
-        first_x = sh[s.sh_start]
-        last_x = sh[(s.sh_start + s.sh_count - 1) % w1]
-        v0 = (last_x - first_x) / ((s.sh_count - 1) * T) if s.sh_count > 1 else 0.0 * x1
+        v0 = _window_rate(sh, s, w1, T) if s.sh_count > 1 else 0.0 * x1
         # the power-off upshift's own reference: longer, so that B pulls the turbine (and
         # the engine behind it) down gently: its torque pushes the coasting car forward
         reference.start(c, s, x1, v0, c.po_ref_T if power_off else c.ref_duration)

@@ -9,10 +9,12 @@ gearbox, and an A that only caught the ring at zero would let the turbine oversh
 with a jolt.
 
 - FILL: A fast-filled, then held just above its kiss point; B stays full (2nd holds);
-- TORQUE: B falls to the pressure that just carries the turbine torque (the release);
+- TORQUE: B falls to the pressure that just carries the turbine torque (the release), until
+  its modelled pressure is within ``dn_band`` of that (at most twice torque_phase_s);
 - INERTIA: the paper's backstepping law on B (the same design model: B slipping, A open)
   tracks x1_ref = x_sync - d_ref, where x_sync = w_out / gamma is the slip of 1st gear
-  (ring at rest) and d_ref the no-lurch cubic (tcu.reference) from the distance to
+  (ring at rest; w_out low-passed: raw, it closes a loop through the drive shaft that the
+  design model does not have) and d_ref the no-lurch cubic (tcu.reference) from the distance to
   synchronism at the phase start down to zero. Synchronism: that distance within
   ``lockup_slip`` for 3 samples, or the reference's time plus ``inertia_overrun_s``;
 - LOCKUP: A ramps to its holding current while B's law keeps the turbine at x_sync, then B
@@ -61,12 +63,11 @@ def step(c, s, t, t_in, x1, w_out, mu, f2, x2, b_hold_kpa):
             t_in = 0.0
     if s.phase == TORQUE:
         r = t_in / c.torque_phase_s
-        if r > 1.0:
-            r = 1.0
         u_a = a_kiss
-        u_b = s.ramp_from2 + r * (_current_for_kpa(c, b_hold_kpa) - s.ramp_from2)
-        if r >= 1.0:
+        u_b = s.ramp_from2 + (r if r < 1.0 else 1.0) * (_current_for_kpa(c, b_hold_kpa) - s.ramp_from2)
+        if r >= 1.0 and (x2 <= b_hold_kpa + c.dn_band or r >= 2.0):
             reference.start(c, s, sync_distance(c, x1, w_out), 0.0, c.ref_duration)
+            s.dn_wf = w_out
             slip_controller.reset(s)
             s.engaged = 1  # the observer runs eq. (5): B slips from here
             s.lock_count = 0
@@ -74,7 +75,8 @@ def step(c, s, t, t_in, x1, w_out, mu, f2, x2, b_hold_kpa):
             t_in = 0.0
     if s.phase == INERTIA or s.phase == LOCKUP:
         d_ref, d_ref_dot, _ = reference.evaluate(c, s, t_in if s.phase == INERTIA else s.ref_T)
-        ref = w_out / c.gamma - d_ref
+        s.dn_wf = s.dn_wf + c.dn_wf_alpha * (w_out - s.dn_wf)
+        ref = s.dn_wf / c.gamma - d_ref
         # the pressure loop detuned (shift_schedule.downshift_gain_scale): B near its kiss
         # point at full kappa2 sticks and breaks away in a 25 Hz limit cycle
         u_b = slip_controller.law(c, s, x1, ref, -d_ref_dot, mu, f2, x2, c.dn_gain, 1.0)

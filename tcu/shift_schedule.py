@@ -75,6 +75,10 @@ class ShiftSchedule:
     power_on_pedal_min_pct: float = 5.0  # at or above: a power-on shift; below: power-off / coast
     # the 2->1 sequence (tcu/downshift.py): its pressure loop's gain against the upshift's kappa2
     downshift_gain_scale: float = 0.3
+    # its release: the torque phase ends once B's modelled pressure is this close to the pressure
+    # that carries the turbine torque; 1st gear's slip in its reference is low-passed over this
+    downshift_release_band_kpa: float = 20.0
+    downshift_sync_filter_s: float = 0.02
     liftfoot_rate_pct_per_s: float = 100.0  # an upshift waits while the pedal falls faster than this
     # the power-off upshift (docs/controller.md): clutch B's hold above its kiss point in the
     # fill, and the inertia phase's no-lurch reference's duration
@@ -98,6 +102,7 @@ BOUNDS = {"downshift_pedal_pct": (0.0, 100.0), "downshift_speed_kmh": (0.0, 300.
            "kickdown_speed_max_kmh": (0.0, 300.0), "pedal_rate_filter_s": (0.002, 5.0),
            "power_on_pedal_min_pct": (0.0, 100.0), "downshift_gain_scale": (0.05, 1.0),
            "liftfoot_rate_pct_per_s": (1.0, 1e5), "power_off_fill_margin_kpa": (0.0, 500.0),
+           "downshift_release_band_kpa": (0.0, 1000.0), "downshift_sync_filter_s": (0.001, 1.0),
            "power_off_ref_duration_s": (0.05, 5.0)}
 
 
@@ -171,7 +176,8 @@ def schedule_constants(sched: ShiftSchedule, sample_s: float) -> dict:
         sc_rate_alpha=1.0 - math.exp(-sample_s / sched.pedal_rate_filter_s),
         sc_power_on=sched.power_on_pedal_min_pct, dn_gain=sched.downshift_gain_scale,
         sc_lift_rate=sched.liftfoot_rate_pct_per_s, po_ref_T=sched.power_off_ref_duration_s,
-        po_fill_margin=sched.power_off_fill_margin_kpa,
+        po_fill_margin=sched.power_off_fill_margin_kpa, dn_band=sched.downshift_release_band_kpa,
+        dn_wf_alpha=1.0 - math.exp(-sample_s / sched.downshift_sync_filter_s),
     )
 
 

@@ -65,7 +65,7 @@ def test_a_braked_stop_downshifts_to_1st_near_standstill(stop):
     assert (r[k:, 1] == 1).all() and r[-1, 8] == 1.0  # 1st from there on, and the plant's brake A locked
     assert r[k, 0] - r[j, 0] < 1.0  # the whole shift within 1 s
     inertia = r[j:k][r[j:k, 2] == ShiftPhase.INERTIA]
-    assert np.abs(inertia[:, 4]).max() <= 10.0  # the bound for the other types (measured 6.4)
+    assert np.abs(inertia[:, 4]).max() <= 4.0  # the bound is 10 (measured 2.25; 6.3 before the low-pass)
     # no tie-up: brake A carries no torque while clutch B still holds 2nd
     tie = r[j:k][(r[j:k, 7] == 1.0)]
     assert np.abs(tie[:, 6]).max() < 5.0
@@ -80,9 +80,9 @@ def test_the_floored_pedal_in_2nd_gives_a_power_on_downshift_and_back_up():
     assert 15.9 <= r[j, 0] <= 16.6  # as the trace steepens
     assert r[k, 0] - r[j, 0] < 1.0
     inertia = r[j:k][r[j:k, 2] == ShiftPhase.INERTIA]
-    # NOT the 10 rad/s: measured 16.8 in the urban cycle (docs/controller.md); held here
-    # to what it is, so that a worse one fails
-    assert np.abs(inertia[:, 4]).max() < 20.0
+    # the 10 rad/s: measured 8.7 (15.0 before the release waited for B's pressure and
+    # the reference's 1st-gear slip was low-passed, docs/controller.md)
+    assert np.abs(inertia[:, 4]).max() < 10.0
     assert r[-1, 1] == 2  # and up again under power once 1st has pulled to the up line
 
 
@@ -150,10 +150,10 @@ def test_a_lift_in_the_kickdowns_inertia_phase_calls_it_off_back_to_2nd():
     assert set(r[j:k, 2].astype(int)) <= {ShiftPhase.FILL, ShiftPhase.TORQUE, ShiftPhase.INERTIA, ShiftPhase.LOCKUP}
     assert (r[k:, 1] == 2).all() and (r[k + 50, 7], r[k + 50, 8]) == (1.0, 0.0)  # 2nd: B locked, A open
     assert r[k, 0] - r[called, 0] < 0.6  # back within the reference's 0.3 s + lock-up (measured 0.5 s)
-    # the way back: measured 4.8 rad/s (without the call-off the slip error ran to 60-85 rad/s
+    # the way back: measured 2.9 rad/s (without the call-off the slip error ran to 60-85 rad/s
     # as the freed turbine was no longer driven up, docs/controller.md); before it, the
-    # kickdown's own (15.1 here, the power-on downshift's B break-away: the bound of the test above)
-    assert np.abs(r[called:k, 4]).max() < 6.0 and np.abs(r[j:called, 4]).max() < 20.0
+    # kickdown's own (the bound of the test above)
+    assert np.abs(r[called:k, 4]).max() < 6.0 and np.abs(r[j:called, 4]).max() < 10.0
 
 
 def test_a_lift_in_the_kickdowns_fill_returns_at_once():

@@ -142,7 +142,8 @@ DIDS: tuple[Did, ...] = (
         (0x0226, "kickdown_release_pct", "%"), (0x0227, "kickdown_speed_max_kmh", "km/h"),
         (0x0228, "pedal_rate_filter_s", "s"), (0x0229, "power_on_pedal_min_pct", "%"),
         (0x022A, "downshift_gain_scale", ""), (0x022B, "liftfoot_rate_pct_per_s", "%/s"),
-        (0x022C, "power_off_ref_duration_s", "s"), (0x022D, "power_off_fill_margin_kpa", "kPa"))),
+        (0x022C, "power_off_ref_duration_s", "s"), (0x022D, "power_off_fill_margin_kpa", "kPa"),
+        (0x022E, "downshift_release_band_kpa", "kPa"), (0x022F, "downshift_sync_filter_s", "s"))),
 )
 BY_ID = {d.did: d for d in DIDS}
 BY_NAME = {d.name: d for d in DIDS}
