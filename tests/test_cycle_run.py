@@ -22,9 +22,29 @@ ROOT = Path(__file__).resolve().parents[1]
 SHORT = "# a test cycle\ntime_s,speed_kmh,grade_deg\n0,0,2\n2,0,2\n9,30,2\n11,30,0\n13,30,0\n16,0,0\n"
 
 
-def run(tmp_path, *extra):
+def run(tmp_path, *extra, timeout=300):
     argv = [sys.executable, "-m", "hil_scripts.cli", "run", "--mode", "lockstep", "--no-netns", *extra]
-    return subprocess.run(netns_command(argv), cwd=ROOT, capture_output=True, text=True, timeout=300)
+    return subprocess.run(netns_command(argv), cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+
+
+def test_the_urban_cycle_in_lockstep_has_every_shift_type_within_its_bounds(tmp_path):
+    """The shipped urban cycle (116 s) through the product, as the issue asks of it: it runs
+    to its end, every shift completes, at least one of each of the four types, no hunting,
+    the speed trace within 2 km/h RMS, the power-on upshifts within 5 rad/s of max slip error
+    and the other types within 10 (measured in the rig: 3.8, 2.6, 2.2 and 9.0 rad/s)."""
+    out = tmp_path / "urban"
+    done = run(tmp_path, "--cycle", "urban", "--out", str(out), "--no-plots", timeout=900)
+    assert done.returncode == 0, done.stdout + done.stderr
+    s = json.loads((out / "summary.json").read_text())
+    cy = s["cycle"]
+    assert cy["completed"] and cy["all_shifts_completed"] and cy["hunting_events"] == 0
+    assert cy["speed_error_kmh"]["rms"] < 2.0, cy["speed_error_kmh"]
+    kinds = {"power_on_up", "power_off_up", "coast_down", "power_on_down"}
+    assert set(cy["by_type"]) == kinds, cy["by_type"]
+    for kind, row in cy["by_type"].items():
+        assert row["n"] == row["completed"] >= 1, (kind, row)
+        bound = 5.0 if kind == "power_on_up" else 10.0
+        assert row["max_abs_slip_error_rad_s"] < bound, (kind, row)
 
 
 def test_a_short_cycle_in_lockstep_runs_to_its_end_and_replays_identically(tmp_path):

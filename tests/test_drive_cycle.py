@@ -154,3 +154,21 @@ def test_the_urban_cycles_launch_with_the_tcu_in_the_loop():
     err = np.array(err)
     assert gears == {1, 2} and rig.node.shift_completed
     assert np.sqrt(np.mean(err ** 2)) < 2.0 and np.abs(err).max() < 4.0, (np.sqrt(np.mean(err ** 2)), np.abs(err).max())
+
+
+@pytest.mark.parametrize("second_pedal, events", [(22.0, 1), (80.0, 0)])
+def test_hunting_is_a_change_undone_on_a_steady_pedal(second_pedal, events):
+    """The summary's hunting_events as the schedule's guard means it: up at 1.0-1.5 s and down
+    again at 2.0-2.5 s (within the 3 s window) is hunting when the pedal at the second start is
+    within the 10 % band of the first's (20 -> 22 %), not when the driver floored it (80 %)."""
+    from hil_scripts.results.cycle import cycle_figures
+    n = 5000
+    t = np.arange(n) * 1e-3
+    gear = np.where((t >= 1.5) & (t < 2.5), 2, 1).astype(float)
+    phase = np.where(((t >= 1.0) & (t < 1.5)) | ((t >= 2.0) & (t < 2.5)), 3, 0).astype(float)
+    pedal = np.where(t < 1.9, 20.0, second_pedal)
+    tcu = {"gear": gear, "phase": phase, "t_s": t, "shift_type": np.zeros(n), "requested_gear": gear}
+    plant = {"step": np.arange(n), "vehicle_speed_m_s": np.full(n, 5.0), "pedal_pct": pedal}
+    cycle = parse_cycle("time_s,speed_kmh\n0,18\n5,18\n", "flat.csv", "flat")
+    got = cycle_figures(cycle, tcu, plant, 3.0, 10.0)
+    assert got["gear_changes"] == 2 and got["hunting_events"] == events

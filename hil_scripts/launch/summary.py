@@ -168,8 +168,9 @@ def build_summary(out: Path, a: RunConfig, bus_desc: str, wall_s: float, *, kill
     if rec is not None and a.drive_cycle is not None:
         from hil_scripts.results.cycle import cycle_figures
         from tcu.shift_schedule import load_shift_schedule
-        window = load_shift_schedule(a.shift_schedule).hunting_window_s
-        cy = summary["cycle"] = cycle_figures(a.drive_cycle, tcu, plant, window)
+        sched = load_shift_schedule(a.shift_schedule)
+        cy = summary["cycle"] = cycle_figures(a.drive_cycle, tcu, plant, sched.hunting_window_s,
+                                              sched.hunting_pedal_band_pct)
         # ran to the cycle's end (not a node's early end), every shift it started complete
         cy["completed"] = bool(tstats.get("end_reason") == "max duration"
                                and float(tcu["t_s"][-1]) >= a.duration_s - 2e-3)

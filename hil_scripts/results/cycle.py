@@ -20,8 +20,10 @@ def _type_name(v: float) -> str:
         return str(int(v))
 
 
-def cycle_figures(cycle, tcu: dict, plant: dict, hunting_window_s: float) -> dict:
-    """``tcu`` and ``plant``: the nodes' logs (columns by name, as in nodes/*.npz)."""
+def cycle_figures(cycle, tcu: dict, plant: dict, hunting_window_s: float, hunting_band_pct: float) -> dict:
+    """``tcu`` and ``plant``: the nodes' logs (columns by name, as in nodes/*.npz). Hunting
+    as the schedule's guard means it: a gear change undone within the window, on a steady
+    pedal (at the second shift's start within the band of where it was at the first's)."""
     t = plant["step"].astype(float) * SAMPLE_S  # the plant's state at step k is at k ms
     on = t <= cycle.duration_s + 1e-9
     v = plant["vehicle_speed_m_s"][on] * 3.6
@@ -31,15 +33,17 @@ def cycle_figures(cycle, tcu: dict, plant: dict, hunting_window_s: float) -> dic
     shift_type = tcu.get("shift_type", np.zeros_like(gear))
     requested = tcu.get("requested_gear", gear)
     # gear changes: a shift's end in another gear than it started in, typed as it ran
-    changes = []  # (time s, from gear, to gear, type)
+    changes = []  # (time s, from gear, to gear, type, pedal at the start)
+    pedal = plant.get("pedal_pct")
     active = phase != _IDLE
     starts = np.flatnonzero(active & ~np.r_[False, active[:-1]])
     for s0 in starts:
         e = s0 + int(np.argmax(~active[s0:])) if (~active[s0:]).any() else len(gear)
         if e < len(gear) and gear[e] != gear[max(s0 - 1, 0)]:
-            changes.append((float(ts[e]), int(gear[max(s0 - 1, 0)]), int(gear[e]), _type_name(shift_type[s0])))
+            p0 = float(np.interp(ts[s0], t, pedal)) if pedal is not None else 0.0
+            changes.append((float(ts[e]), int(gear[max(s0 - 1, 0)]), int(gear[e]), _type_name(shift_type[s0]), p0))
     hunting = sum(1 for a, b in zip(changes, changes[1:])
-                  if b[2] == a[1] and b[0] - a[0] < hunting_window_s)
+                  if b[2] == a[1] and b[0] - a[0] < hunting_window_s and abs(b[4] - a[4]) < hunting_band_pct)
     # between shifts, the schedule asking for a gear below the one engaged: a downshift held
     held = (~active) & (requested > 0) & (requested < gear)
     held_onsets = int(np.sum(held & ~np.r_[False, held[:-1]]))

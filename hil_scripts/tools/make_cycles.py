@@ -9,8 +9,9 @@ defines it: four elementary urban cycles (ECE-15, 195 s each) and one extra-urba
 change). The operations below are the regulation's; the file has the speed once a second.
 
 urban: our own short stop-and-go cycle (2 minutes) for a two-speed gearbox: a launch, a
-kickdown at 30 km/h, stops from 52 and 35 km/h with braking, and a lift-foot moment (a hard
-launch to 28 km/h, then off the pedal); docs/drive-cycles.md says which shift each is for.
+hard acceleration from 22 km/h (a power-on downshift), off the pedal at 40 km/h in 1st (the
+lift-foot upshift), stops from 50 and 35 km/h with braking; docs/drive-cycles.md says which
+shift each is for.
 """
 from __future__ import annotations
 
@@ -26,7 +27,7 @@ ECE15 = ((11, 0), (4, 15), (8, 15), (2, 10), (3, 0), (21, 0), (5, 15), (2, 15), 
          (7, 0))
 EUDC = ((20, 0), (5, 15), (2, 15), (9, 35), (2, 35), (8, 50), (2, 50), (13, 70), (50, 70), (8, 50), (69, 50),
         (13, 70), (50, 70), (35, 100), (30, 100), (20, 120), (10, 120), (16, 80), (8, 50), (10, 0), (20, 0))
-URBAN = ((3, 0), (8, 28), (13, 28), (3, 22), (3, 50), (10, 50), (14, 0), (6, 0), (4, 28), (8, 20), (9, 20),
+URBAN = ((3, 0), (8, 28), (13, 28), (3, 22), (2, 40), (1, 40), (2, 34), (4, 50), (4, 50), (14, 0), (6, 0), (4, 28), (8, 20), (9, 20),
          (5, 35), (10, 35), (12, 0), (8, 0))
 
 HEADERS = {
@@ -34,7 +35,7 @@ HEADERS = {
              "4 x ECE-15 urban (195 s) + EUDC extra-urban (400 s), 1180 s, 11.0 km, top speed 120 km/h.",
              "Made by hil_scripts/tools/make_cycles.py from the regulation's operation tables, 1 row a second."],
     "urban": ["urban: a 2-minute stop-and-go cycle of tcu-hil for its two-speed gearbox (docs/drive-cycles.md):",
-              "launch, kickdown at 22 km/h, braked stops from 50 and 35 km/h, a lift-foot moment at 28 km/h.",
+              "launch, a hard acceleration from 22 km/h, off the pedal at 40 km/h, braked stops from 50 and 35 km/h.",
               "Made by hil_scripts/tools/make_cycles.py, 1 row a second."],
 }
 
