@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
-from dbc.messages import SAMPLE_S, SPEEDS, VALVE_CMD
+from dbc.messages import DRIVER, SAMPLE_S, SPEEDS, VALVE_CMD
 from dbc.node.ticklog import TickLog
 from plant_emulator.plant_frames import PlantCanIO
 from plant_emulator.core import Y
@@ -35,13 +35,13 @@ from tcu.calibration import load_calibration
 from tcu.node import TcuNode
 from tcu.phases import ShiftPhase
 
-SENDER = {SPEEDS: "PLANT", VALVE_CMD: "TCU"}
+SENDER = {SPEEDS: "PLANT", VALVE_CMD: "TCU", DRIVER: "PLANT"}
 INERTIA = int(ShiftPhase.INERTIA)
 
 
 @dataclass(frozen=True)
 class WireFault:
-    message: str  # PLANT_Speeds or TCU_ValveCmd
+    message: str  # PLANT_Speeds, TCU_ValveCmd or DRIVER_Demand
     at_s: float
     window_s: float = 0.001
     delay_s: float | None = None  # None: the frames in the window are dropped
@@ -89,12 +89,15 @@ class Wire:
 
 class Rig:
     def __init__(self, scenario: str = "nominal", controller: str = "ofb-int", *, cal=None,
-                 max_duration_s: float = 12.0, after_shift_s: float = 0.6) -> None:
+                 max_duration_s: float = 12.0, after_shift_s: float = 0.6, plant: Plant | None = None,
+                 driver: bool = False) -> None:
+        """``plant``: another plant than the scenario's (a scripted manoeuvre); ``driver``: the
+        plant sends DRIVER_Demand and the TCU takes the driver's demand from it."""
         self.tcu = TcuNode(cal or load_calibration(), controller, mode="lockstep", max_duration_s=max_duration_s,
-                           after_shift_s=after_shift_s)
-        self.pio = PlantCanIO()
+                           after_shift_s=after_shift_s, driver=driver)
+        self.pio = PlantCanIO(driver=driver)
         codec = self.pio.io.codec
-        self.ids = {n: codec.frame_id(n) for n in (SPEEDS, VALVE_CMD)}
+        self.ids = {n: codec.frame_id(n) for n in (SPEEDS, VALVE_CMD) + ((DRIVER,) if driver else ())}
         self.to_tcu, self.to_plant = deque(), deque()
         self.wires = {"PLANT": Wire(self.to_tcu), "TCU": Wire(self.to_plant)}
         self.speeds_went_out = True
@@ -103,7 +106,7 @@ class Rig:
         self.speeds_counter = np.full(n, -1)  # the alive counter of the speeds each TCU step used
         self.cmd_counter = np.full(n, -1)  # the counter of the latest valid command as of each TCU step
         self._cmd = 0  # the power-on command's counter
-        self.ls = LockstepPlant(Plant(load_scenario(scenario)), self.pio, send=self._plant_send,
+        self.ls = LockstepPlant(plant if plant is not None else Plant(load_scenario(scenario)), self.pio, send=self._plant_send,
                                 speeds_went_out=self._speeds_went_out, log=self._plant_log, n_max=n - 1,
                                 marker_id=codec.frame_id(self.tcu.profile.step_marker))
         for f in self.tcu.power_on_frames():
@@ -265,19 +268,20 @@ def same_state(a, b, _seen=None, path="rig") -> str | None:
     return same_state(attrs, other, seen, path)
 
 
-def max_slip_error(k, phase, slip_ref, slip) -> float:
+def max_slip_error(k, phase, slip_ref, slip, from_row: int = 0) -> float:
     """The summary's max |slip error|: max |ClutchBSlip - SlipRef| over the first inertia
-    phase (hil_scripts.results.metrics), from the TCU's rows (the step of the sample each used, its
-    phase and reference) and the plant's slip per step."""
-    i = np.flatnonzero(phase == INERTIA)
+    phase (hil_scripts.results.metrics) from TCU row ``from_row`` on, from the TCU's rows (the
+    step of the sample each used, its phase and reference) and the plant's slip per step."""
+    i = np.flatnonzero(phase[from_row:] == INERTIA) + from_row
     i0 = i[0]
     after = np.flatnonzero(phase[i0:] != INERTIA)
     i1 = i0 + after[0] if len(after) else len(phase)
     return float(np.max(np.abs(slip[k[i0:i1].astype(int)] - slip_ref[i0:i1])))
 
 
-def run_max_slip_error(rig: Rig) -> float:
-    return max_slip_error(rig.rows("sample_step"), rig.rows("phase"), rig.rows("slip_ref_rad_s"), rig.slip)
+def run_max_slip_error(rig: Rig, from_row: int = 0) -> float:
+    return max_slip_error(rig.rows("sample_step"), rig.rows("phase"), rig.rows("slip_ref_rad_s"), rig.slip,
+                          from_row)
 
 
 @dataclass
@@ -292,7 +296,7 @@ class WalkPoint:
     slip: np.ndarray  # the plant's slip per step (NaN before the fork)
     max_error_rad_s: float = float("nan")  # spliced from the undisturbed run's where they meet
 
-    def splice(self, base: Rig) -> None:
+    def splice(self, base: Rig, from_row: int = 0) -> None:
         n0, n = self.fork_step, len(self.rows[0])
         end = n if self.converged_at is None else self.converged_at - n0
         cols = [np.concatenate([base.rows(c)[:n0], mine[:end]] +
@@ -303,7 +307,7 @@ class WalkPoint:
         if self.converged_at is not None:
             mine[self.converged_at:] = False
         slip[mine] = self.slip[mine]
-        self.max_error_rad_s = max_slip_error(*cols, slip)
+        self.max_error_rad_s = max_slip_error(*cols, slip, from_row)
 
 
 def _inertia_over(tw: Rig, base_had_inertia: bool) -> bool:
@@ -338,15 +342,17 @@ def _same_rows(a: Rig, b: Rig) -> bool:
                                                 (a.cmd_counter, b.cmd_counter)))
 
 
-def walk(scenario: str, kinds: dict, at_steps, cal=None) -> tuple[Rig, list[WalkPoint]]:
-    """The undisturbed run of ``scenario`` and one run per fault kind and step of ``at_steps``
-    (kinds: name -> (message, window_s, delay_s or None)). Each disturbed run is forked from
+def walk(scenario: str, kinds: dict, at_steps, cal=None, *, make=None, from_row: int = 0
+         ) -> tuple[Rig, list[WalkPoint]]:
+    """The undisturbed run of ``scenario`` (or of ``make()``, a new Rig) and one run per fault
+    kind and step of ``at_steps`` (kinds: name -> (message, window_s, delay_s or None)); the
+    max slip error is that of the first inertia phase from TCU row ``from_row`` on. Each disturbed run is forked from
     the undisturbed one the step before its fault and goes on beside it until it is back in
     its state (from there on it is the undisturbed run), until its own inertia phase is over
     (its max error is known then), or until its end. Two runs of one fault step that get
     into the same state with the same rows so far (a frame 2 ms late and a lost one, whose
     follower E2E drops, leave the receiver the same samples) go on as one."""
-    base = Rig(scenario, cal=cal)
+    base = make() if make is not None else Rig(scenario, cal=cal)
     todo = sorted(set(at_steps))
     runs, points = [], []
 
@@ -368,7 +374,7 @@ def walk(scenario: str, kinds: dict, at_steps, cal=None) -> tuple[Rig, list[Walk
                 runs.append(_Run(kind, f, base.fork(f)))
             i += 1
         going = base.advance()
-        if base_i0 is None and base.tcu.log.n and base.rows("phase")[-1] == INERTIA:
+        if base_i0 is None and base.tcu.log.n > from_row and base.rows("phase")[-1] == INERTIA:
             base_i0 = base.tcu.log.n - 1
         s = base.step
         keep, groups = [], {}
@@ -395,5 +401,5 @@ def walk(scenario: str, kinds: dict, at_steps, cal=None) -> tuple[Rig, list[Walk
         if not going:
             break
     for p in points:
-        p.splice(base)
+        p.splice(base, from_row)
     return base, points

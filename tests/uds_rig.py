@@ -27,16 +27,19 @@ SELECTOR_D = 3
 
 
 class PedalScript(Plant):
-    """The plant with the driver's pedal scripted: linear between (time s, pedal %) knots, held
-    beyond the last; no brake, selector D (a manoeuvre, where a drive cycle's driver model
-    would choose its own pedal)."""
+    """The plant with the driver's pedal (and brake) scripted: linear between (time s, pedal %)
+    or (time s, pedal %, brake bar) knots, held beyond the last; selector D (a manoeuvre, where
+    a drive cycle's driver model would choose its own pedal)."""
 
     def __init__(self, knots, params=None) -> None:
         super().__init__(params if params is not None else load_scenario("nominal"))
-        self.knot_t, self.knot_pedal = (tuple(float(x) for x in col) for col in zip(*knots))
+        knots = [tuple(k) + (0.0,) * (3 - len(k)) for k in knots]
+        self.knot_t, self.knot_pedal, self.knot_brake = (tuple(float(x) for x in col) for col in zip(*knots))
 
     def step_raw(self, ia, ib, dt_s=1e-3):
-        self.set_inputs(float(np.interp(self.t_s, self.knot_t, self.knot_pedal)), 0.0, SELECTOR_D, 0.0)
+        t = self.t_s
+        self.set_inputs(float(np.interp(t, self.knot_t, self.knot_pedal)),
+                        float(np.interp(t, self.knot_t, self.knot_brake)), SELECTOR_D, 0.0)
         return super().step_raw(ia, ib, dt_s)
 
 
