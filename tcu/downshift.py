@@ -80,6 +80,11 @@ def step(c, s, t, t_in, x1, w_out, mu, f2, x2, b_hold_kpa):
         # the pressure loop detuned (shift_schedule.downshift_gain_scale): B near its kiss
         # point at full kappa2 sticks and breaks away in a 25 Hz limit cycle
         u_b = slip_controller.law(c, s, x1, ref, -d_ref_dot, mu, f2, x2, c.dn_gain, 1.0)
+        # never below B's kiss point: let go of, B still has to hold the turbine back at
+        # synchronism, and a drained B takes its fill time to bite again (the ring overshot)
+        b_kiss = _current_for_kpa(c, c.kiss_b)
+        if u_b < b_kiss:
+            u_b = b_kiss
         x2d = s.x2d_t
         inertia = s.phase == INERTIA
     if s.phase == INERTIA:

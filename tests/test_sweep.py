@@ -6,9 +6,12 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from hil_scripts.envelope.cases import CHUNK_CASES, ENVELOPE, draw_cases, draw_chunk
 from hil_scripts.envelope.verdict import verdict
 from plant_emulator import load_scenario
+from tcu.calibration import load_calibration
 
 
 def test_cases_cover_the_envelope_and_are_seeded():
@@ -36,6 +39,49 @@ def test_verdict_rules():
     assert "inertia phase" in verdict({**ok, "inertia_phase_s": 0.46})[0]
     assert "max slip error" in verdict({**ok, "max_abs_slip_error_rad_s": 15.5})[0]
     assert "jerk" in verdict({**ok, "lockup_jerk_max_m_s3": 1e3})[0]
+
+
+def test_verdict_rules_of_the_other_shift_types():
+    from hil_scripts.envelope.shift_types import SHIFTS
+    ok = {"shift_completed": True, "inertia_phase_s": 0.55, "max_abs_slip_error_rad_s": 9.0, "lockup_jerk_max_m_s3": 20.0}
+    off = SHIFTS["power_off_up"].criteria
+    assert verdict(ok, off) == [] and "inertia phase" in verdict(ok)[0]  # 0.55 s: the power-on window is 0.35-0.45
+    assert "max slip error" in verdict({**ok, "max_abs_slip_error_rad_s": 10.5}, off)[0]  # 10 rad/s, not 15
+    assert verdict({**ok, "max_abs_slip_error_rad_s": 10.5, "inertia_phase_s": 0.4}) == []
+
+
+@pytest.mark.parametrize("shift, gears", [("power_off_up", (1, 2)), ("coast_down", (2, 1)), ("power_on_down", (2, 1))])
+def test_each_shift_types_driver_script_brings_its_shift(shift, gears):
+    """The sweep's script for each type (hil_scripts.envelope.shift_types) gives that shift in
+    the three scenarios, a light car and a heavy one on a slope alike (speed triggers, not
+    times), and the record the sweep judges is that shift's: its gears, its inertia phase
+    within the type's window."""
+    from hil_scripts.envelope.shift_types import SHIFTS, options_for
+    from hil_scripts.envelope.sweep import SWEEP_OPTIONS
+    from hil_scripts.sim.batch import simulate_batch
+    sh = SHIFTS[shift]
+    res = simulate_batch([load_scenario(s) for s in ("nominal", "heavy", "light")], load_calibration(), ["ofb-int"],
+                         options_for(sh, SWEEP_OPTIONS), jobs=1)
+    lo, hi = sh.criteria.inertia_window_s
+    for s in res.summaries:
+        assert s["shift_completed"] and (s["from_gear"], s["to_gear"]) == gears, s
+        assert lo <= s["inertia_phase_s"] <= hi, s
+
+
+def test_sweep_of_a_shift_type_is_its_own_sweep(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "hil_scripts.cli", "sweep", "--n", "2", "--seed", "170",
+                           "--shift", "coast_down", "--no-progress", "--out", str(tmp_path)],
+                          capture_output=True, text=True)
+    assert proc.returncode in (0, 1), proc.stderr
+    rep = json.loads((tmp_path / "sweep.json").read_text())
+    assert rep["shift"] == "coast_down" and rep["limits"]["max_abs_slip_error_rad_s"] == 10.0
+    assert "of the coast_down shift" in proc.stdout and "coast_down" in (tmp_path / "sweep.md").read_text()
+    other = subprocess.run([sys.executable, "-m", "hil_scripts.cli", "sweep", "--resume", str(tmp_path),
+                            "--shift", "power_on_up"], capture_output=True, text=True)
+    assert other.returncode == 2 and "--shift power_on_up" in other.stderr and "coast_down" in other.stderr
+    bad = subprocess.run([sys.executable, "-m", "hil_scripts.cli", "sweep", "--shift", "sideways", "--n", "1",
+                          "--out", str(tmp_path / "x")], capture_output=True, text=True)
+    assert bad.returncode == 2 and "power_off_up" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
 
 
 def test_sweep_command_writes_report_and_rerunnable_cases(tmp_path):

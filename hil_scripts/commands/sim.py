@@ -37,12 +37,20 @@ def add_parser(sub):
     p.add_argument("--batch", type=int, metavar="N", help="run N parameter variants at once (numpy batch path) and report shifts/s")
     p.add_argument("--seed", type=int, default=1, help="seed of the --batch cases (the sweep's envelope and draw)")
     p.add_argument("--max-duration", type=float, default=SimOptions.max_duration_s, help="give up after this many simulated seconds")
+    p.add_argument("--shift", metavar="TYPE",
+                   help="the shift to simulate, with the sweep's driver script for it (docs/sweeps.md): "
+                        "power_on_up (default: the scenario's drive-away), power_off_up, coast_down, power_on_down")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     cal = load_calibration(args.calibration)
     opts = SimOptions(max_duration_s=args.max_duration)
+    if args.shift is not None:
+        from hil_scripts.envelope.shift_types import options_for, parse_shift
+        shift = parse_shift(args.shift)
+        # a downshift comes after the launch's upshift: the record starts a second before it
+        opts = options_for(shift, dataclasses.replace(opts, record_pre_s=1.0) if shift.shift_type else opts)
     if args.batch is not None:
         return _batch(args, cal, opts)
     if args.compare:

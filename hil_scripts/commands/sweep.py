@@ -12,11 +12,12 @@ from plant_emulator import load_scenario
 from tcu.calibration import load_calibration
 
 from hil_scripts.envelope.cluster import scheduler_address
+from hil_scripts.envelope.shift_types import SHIFTS, parse_shift
 from hil_scripts.envelope.sweep import run_sweep
 from tcu.phases import CONTROLLERS
 from hil_scripts.envelope.store import ResultsStore
 
-DEFAULTS = {"n": 200, "seed": 1, "scenario": "nominal", "calibration": None}
+DEFAULTS = {"n": 200, "seed": 1, "scenario": "nominal", "calibration": None, "shift": "power_on_up"}
 
 
 def add_parser(sub):
@@ -26,6 +27,9 @@ def add_parser(sub):
     p.add_argument("--seed", type=int, help=f"seed of the case draw (default {DEFAULTS['seed']})")
     p.add_argument("--scenario", help=f"base scenario the envelope is drawn around (default {DEFAULTS['scenario']})")
     p.add_argument("--calibration", help="TCU calibration TOML (default: the shipped one)")
+    p.add_argument("--shift", metavar="TYPE",
+                   help=f"the shift type the cases are about, each with its driver's script and pass criteria "
+                        f"(docs/envelope.md): {', '.join(SHIFTS)} (default {DEFAULTS['shift']})")
     p.add_argument("--out", type=Path, default=Path("runs/sweep"))
     p.add_argument("--resume", type=Path, metavar="DIR",
                    help="finish the interrupted sweep in DIR (its N, seed, scenario and calibration; output to DIR)")
@@ -54,9 +58,11 @@ def run(args) -> int:
     base, cal = load_scenario(settings["scenario"]), load_calibration(settings["calibration"])
     rep = run_sweep(base, cal, settings["n"], settings["seed"], out, scheduler=scheduler_address(args.scheduler),
                     workers=args.workers, resume=args.resume is not None, progress=not args.no_progress,
-                    sources={"scenario": settings["scenario"], "calibration": settings["calibration"]})
+                    sources={"scenario": settings["scenario"], "calibration": settings["calibration"]},
+                    shift=parse_shift(settings["shift"]))
     shifts = len(rep["controllers"]) * settings["n"]
-    print(f"sweep of {settings['n']} cases x {len(rep['controllers'])} controllers in {rep['wall_s']:.1f} s "
+    print(f"sweep of the {rep['shift']} shift: {settings['n']} cases x {len(rep['controllers'])} controllers in "
+          f"{rep['wall_s']:.1f} s "
           f"({shifts / rep['wall_s']:.1f} shifts/s; {rep['resumed_chunks']} of {rep['chunks']} chunks from before)")
     for ctl, c in rep["controllers"].items():
         print(f"  {ctl:8s} pass {100 * c['pass_rate']:5.1f} %  max err p50 {c['max_error_p50_rad_s']:.2f}  "
@@ -125,4 +131,4 @@ def _settings(args) -> dict:
     for key, v in given.items():
         if v is not None and v != meta.get(key):
             raise ValueError(f"--{key} {v}: the sweep in {args.resume} has {key} {meta.get(key)!r} (leave it out to resume)")
-    return {k: meta.get(k) for k in DEFAULTS}
+    return {k: meta.get(k, DEFAULTS[k] if k == "shift" else None) for k in DEFAULTS}

@@ -33,7 +33,9 @@ def write_case(folder: Path, controller: str, i: int, values: dict, base: PlantP
 
 
 def sweep_markdown(r: dict) -> str:
-    lines = [f"# Robustness sweep: N = {r['n']}, seed {r['seed']}", "",
+    shift = r.get("shift", "power_on_up")
+    lines = [f"# Robustness sweep of the {shift} shift: N = {r['n']}, seed {r['seed']}", "",
+             f"The driver: {r.get('manoeuvre', 'the scenario drive-away')}. "
              f"Base scenario `{r['base_scenario']}`, envelope uniform over:", ""]
     lines += [f"- `{k}`: {lo:g} … {hi:g}" for k, (lo, hi) in r["envelope"].items()]
     lim = r["limits"]

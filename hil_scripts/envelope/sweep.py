@@ -29,7 +29,8 @@ from hil_scripts.sim.batch import simulate_batch, with_overrides
 from hil_scripts.sim.closed_loop import SimOptions
 from hil_scripts.envelope.cases import CHUNK_CASES, ENVELOPE, chunk_sizes, draw_chunk
 from hil_scripts.envelope.report import plot_sweep, sweep_markdown, write_case
-from hil_scripts.envelope.verdict import INERTIA_WINDOW_S, LOCKUP_JERK_LIMIT_M_S3, MAX_ERROR_LIMIT_RAD_S, verdict
+from hil_scripts.envelope.shift_types import SHIFTS, ShiftSweep, options_for
+from hil_scripts.envelope.verdict import verdict
 from hil_scripts.envelope.store import FIELDS, ResultsStore, StoreError
 
 WORST_CASES = 5
@@ -55,6 +56,7 @@ class ChunkTask:
     controllers: tuple[str, ...] = CONTROLLERS
     options: SimOptions = SWEEP_OPTIONS
     chunk_cases: int = CHUNK_CASES
+    shift: str = "power_on_up"  # hil_scripts.envelope.shift_types: its criteria judge the cases
 
 
 def run_chunk(task: ChunkTask) -> dict:
@@ -70,7 +72,7 @@ def run_chunk(task: ChunkTask) -> dict:
     for j, ctl in enumerate(task.controllers):
         for i, s in enumerate(res.summaries[j * task.size:(j + 1) * task.size]):
             rows.append({"case_index": first + i, "controller": ctl, "parameters": cases[i],
-                         **{k: s.get(k) for k in FIELDS}, "fails": verdict(s)})
+                         **{k: s.get(k) for k in FIELDS}, "fails": verdict(s, SHIFTS[task.shift].criteria)})
     return {"rows": rows, "seconds": time.perf_counter() - t0, "worker": _worker_name()}
 
 
@@ -89,15 +91,17 @@ def fingerprint(obj) -> str:
     return hashlib.sha256(repr(obj).encode()).hexdigest()[:16]
 
 
-def sweep_meta(base: PlantParams, cal: Calibration, n: int, seed: int, controllers, sources: dict) -> dict:
-    return {"n": n, "seed": seed, "chunk_cases": CHUNK_CASES, "controllers": list(controllers),
+def sweep_meta(base: PlantParams, cal: Calibration, n: int, seed: int, controllers, sources: dict,
+               shift: str = "power_on_up") -> dict:
+    return {"n": n, "seed": seed, "chunk_cases": CHUNK_CASES, "controllers": list(controllers), "shift": shift,
             "envelope": ENVELOPE, "scenario": sources.get("scenario", base.name), "calibration": sources.get("calibration"),
             "scenario_fingerprint": fingerprint(base), "calibration_fingerprint": fingerprint(cal)}
 
 
 def check_resumable(stored: dict, now: dict, folder: Path) -> None:
-    for key in ("n", "seed", "chunk_cases", "controllers", "envelope", "scenario_fingerprint", "calibration_fingerprint"):
-        a, b = stored.get(key), json.loads(json.dumps(now[key]))
+    for key in ("n", "seed", "chunk_cases", "controllers", "shift", "envelope", "scenario_fingerprint",
+                "calibration_fingerprint"):
+        a, b = stored.get(key, "power_on_up" if key == "shift" else None), json.loads(json.dumps(now[key]))
         if a != b:
             what = {"scenario_fingerprint": "the scenario now loads to other values",
                     "calibration_fingerprint": "the calibration now loads to other values"}.get(key, f"{key} {b!r}")
@@ -107,12 +111,14 @@ def check_resumable(stored: dict, now: dict, folder: Path) -> None:
 def run_sweep(base: PlantParams, cal: Calibration, n: int, seed: int, out: Path,
               controllers=CONTROLLERS, options: SimOptions = SWEEP_OPTIONS, *, scheduler: str | None = None,
               workers: int | None = None, resume: bool = False, progress: bool = True,
-              sources: dict | None = None, on_chunk=None) -> dict:
+              sources: dict | None = None, on_chunk=None, shift: ShiftSweep = SHIFTS["power_on_up"]) -> dict:
     """The sweep on a Dask cluster (a LocalCluster unless ``scheduler``), chunk by chunk into
     OUT/results.sqlite, then the report. ``resume``: keep the chunks already in the store
-    (it must be the same sweep). ``on_chunk(done, total)`` after each stored chunk."""
+    (it must be the same sweep). ``on_chunk(done, total)`` after each stored chunk. ``shift``:
+    the shift type the cases are about (its driver's script and criteria)."""
     controllers = tuple(controllers)
-    meta = sweep_meta(base, cal, n, seed, controllers, sources or {})
+    options = options_for(shift, options)
+    meta = sweep_meta(base, cal, n, seed, controllers, sources or {}, shift.name)
     out = Path(out)
     if resume:
         store = ResultsStore.open_existing(out)
@@ -128,7 +134,7 @@ def run_sweep(base: PlantParams, cal: Calibration, n: int, seed: int, out: Path,
         with cluster.open_client(scheduler, workers) as client:
             where = cluster.describe(client)
             print(cluster.announce(client), flush=True)
-            tasks = [ChunkTask(base, cal, seed, k, sizes[k], controllers, options) for k in todo]
+            tasks = [ChunkTask(base, cal, seed, k, sizes[k], controllers, options, shift=shift.name) for k in todo]
             token = fingerprint((meta, time.time_ns()))
             bar = _progress_bar(n, sum(sizes[k] for k in done), progress)
             stored = [len(done)]
@@ -145,7 +151,7 @@ def run_sweep(base: PlantParams, cal: Calibration, n: int, seed: int, out: Path,
             finally:
                 bar.close()
         wall = time.perf_counter() - t0
-        report = build_report(store, base, cal, out, wall, where, len(done))
+        report = build_report(store, base, cal, out, wall, where, len(done), shift)
     finally:
         store.close()
     return report
@@ -158,12 +164,11 @@ def _progress_bar(total: int, initial: int, enabled: bool):
 
 
 def build_report(store: ResultsStore, base: PlantParams, cal: Calibration, out: Path, wall: float,
-                 where: str, resumed: int) -> dict:
+                 where: str, resumed: int, shift: ShiftSweep = SHIFTS["power_on_up"]) -> dict:
     meta = store.meta()
     n, seed, controllers = meta["n"], meta["seed"], meta["controllers"]
     report = {"n": n, "seed": seed, "base_scenario": base.name, "calibration": cal.source, "envelope": ENVELOPE,
-              "limits": {"inertia_phase_s": INERTIA_WINDOW_S, "max_abs_slip_error_rad_s": MAX_ERROR_LIMIT_RAD_S,
-                         "lockup_jerk_max_m_s3": LOCKUP_JERK_LIMIT_M_S3},
+              "shift": shift.name, "manoeuvre": shift.about, "limits": shift.criteria.limits(),
               "wall_s": wall, "compute_s": store.chunk_seconds(), "cluster": where,
               "chunks": len(chunk_sizes(n)), "chunk_cases": meta["chunk_cases"], "resumed_chunks": resumed,
               "results_store": str(store.path), "controllers": {}}
@@ -184,7 +189,8 @@ def build_report(store: ResultsStore, base: PlantParams, cal: Calibration, out: 
             worst.append({"case": int(i), "max_abs_slip_error_rad_s": float(err[i]), "fails": why[i],
                           "inertia_phase_s": rows[i]["inertia_phase_s"],
                           "lockup_jerk_max_m_s3": rows[i]["lockup_jerk_max_m_s3"], "parameters": cases[i],
-                          "scenario_file": str(path), "rerun": f"tcu-hil sim --scenario {path} --controller {ctl}"})
+                          "scenario_file": str(path), "rerun": f"tcu-hil sim --scenario {path} --controller {ctl}"
+                                                               + (f" --shift {shift.name}" if shift.shift_type else "")})
         for i in figures["failing_cases"]:
             write_case(out / "cases", ctl, i, cases[i], base, seed)
         report["controllers"][ctl] = {
@@ -196,7 +202,7 @@ def build_report(store: ResultsStore, base: PlantParams, cal: Calibration, out: 
     report["cases"] = cases
     (out / "sweep.json").write_text(json.dumps(report, indent=2) + "\n")
     (out / "sweep.md").write_text(sweep_markdown(report))
-    plot_sweep(cases, errors, out, ENVELOPE, MAX_ERROR_LIMIT_RAD_S)
+    plot_sweep(cases, errors, out, ENVELOPE, shift.criteria.max_error_rad_s)
     return report
 
 

@@ -54,12 +54,24 @@ class SimOptions:
     bus_delay_samples: int = 1
     record_pre_s: float | None = None  # None: record from t = 0
     record_cap_s: float = 3.0  # with record_pre_s: rows kept after the shift start
+    # the shift a case is about: its TCU_Status.ShiftType value (0: the first shift, as the
+    # scenario's drive-away gives it), and the driver's script that brings it (MANOEUVRE_FIELDS;
+    # empty: the scenario's throttle profile)
+    shift_type: int = 0
+    manoeuvre: tuple = ()
+
+
+# The driver's script of a case (hil_scripts.envelope.shift_types): the pedal from the start;
+# once the vehicle is this fast (in this gear, 0: any, between shifts) the pedal moves to its
+# second value and the brake to its value, each at its rate.
+MANOEUVRE_FIELDS = ("pedal_pct", "trigger_kmh", "trigger_gear", "then_pedal_pct", "pedal_rate_pct_per_s",
+                    "then_brake_bar", "brake_rate_bar_per_s")
 
 
 @dataclass
 class CaseResult:
     record: RunRecord
-    shift_completed: bool  # the driver saw 2nd gear, IDLE, within the run
+    shift_completed: bool  # the driver saw the shift end idle in another gear, within the run
     truncated: bool
 
 
@@ -99,11 +111,18 @@ def _row(rec, n, r, y, o, t):
     return True
 
 
+@njit(cache=True, inline="always")
+def _toward(x, target, step):
+    return min(target, x + step) if target > x else max(target, x - step)
+
+
 @njit(cache=True)
-def _run(P, T, D, X, O, rec, n, L, done, cut, r, k0, n_max, after, ring):
+def _run(P, T, D, X, O, rec, n, L, done, cut, r, k0, n_max, after, ring, M, stage, G0, tgt):
     """Step record r from sample k0 to its end; returns -1 then. With ring > 0 this is the
-    launch: it stops at the sample before which the shift started (returns it), and keeps
-    the last `ring` rows in a ring (L[r]: rows written so far).
+    launch: it stops at the sample before which the shift started (of type tgt, 0: any;
+    returns it), and keeps the last `ring` rows in a ring (L[r]: rows written so far).
+    M: the driver's script (MANOEUVRE_FIELDS; empty: none), stage[r] its stage; the shift is
+    done once idle again in another gear than G0[r], the one it started in.
 
     D[r]: [held output speed, throttle, engine torque, pedal, brake, selector (the 10 ms
     frames' signals), then the commands on the bus, (A, B) pairs oldest first]."""
@@ -115,7 +134,7 @@ def _run(P, T, D, X, O, rec, n, L, done, cut, r, k0, n_max, after, ring):
     xi, oi = X[r], O[r]
     k = k0
     while k <= n_max:
-        if ring > 0 and TS[r].phase != tcore.IDLE:
+        if ring > 0 and TS[r].phase != tcore.IDLE and (tgt == 0 or TS[r].shift_type == tgt):
             return k
         pcore.outputs(PK, PS, r, y)
         if k % POWERTRAIN_PERIOD_SAMPLES == 0:  # the 10 ms frames' signals, held
@@ -145,7 +164,7 @@ def _run(P, T, D, X, O, rec, n, L, done, cut, r, k0, n_max, after, ring):
             L[r] += 1
         if not _row(rec, n, r, y, oi, t):
             cut[r] = True
-        if done[r] < 0 and oi[_O.current_gear] == 2 and oi[_O.shift_phase] == tcore.IDLE:
+        if done[r] < 0 and ring == 0 and oi[_O.current_gear] != G0[r] and oi[_O.shift_phase] == tcore.IDLE:
             done[r] = k
         if done[r] >= 0 and k - done[r] >= after:
             return -1
@@ -159,18 +178,30 @@ def _run(P, T, D, X, O, rec, n, L, done, cut, r, k0, n_max, after, ring):
             d[_NH - 1 + 2 * nd] = oi[_O.valve_b_current_a]
         else:
             ia, ib = oi[_O.valve_a_current_a], oi[_O.valve_b_current_a]
+        if M.shape[0] > 0:  # the driver's script, ahead of the plant's step
+            ps = PS[r]
+            if stage[r] == 0:
+                ps.pedal = M[0]
+                if (y[_Y.vehicle_speed_m_s] * 3.6 >= M[1] and (M[2] == 0.0 or TS[r].gear == M[2])
+                        and TS[r].phase == tcore.IDLE):
+                    stage[r] = 1
+            else:
+                ps.pedal = _toward(ps.pedal, M[3], M[4] * SAMPLE_S)
+                ps.brake_bar = _toward(ps.brake_bar, M[5], M[6] * SAMPLE_S)
+            pcore.evaluate_at(PK, PS, PTX, PTY, PTSL, PTN, r)
         pcore.step(PK, PS, PTX, PTY, PTSL, PTN, PDB, PDP, PDL, r, ia, ib, SAMPLE_S)
         k += 1
     return -1
 
 
 @njit(cache=True)
-def _case(P, T, D, X, O, rec, n, L, done, cut, c, nk, n_max, after, ring):
+def _case(P, T, D, X, O, rec, n, L, done, cut, c, nk, n_max, after, ring, M, stage, G0, tgt):
     """Case c (rows c*nk .. c*nk+nk-1): launch on its first row, then one row per kind."""
     PK, PS, PTX, PTY, PTSL, PTN, PDB, PDP, PDL = P
     TC, TS, TTX, TTY, TTN, TUH, TSH = T
     r0 = c * nk
-    k = _run(P, T, D, X, O, rec, n, L, done, cut, r0, 0, n_max, after, ring)
+    k = _run(P, T, D, X, O, rec, n, L, done, cut, r0, 0, n_max, after, ring, M, stage, G0, tgt)
+    G0[r0] = TS[r0].gear
     m = L[r0] if L[r0] < ring else ring
     if L[r0] > ring:  # the ring wrapped: oldest row first
         q = L[r0] % ring
@@ -191,15 +222,17 @@ def _case(P, T, D, X, O, rec, n, L, done, cut, c, nk, n_max, after, ring):
         n[r] = m
         done[r] = done[r0]
         cut[r] = cut[r0]
+        stage[r] = stage[r0]
+        G0[r] = G0[r0]
     if k >= 0:
         for j in range(nk):
-            _run(P, T, D, X, O, rec, n, L, done, cut, r0 + j, k, n_max, after, 0)
+            _run(P, T, D, X, O, rec, n, L, done, cut, r0 + j, k, n_max, after, 0, M, stage, G0, tgt)
 
 
 @njit(cache=True, parallel=True)
-def _cases(P, T, D, X, O, rec, n, L, done, cut, nk, n_max, after, ring):
+def _cases(P, T, D, X, O, rec, n, L, done, cut, nk, n_max, after, ring, M, stage, G0, tgt):
     for c in prange(P[0].shape[0] // nk):
-        _case(P, T, D, X, O, rec, n, L, done, cut, c, nk, n_max, after, ring)
+        _case(P, T, D, X, O, rec, n, L, done, cut, c, nk, n_max, after, ring, M, stage, G0, tgt)
 
 
 # --- Python side -------------------------------------------------------------------------
@@ -238,8 +271,13 @@ def run_cases(params_list: list[PlantParams], cal: Calibration | list[Calibratio
     done, cut = np.full(rows, -1, np.int64), np.zeros(rows, np.bool_)
     X = np.zeros((rows, len(tcore.INPUT_FIELDS)))
     O = np.zeros((rows, len(tcore.OUTPUT_FIELDS)))
+    if options.manoeuvre and len(options.manoeuvre) != len(MANOEUVRE_FIELDS):
+        raise ValueError(f"closed loop: a manoeuvre has {len(MANOEUVRE_FIELDS)} values {MANOEUVRE_FIELDS}, "
+                         f"got {len(options.manoeuvre)}")
+    M = np.array(options.manoeuvre, dtype=np.float64)
+    stage, G0 = np.zeros(rows, np.int64), np.ones(rows, np.int64)
     _cases(tuple(plant), tuple(tcu), D, X, O, rec, cnt, launched, done, cut, nk, n_max,
-           options.after_shift_s / SAMPLE_S, ring)
+           options.after_shift_s / SAMPLE_S, ring, M, stage, G0, int(options.shift_type))
     out = []
     for c in range(n):
         row = []
