@@ -364,6 +364,10 @@ def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
     if start_inertia:
         # inertia-phase start: the cubic from the slip and its rate over the window
         v0 = _window_rate(sh, s, w1, T) if s.sh_count > 1 else 0.0 * x1
+        if power_off and v0 > 0.0:
+            # with the foot off nothing drives the slip up: a rising slip over the window is
+            # the driveline's tip-out swing, and a cubic that climbed with it ran away from B
+            v0 = 0.0
         # the power-off upshift's own reference: longer, so that B pulls the turbine (and
         # the engine behind it) down gently: its torque pushes the coasting car forward
         reference.start(c, s, x1, v0, c.po_ref_T if power_off else c.ref_duration)

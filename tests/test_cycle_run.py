@@ -18,8 +18,9 @@ from tests import summary_schema
 pytestmark = pytest.mark.skipif(netns_unavailable_reason() is not None,
                                 reason=f"needs a private network namespace: {netns_unavailable_reason()}")
 ROOT = Path(__file__).resolve().parents[1]
-# a launch to 30 km/h up a 2 deg slope, a cruise, a braked stop on the level: 16 s
-SHORT = "# a test cycle\ntime_s,speed_kmh,grade_deg\n0,0,2\n2,0,2\n9,30,2\n11,30,0\n13,30,0\n16,0,0\n"
+# a launch to 30 km/h up a 2 deg slope, a cruise, a braked stop on the level and 2 s at rest
+# (the coast downshift comes at 8 km/h, 0.9 s before the stop, and has the time to end): 18 s
+SHORT = "# a test cycle\ntime_s,speed_kmh,grade_deg\n0,0,2\n2,0,2\n9,30,2\n11,30,0\n13,30,0\n16,0,0\n18,0,0\n"
 
 
 def run(tmp_path, *extra, timeout=300):
@@ -57,7 +58,7 @@ def test_a_short_cycle_in_lockstep_runs_to_its_end_and_replays_identically(tmp_p
     summary_schema.check(s, "run")
     cy = s["cycle"]
     assert cy["completed"] and cy["all_shifts_completed"] and s["end_reason"] == "max duration"
-    assert cy["name"] == "short" and cy["duration_s"] == 16.0
+    assert cy["name"] == "short" and cy["duration_s"] == 18.0
     # the driver model on this trace (tests/test_drive_cycle.py tunes nothing here): within 2 km/h
     assert cy["speed_error_kmh"]["rms"] < 2.0 and cy["speed_error_kmh"]["max"] < 4.0, cy
     # up on the launch, down near standstill in the braked stop
@@ -72,10 +73,10 @@ def test_a_short_cycle_in_lockstep_runs_to_its_end_and_replays_identically(tmp_p
     # the overview and a detail figure per shift (--plots all), listed and written
     assert s["figures"] == ["cycle.png", "shift_001_power_on_up.png", "shift_002_coast_down.png"]
     assert all((out / f).stat().st_size > 20_000 for f in s["figures"])
-    assert sum(cy["time_in_gear_s"].values()) == pytest.approx(16.0, abs=0.01)
+    assert sum(cy["time_in_gear_s"].values()) == pytest.approx(18.0, abs=0.01)
     assert cy["driven_km"] == pytest.approx(cy["distance_km"], rel=0.05)
     assert "cycle short" in done.stdout and s["frames"]["DRIVER_Demand"]["timeouts"] == 0
-    assert s["frames"]["DRIVER_Demand"]["received"] >= 1590  # every 10 ms for 16 s, at the TCU
+    assert s["frames"]["DRIVER_Demand"]["received"] >= 1790  # every 10 ms for 18 s, at the TCU
     from dbc import load_database
     from hil_scripts.trace.reader import read_trace
     from hil_scripts.trace.replay import replay

@@ -29,7 +29,7 @@ def add_parser(sub):
     p.add_argument("--calibration", help="TCU calibration TOML (default: the shipped one)")
     p.add_argument("--shift", metavar="TYPE",
                    help=f"the shift type the cases are about, each with its driver's script and pass criteria "
-                        f"(docs/envelope.md): {', '.join(SHIFTS)} (default {DEFAULTS['shift']})")
+                        f"(docs/sweeps.md): {', '.join(SHIFTS)} (default {DEFAULTS['shift']})")
     p.add_argument("--out", type=Path, default=Path("runs/sweep"))
     p.add_argument("--resume", type=Path, metavar="DIR",
                    help="finish the interrupted sweep in DIR (its N, seed, scenario and calibration; output to DIR)")

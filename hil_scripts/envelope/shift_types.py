@@ -1,6 +1,6 @@
 """The shift types a sweep can be about (`tcu-hil sweep --shift TYPE`): for each, the driver's
 script that brings it in every case of the envelope, the run's length, and its pass criteria
-(docs/envelope.md, "Per shift type").
+(docs/sweeps.md, "Per shift type").
 
 The power-on upshift is the scenario's own drive-away (its throttle profile), as every sweep
 before this had it. The other three are driven by a two-stage script in the compiled closed
@@ -34,17 +34,19 @@ SHIFTS = {s.name: s for s in (
     ShiftSweep("power_on_up", 0, (), 9.0, Criteria(),
                "the scenario's drive-away"),
     # 60 % until 22 km/h, then off the pedal at 300 %/s: the lift-foot upshift, 0.6 s reference
-    ShiftSweep("power_off_up", int(ShiftType.POWER_OFF_UP), (60.0, 22.0, 0.0, 0.0, 300.0, 0.0, 150.0), 9.0,
+    ShiftSweep("power_off_up", int(ShiftType.POWER_OFF_UP), (60.0, 22.0, 0.0, 0.0, 0.0, 300.0, 0.0, 150.0), 9.0,
                Criteria((0.45, 0.65), 10.0, LOCKUP_JERK_LIMIT_M_S3),
                "60 % pedal to 22 km/h, then off the pedal at 300 %/s"),
-    # 25 % to 24 km/h in 2nd, then off the pedal and 15 bar of brake: the coast downshift at 8 km/h
-    ShiftSweep("coast_down", int(ShiftType.COAST_DOWN), (25.0, 24.0, 2.0, 0.0, 300.0, 15.0, 50.0), 14.0,
+    # 35 % to 22 km/h in 2nd (a heavy car on an 8 deg slope gets there), then off the pedal and
+    # 15 bar of brake: the coast downshift at the down line of a closed pedal (8 km/h)
+    ShiftSweep("coast_down", int(ShiftType.COAST_DOWN), (35.0, 22.0, 2.0, 0.0, 0.0, 300.0, 15.0, 50.0), 14.0,
                Criteria((0.25, 0.45), 10.0, LOCKUP_JERK_LIMIT_M_S3),
-               "25 % pedal to 24 km/h in 2nd, then off the pedal and 15 bar of brake to a stop"),
-    # 25 % to 28 km/h in 2nd, then the pedal floored at 300 %/s: the kickdown
-    ShiftSweep("power_on_down", int(ShiftType.POWER_ON_DOWN), (25.0, 28.0, 2.0, 100.0, 300.0, 0.0, 150.0), 12.0,
-               Criteria((0.25, 0.45), 10.0, LOCKUP_JERK_LIMIT_M_S3),
-               "25 % pedal to 28 km/h in 2nd, then floored at 300 %/s (a kickdown)"),
+               "35 % pedal to 22 km/h in 2nd, then off the pedal and 15 bar of brake to a stop"),
+    # 15 % to 24 km/h in 2nd and 1 s there (the schedule's minimum time in gear: a kickdown held
+    # by it would come above its 35 km/h limit on a downhill), then floored at 300 %/s
+    ShiftSweep("power_on_down", int(ShiftType.POWER_ON_DOWN), (15.0, 24.0, 2.0, 1.0, 100.0, 300.0, 0.0, 150.0),
+               14.0, Criteria((0.25, 0.45), 10.0, LOCKUP_JERK_LIMIT_M_S3),
+               "15 % pedal to 24 km/h in 2nd, 1 s there, then floored at 300 %/s (a kickdown)"),
 )}
 assert all(not s.manoeuvre or len(s.manoeuvre) == len(MANOEUVRE_FIELDS) for s in SHIFTS.values())
 

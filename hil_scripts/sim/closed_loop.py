@@ -62,10 +62,10 @@ class SimOptions:
 
 
 # The driver's script of a case (hil_scripts.envelope.shift_types): the pedal from the start;
-# once the vehicle is this fast (in this gear, 0: any, between shifts) the pedal moves to its
-# second value and the brake to its value, each at its rate.
-MANOEUVRE_FIELDS = ("pedal_pct", "trigger_kmh", "trigger_gear", "then_pedal_pct", "pedal_rate_pct_per_s",
-                    "then_brake_bar", "brake_rate_bar_per_s")
+# once the vehicle has been this fast (in this gear, 0: any, between shifts) for dwell_s, the
+# pedal moves to its second value and the brake to its value, each at its rate.
+MANOEUVRE_FIELDS = ("pedal_pct", "trigger_kmh", "trigger_gear", "dwell_s", "then_pedal_pct",
+                    "pedal_rate_pct_per_s", "then_brake_bar", "brake_rate_bar_per_s")
 
 
 @dataclass
@@ -121,7 +121,8 @@ def _run(P, T, D, X, O, rec, n, L, done, cut, r, k0, n_max, after, ring, M, stag
     """Step record r from sample k0 to its end; returns -1 then. With ring > 0 this is the
     launch: it stops at the sample before which the shift started (of type tgt, 0: any;
     returns it), and keeps the last `ring` rows in a ring (L[r]: rows written so far).
-    M: the driver's script (MANOEUVRE_FIELDS; empty: none), stage[r] its stage; the shift is
+    M: the driver's script (MANOEUVRE_FIELDS; empty: none), stage[r] its stage (>= 0: the
+    samples its trigger has held; -1: triggered); the shift is
     done once idle again in another gear than G0[r], the one it started in.
 
     D[r]: [held output speed, throttle, engine torque, pedal, brake, selector (the 10 ms
@@ -180,14 +181,18 @@ def _run(P, T, D, X, O, rec, n, L, done, cut, r, k0, n_max, after, ring, M, stag
             ia, ib = oi[_O.valve_a_current_a], oi[_O.valve_b_current_a]
         if M.shape[0] > 0:  # the driver's script, ahead of the plant's step
             ps = PS[r]
-            if stage[r] == 0:
+            if stage[r] >= 0:  # counting the samples the trigger's condition has held
                 ps.pedal = M[0]
                 if (y[_Y.vehicle_speed_m_s] * 3.6 >= M[1] and (M[2] == 0.0 or TS[r].gear == M[2])
                         and TS[r].phase == tcore.IDLE):
-                    stage[r] = 1
+                    stage[r] += 1
+                    if stage[r] * SAMPLE_S >= M[3] - 1e-9:
+                        stage[r] = -1
+                else:
+                    stage[r] = 0
             else:
-                ps.pedal = _toward(ps.pedal, M[3], M[4] * SAMPLE_S)
-                ps.brake_bar = _toward(ps.brake_bar, M[5], M[6] * SAMPLE_S)
+                ps.pedal = _toward(ps.pedal, M[4], M[5] * SAMPLE_S)
+                ps.brake_bar = _toward(ps.brake_bar, M[6], M[7] * SAMPLE_S)
             pcore.evaluate_at(PK, PS, PTX, PTY, PTSL, PTN, r)
         pcore.step(PK, PS, PTX, PTY, PTSL, PTN, PDB, PDP, PDL, r, ia, ib, SAMPLE_S)
         k += 1
