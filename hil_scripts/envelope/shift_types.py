@@ -42,11 +42,13 @@ SHIFTS = {s.name: s for s in (
     ShiftSweep("coast_down", int(ShiftType.COAST_DOWN), (35.0, 22.0, 2.0, 0.0, 0.0, 300.0, 15.0, 50.0), 14.0,
                Criteria((0.25, 0.45), 10.0, LOCKUP_JERK_LIMIT_M_S3),
                "35 % pedal to 22 km/h in 2nd, then off the pedal and 15 bar of brake to a stop"),
-    # 15 % to 24 km/h in 2nd and 1 s there (the schedule's minimum time in gear: a kickdown held
-    # by it would come above its 35 km/h limit on a downhill), then floored at 300 %/s
-    ShiftSweep("power_on_down", int(ShiftType.POWER_ON_DOWN), (15.0, 24.0, 2.0, 1.0, 100.0, 300.0, 0.0, 150.0),
+    # 15 % pedal, and 0.9 s after 2nd is reached (the schedule's minimum time in gear, 1 s from
+    # the gear change) floored at 300 %/s: the kickdown, at 20-26 km/h in the shipped scenarios.
+    # A speed trigger (24 km/h) lost 17 % of the cases: uphill a heavy car never got there,
+    # downhill a light one was past the kickdown's 35 km/h by the end of its dwell
+    ShiftSweep("power_on_down", int(ShiftType.POWER_ON_DOWN), (15.0, 0.0, 2.0, 0.9, 100.0, 300.0, 0.0, 150.0),
                14.0, Criteria((0.25, 0.45), 10.0, LOCKUP_JERK_LIMIT_M_S3),
-               "15 % pedal to 24 km/h in 2nd, 1 s there, then floored at 300 %/s (a kickdown)"),
+               "15 % pedal, then floored at 300 %/s 0.9 s after the upshift to 2nd (a kickdown)"),
 )}
 assert all(not s.manoeuvre or len(s.manoeuvre) == len(MANOEUVRE_FIELDS) for s in SHIFTS.values())
 
