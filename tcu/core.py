@@ -334,13 +334,20 @@ def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
     if s.phase == FILL and not down:
         if power_off:
             u_a = _current_for_kpa(c, _a_pressure_for_torque(c, c.a_release_margin * abs(te_in) / c.gamma))
-            hold_b = _current_for_kpa(c, c.kiss_b + c.po_fill_margin)
+            # past the fill time B's hold rises until B bites: a weak valve or a stiff spring
+            # left it short of its kiss point, still stroking when the law asked for torque
+            ramp = c.po_fill_ramp * _max(t_in - c.fill_s, 0.0)
+            hold_b = _current_for_kpa(c, c.kiss_b + c.po_fill_margin + ramp)
+            if t_in < c.fast_fill_s:
+                s.po_xmax = x1
+            s.po_xmax = _max(s.po_xmax, x1)
         else:
             u_a = _current_for_kpa(c, _a_pressure_for_torque(c, c.a_release_margin * tt_ho / c.gamma))
             hold_b = _current_for_kpa(c, c.kiss_b + c.fill_hold_margin)
         u_b = c.fast_fill_current if t_in < c.fast_fill_s else hold_b
-        if t_in >= c.fill_s and power_off:
-            start_inertia = True
+        if power_off:
+            if t_in >= c.fill_s and (x1 < s.po_xmax - c.po_bite or t_in >= c.po_fill_max):
+                start_inertia = True
         elif t_in >= c.fill_s:
             s.phase, s.phase_t0 = TORQUE, t
             s.flare_int = 0.0
@@ -364,10 +371,12 @@ def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
     if start_inertia:
         # inertia-phase start: the cubic from the slip and its rate over the window
         v0 = _window_rate(sh, s, w1, T) if s.sh_count > 1 else 0.0 * x1
-        if power_off and v0 > 0.0:
+        if power_off:
             # with the foot off nothing drives the slip up: a rising slip over the window is
-            # the driveline's tip-out swing, and a cubic that climbed with it ran away from B
-            v0 = 0.0
+            # the driveline's tip-out swing, and a cubic that climbed with it ran away from B.
+            # A B that has just bitten pulls the slip down fast: a cubic that dived with it
+            # reached zero in a fraction of its time. So the start rate is at most the mean one
+            v0 = _min(_max(v0, -x1 / c.po_ref_T), 0.0)
         # the power-off upshift's own reference: longer, so that B pulls the turbine (and
         # the engine behind it) down gently: its torque pushes the coasting car forward
         reference.start(c, s, x1, v0, c.po_ref_T if power_off else c.ref_duration)

@@ -52,6 +52,7 @@ _CONST_FLOATS = (
     # the shift schedule (tcu.shift_schedule.schedule_constants)
     "sc_min_gear_s", "sc_hunt_s", "sc_hunt_band", "sc_kick_pct", "sc_kick_rate", "sc_kick_release", "sc_kick_vmax",
     "sc_rate_tau", "sc_rate_alpha", "sc_power_on", "dn_gain", "sc_lift_rate", "po_ref_T", "po_fill_margin", "dn_band", "dn_wf_alpha",
+    "po_fill_ramp", "po_bite", "po_fill_max",
 )
 _CONST_INTS = ("adapt", "kind", "integral", "delay", "window", "predict", "without_flare", "handover_engine",
                "osc_reversals", "predict_age")
@@ -60,7 +61,7 @@ CONST_DTYPE = np.dtype([(n, np.float64) for n in _CONST_FLOATS] + [(n, np.int64)
 _STATE_FLOATS = (
     "phase_t0", "u_a", "u_b", "ramp_from", "ramp_from2", "flare_int", "osc_lp", "osc_lp2", "osc_env", "gain_scale",
     "z_hat", "p_wt", "p_x1", "p_f1", "p_f2", "p_g1", "p_g2",
-    "x0", "v0", "c2", "c3", "ref_T", "dn_wf",
+    "x0", "v0", "c2", "c3", "ref_T", "dn_wf", "po_xmax",
     "theta", "zm", "sxx", "sxy",
     "chi", "x2d", "e1", "e2", "x2_bar", "x2d_t", "x2d_dot", "chi_t", "u_raw", "u_t",
     "y_t", "y_wt", "y_x1", "y_t0", "y_wt0", "y_x10",

@@ -84,6 +84,11 @@ class ShiftSchedule:
     # fill, and the inertia phase's no-lurch reference's duration
     power_off_fill_margin_kpa: float = 20.0
     power_off_ref_duration_s: float = 0.6
+    # after the fill time, B's hold rises at this rate until B bites (the slip this far below
+    # its highest since the fast fill), at most until power_off_fill_max_s; at fill_s: no wait
+    power_off_fill_ramp_kpa_per_s: float = 400.0
+    power_off_bite_slip_rad_s: float = 30.0
+    power_off_fill_max_s: float = 0.4
 
     def line_speeds_kmh(self, cal: Calibration) -> list[tuple[float, float, float]]:
         """(pedal, up line, down line) at every breakpoint of either line."""
@@ -103,7 +108,8 @@ BOUNDS = {"downshift_pedal_pct": (0.0, 100.0), "downshift_speed_kmh": (0.0, 300.
            "power_on_pedal_min_pct": (0.0, 100.0), "downshift_gain_scale": (0.05, 1.0),
            "liftfoot_rate_pct_per_s": (1.0, 1e5), "power_off_fill_margin_kpa": (0.0, 500.0),
            "downshift_release_band_kpa": (0.0, 1000.0), "downshift_sync_filter_s": (0.001, 1.0),
-           "power_off_ref_duration_s": (0.05, 5.0)}
+           "power_off_ref_duration_s": (0.05, 5.0), "power_off_fill_ramp_kpa_per_s": (0.0, 1e5),
+           "power_off_bite_slip_rad_s": (0.0, 500.0), "power_off_fill_max_s": (0.0, 5.0)}
 
 
 def _err(source, msg) -> CalibrationError:
@@ -178,6 +184,8 @@ def schedule_constants(sched: ShiftSchedule, sample_s: float) -> dict:
         sc_lift_rate=sched.liftfoot_rate_pct_per_s, po_ref_T=sched.power_off_ref_duration_s,
         po_fill_margin=sched.power_off_fill_margin_kpa, dn_band=sched.downshift_release_band_kpa,
         dn_wf_alpha=1.0 - math.exp(-sample_s / sched.downshift_sync_filter_s),
+        po_fill_ramp=sched.power_off_fill_ramp_kpa_per_s, po_bite=sched.power_off_bite_slip_rad_s,
+        po_fill_max=sched.power_off_fill_max_s,
     )
 
 

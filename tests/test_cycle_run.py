@@ -32,7 +32,8 @@ def test_the_urban_cycle_in_lockstep_has_every_shift_type_within_its_bounds(tmp_
     """The shipped urban cycle (116 s) through the product, as the issue asks of it: it runs
     to its end, every shift completes, at least one of each of the four types, no hunting,
     the speed trace within 2 km/h RMS, the power-on upshifts within 5 rad/s of max slip error
-    and the other types within 10 (measured in the rig: 3.8, 2.6, 2.2 and 9.0 rad/s)."""
+    and the other types within 10 (measured: power-on up 3.8, power-off up 3.1, coast down
+    2.2, power-on down 9.0 rad/s)."""
     out = tmp_path / "urban"
     done = run(tmp_path, "--cycle", "urban", "--out", str(out), "--no-plots", timeout=900)
     assert done.returncode == 0, done.stdout + done.stderr

@@ -3,10 +3,12 @@ bus, no clock): the driver floors 60 % in 1st and lifts off at 23 km/h, the peda
 300 %/s (the driver model's rate limit). The schedule holds the upshift until the pedal rests
 (held_lift_foot), the shift is typed power-off, its fill keeps B just above its kiss point, it
 has no torque phase, and its inertia phase tracks the longer reference (docs/controller.md,
-"The power-off upshift"). Tolerances are stated at each assert, with the measured value."""
+"The power-off upshift"). Tolerances are stated at each assert, with the measured value. A
+sweep case with a weak valve shows the fill waiting for B to bite."""
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -71,16 +73,17 @@ def test_the_inertia_phase_tracks_the_longer_reference(lift):
     r = lift
     j, k = the_upshift(r)
     inertia = r[j:k][r[j:k, 2] == ShiftPhase.INERTIA]
-    # lock-up before the reference's end (0.6 s), not by its time limit: measured 0.558 s
+    # lock-up before the reference's end (0.6 s), not by its time limit: measured 0.550 s
     assert SCHED.power_off_ref_duration_s - 0.1 < len(inertia) * 1e-3 < SCHED.power_off_ref_duration_s
-    # measured 6.8 rad/s (the first 50 ms: brake A letting go); within the issue's 10
+    # measured 4.96 rad/s (6.8 with a fixed fill; the first 50 ms: brake A letting go); within
+    # the issue's 10
     assert np.abs(inertia[:, 4]).max() < 8.0
 
 
 def test_the_coasting_car_is_not_pushed_as_the_power_on_sequence_would(lift):
     """The surge: the car's largest acceleration from the shift's start to 0.3 s after it,
-    while the driver has lifted off. The power-off sequence: measured 0.43 m/s². The same
-    lift with the power-on sequence (power_on_pedal_min_pct 0 types it power-on): 1.58 m/s²,
+    while the driver has lifted off. The power-off sequence: measured 0.41 m/s². The same
+    lift with the power-on sequence (power_on_pedal_min_pct 0 types it power-on): 1.63 m/s²,
     its fill margin and torque phase pulling the turbine down before its inertia phase."""
     def surge(r):
         j, k = the_upshift(r)
@@ -114,3 +117,32 @@ def test_a_speed_timeout_in_each_phase_of_the_power_off_upshift(lift, phase, lan
         assert r[last + 1, 2] in (ShiftPhase.IDLE, ShiftPhase.FAULT) and r[last + 1, 1] == 2
         assert (r[last + 50, 8], r[last + 50, 9]) == (1.0, 0.0)
     assert r[-1, 1] == 2  # 2nd in the end, whichever way (the schedule asks again)
+
+
+def test_the_fill_waits_for_a_weak_valves_b_to_bite():
+    """Sweep case 169 of seed 1 (tests/data/sweep_power_off_weak_valve_seed1.toml): valve B at
+    0.85 of its gain, a 1.09 spring. B's hold at the fill time is short of its true kiss point.
+    The fill holds on, its hold rising, until B bites or power_off_fill_max_s (measured: the
+    0.4 s limit, 6.67 rad/s, a pass). The same case with the fill ended at its fill time (the
+    fixed fill): 38.27 rad/s, B still stroking when the law asked for torque."""
+    from hil_scripts.envelope.shift_types import SHIFTS, options_for
+    from hil_scripts.envelope.sweep import SWEEP_OPTIONS
+    from hil_scripts.envelope.verdict import verdict
+    from hil_scripts.results.metrics import summarize
+    from hil_scripts.sim.closed_loop import simulate
+    from plant_emulator import load_scenario
+    from tcu.calibration import load_calibration
+    case = load_scenario(Path(__file__).parent / "data" / "sweep_power_off_weak_valve_seed1.toml")
+    sweep = SHIFTS["power_off_up"]
+
+    def run(schedule):
+        rec = simulate(case, load_calibration(), "ofb-int", dataclasses.replace(options_for(sweep, SWEEP_OPTIONS),
+                                                                                  schedule=schedule))
+        return summarize(rec), float((rec["phase"] == ShiftPhase.FILL).sum()) * 1e-3
+
+    waits, fill_s = run(None)
+    assert verdict(waits, sweep.criteria) == [], waits
+    assert fill_s > load_calibration().shift.fill_s + 0.1  # it waited (measured 0.40 s against 0.15)
+    fixed, fixed_fill_s = run(dataclasses.replace(SCHED, power_off_fill_max_s=0.0))
+    assert fixed_fill_s == pytest.approx(load_calibration().shift.fill_s, abs=2e-3)
+    assert fixed["max_abs_slip_error_rad_s"] > 20.0, fixed  # measured 38.27

@@ -33,6 +33,7 @@ from plant_emulator import core as pcore
 from tcu import core as tcore
 from tcu.calibration import Calibration
 from tcu.phases import ControllerKind
+from tcu.shift_schedule import ShiftSchedule
 
 from hil_scripts.results.record import COLUMNS, RunRecord
 
@@ -59,6 +60,7 @@ class SimOptions:
     # empty: the scenario's throttle profile)
     shift_type: int = 0
     manoeuvre: tuple = ()
+    schedule: ShiftSchedule | None = None  # the TCU's shift schedule (None: the shipped one)
 
 
 # The driver's script of a case (hil_scripts.envelope.shift_types): the pedal from the start;
@@ -257,10 +259,11 @@ def run_cases(params_list: list[PlantParams], cal: Calibration | list[Calibratio
         raise ValueError(f"closed loop: {n} cases but {len(cals)} calibrations")
     plant = _repeat(pcore.build(params_list), nk)
     if isinstance(cal, Calibration):
-        tcu = tcore.build([cal] * nk, kinds)
+        tcu = tcore.build([cal] * nk, kinds, None if options.schedule is None else [options.schedule] * nk)
         tcu = type(tcu)(*(np.tile(a, (n,) + (1,) * (a.ndim - 1)) for a in tcu))
     else:
-        tcu = tcore.build([c for c in cals for _ in kinds], kinds * n)
+        tcu = tcore.build([c for c in cals for _ in kinds], kinds * n,
+                          None if options.schedule is None else [options.schedule] * (n * nk))
     nd = options.bus_delay_samples
     D = np.zeros((n * nk, _NH + 2 * nd))
     D[:, _NH::2] = np.repeat([c.shift.hold_a_current_a for c in cals], nk)[:, None]

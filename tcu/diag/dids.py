@@ -143,7 +143,9 @@ DIDS: tuple[Did, ...] = (
         (0x0228, "pedal_rate_filter_s", "s"), (0x0229, "power_on_pedal_min_pct", "%"),
         (0x022A, "downshift_gain_scale", ""), (0x022B, "liftfoot_rate_pct_per_s", "%/s"),
         (0x022C, "power_off_ref_duration_s", "s"), (0x022D, "power_off_fill_margin_kpa", "kPa"),
-        (0x022E, "downshift_release_band_kpa", "kPa"), (0x022F, "downshift_sync_filter_s", "s"))),
+        (0x022E, "downshift_release_band_kpa", "kPa"), (0x022F, "downshift_sync_filter_s", "s"),
+        (0x0230, "power_off_fill_ramp_kpa_per_s", "kPa/s"), (0x0231, "power_off_bite_slip_rad_s", "rad/s"),
+        (0x0232, "power_off_fill_max_s", "s"))),
 )
 BY_ID = {d.did: d for d in DIDS}
 BY_NAME = {d.name: d for d in DIDS}
