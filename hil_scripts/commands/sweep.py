@@ -42,7 +42,7 @@ def add_parser(sub):
     p.add_argument("--validation", action="store_true",
                    help="evaluate the calibration on the validation seeds (once per calibration that ships; "
                         "docs/tuning/validation.md): every seed of hil_scripts/envelope/validation_seeds.toml, "
-                        "pooled pass rates with their 95 %% Clopper-Pearson interval")
+                        "pooled pass rates with their 95 %% Clopper-Pearson interval; with --shift, for that type")
     p.set_defaults(func=run)
 
 
@@ -86,6 +86,7 @@ def run_validation(args) -> int:
                              "hil_scripts/envelope/validation_seeds.toml")
     vs = load_validation_seeds()
     scenario = args.scenario or DEFAULTS["scenario"]
+    shift = parse_shift(args.shift or DEFAULTS["shift"])
     base, cal = load_scenario(scenario), load_calibration(args.calibration)
     pooled: dict[str, list[int]] = {}
     per_seed = {}
@@ -93,23 +94,25 @@ def run_validation(args) -> int:
     for seed in vs.seeds:
         rep = run_sweep(base, cal, vs.cases_per_seed, seed, args.out / f"seed_{seed}",
                         scheduler=scheduler_address(args.scheduler), workers=args.workers, resume=False,
-                        progress=not args.no_progress, sources={"scenario": scenario, "calibration": args.calibration})
+                        progress=not args.no_progress, sources={"scenario": scenario, "calibration": args.calibration},
+                        shift=shift)
         wall += rep["wall_s"]
         per_seed[seed] = {c: v["passed"] for c, v in rep["controllers"].items()}
         for c, v in rep["controllers"].items():
             pooled.setdefault(c, []).append(v["passed"])
     n = vs.cases_per_seed * len(vs.seeds)
     fp = fingerprint(cal)
-    result = {"calibration": cal.source, "calibration_fingerprint": fp, "seeds": list(vs.seeds),
+    result = {"calibration": cal.source, "calibration_fingerprint": fp, "shift": shift.name, "seeds": list(vs.seeds),
               "cases_per_seed": vs.cases_per_seed, "wall_s": wall, "per_seed_passed": per_seed,
               "pooled": {c: {"passed": sum(v), "n": n, "text": rate_text(sum(v), n)} for c, v in pooled.items()}}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "validation.json").write_text(json.dumps(result, indent=2) + "\n")
     lines = [f"| {c} | {r['text']} |" for c, r in result["pooled"].items()]
     (args.out / "validation.md").write_text(
-        f"Validation of {cal.source} (fingerprint {fp}) on seeds {', '.join(map(str, vs.seeds))}, "
+        f"Validation of {cal.source} (fingerprint {fp}), the {shift.name} shift, on seeds {', '.join(map(str, vs.seeds))}, "
         f"{vs.cases_per_seed} cases each:\n\n| controller | pass rate |\n|---|---|\n" + "\n".join(lines) + "\n")
-    print(f"validation of calibration {fp} on {len(vs.seeds)} seeds x {vs.cases_per_seed} cases ({wall:.0f} s):")
+    print(f"validation of calibration {fp}, the {shift.name} shift, on {len(vs.seeds)} seeds x "
+          f"{vs.cases_per_seed} cases ({wall:.0f} s):")
     for c, r in result["pooled"].items():
         print(f"  {c:8s} {r['text']}")
     print(f"written to {args.out}/validation.json, validation.md (and a sweep per seed); record it in "
