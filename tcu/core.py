@@ -338,9 +338,7 @@ def step(C, S, TX, TY, TN, UH, SH, inp, out, i):
             # left it short of its kiss point, still stroking when the law asked for torque
             ramp = c.po_fill_ramp * _max(t_in - c.fill_s, 0.0)
             hold_b = _current_for_kpa(c, c.kiss_b + c.po_fill_margin + ramp)
-            if t_in < c.fast_fill_s:
-                s.po_xmax = x1
-            s.po_xmax = _max(s.po_xmax, x1)
+            s.po_xmax = x1 if t_in < c.fast_fill_s else _max(s.po_xmax, x1)
         else:
             u_a = _current_for_kpa(c, _a_pressure_for_torque(c, c.a_release_margin * tt_ho / c.gamma))
             hold_b = _current_for_kpa(c, c.kiss_b + c.fill_hold_margin)
