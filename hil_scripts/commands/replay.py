@@ -17,14 +17,13 @@ from dbc.profiles import add_profile_argument
 from tcu.phases import CONTROLLERS
 
 from hil_scripts.results.replay_report import run_replay
+from hil_scripts.trace.reader import add_trace_argument
 
 
 def add_parser(sub):
     p = sub.add_parser("replay", help="replay a trace's plant frames through the TCU logic, compare commands",
                        description=__doc__)
-    p.add_argument("trace", type=Path, nargs="+", metavar="TRACE",
-                   help="trace file (.log candump -L, .mf4, .blf, .asc, ...; .gz of the text ones), or the parts "
-                        "of a rotated one in order (trace_0001.mf4 trace_0002.mf4 ...)")
+    add_trace_argument(p)
     p.add_argument("--out", type=Path, required=True, help="output directory")
     p.add_argument("--calibration", help="TCU calibration TOML (default: the shipped one)")
     p.add_argument("--controller", choices=CONTROLLERS,

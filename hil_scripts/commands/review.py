@@ -16,6 +16,7 @@ from dbc.profiles import add_profile_argument
 from hil_scripts.results.format import fmt
 from hil_scripts.results.report import resolution_text
 from hil_scripts.results.review import review
+from hil_scripts.trace.reader import add_trace_argument
 
 _f = partial(fmt, missing="—")
 
@@ -23,9 +24,7 @@ _f = partial(fmt, missing="—")
 def add_parser(sub):
     p = sub.add_parser("review", help="review a run from its CAN trace (candump -L, ASC, BLF, ...)",
                        description=__doc__)
-    p.add_argument("trace", type=Path, nargs="+", metavar="TRACE",
-                   help="trace file (.log candump -L, .mf4, .blf, .asc, ...; .gz of the text ones), or the parts "
-                        "of a rotated one in order (trace_0001.mf4 trace_0002.mf4 ...)")
+    add_trace_argument(p)
     p.add_argument("--dbc", type=Path, help="DBC file (default: the shipped dbc/tcu_hil.dbc)")
     p.add_argument("--calibration", help="TCU calibration TOML for the nominal clutch-B model used in the "
                                          "friction energy (default: the shipped one)")

@@ -70,6 +70,13 @@ def _suffixes(path: Path) -> tuple[str, bool]:
     return (suf[-1] if suf else ""), gz
 
 
+def add_trace_argument(parser) -> None:
+    """The positional TRACE argument of the commands that read one (review, replay)."""
+    parser.add_argument("trace", type=Path, nargs="+", metavar="TRACE",
+                        help="trace file (.log candump -L, .mf4, .blf, .asc, ...; .gz of the text ones), or the "
+                             "parts of a rotated one in order (trace_0001.mf4 trace_0002.mf4 ...)")
+
+
 def read_trace(path: str | Path | list) -> Trace:
     """All frames of a trace file, with what was damaged. Raises TraceError (one line).
     A list of files is one trace in parts (a rotated recording: trace_0001.log, ...), in the
