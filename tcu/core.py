@@ -172,10 +172,10 @@ def power_on(C, S, UH, SH, i):
 
 @njit(cache=True, inline="always")
 def _window_rate(sh, s, w1, T):
-    """The slip's rate over the start-rate window (its oldest and newest samples)."""
+    """The slip's rate over the start-rate window (its oldest and newest samples; at least two)."""
     first_x = sh[s.sh_start]
     last_x = sh[(s.sh_start + s.sh_count - 1) % w1]
-    return (last_x - first_x) / ((s.sh_count - 1) * T) if s.sh_count > 1 else 0.0
+    return (last_x - first_x) / ((s.sh_count - 1) * T)
 
 
 @njit(cache=True, inline="always")
