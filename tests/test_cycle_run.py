@@ -28,6 +28,7 @@ def run(tmp_path, *extra, timeout=300):
     return subprocess.run(netns_command(argv), cwd=ROOT, capture_output=True, text=True, timeout=timeout)
 
 
+@pytest.mark.long
 def test_the_urban_cycle_in_lockstep_has_every_shift_type_within_its_bounds(tmp_path):
     """The shipped urban cycle (116 s) through the product, as the issue asks of it: it runs
     to its end, every shift completes, at least one of each of the four types, no hunting,
@@ -103,6 +104,7 @@ def _shift_rows(s):
 
 
 @pytest.mark.realtime
+@pytest.mark.long
 def test_the_short_cycle_in_realtime_makes_the_lockstep_shifts(request, tmp_path):
     """The same cycle free-running at 1 ms: the same shifts (type and gears, in order) as in
     lockstep, each with its max slip error within 1 rad/s of lockstep's, no timeout, the loop

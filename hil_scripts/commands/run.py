@@ -93,8 +93,9 @@ def listen_for_monitor(address: str):
 def compile_cores() -> None:
     """Compile the plant's and the TCU's cores (or load them from numba's cache) here, once,
     before any node starts: the nodes then load them from the cache at start-up, and a
-    fresh clone's first run compiles in one process instead of two side by side."""
+    fresh clone's first run compiles in one process instead of two side by side. Skipped
+    when an earlier warm of the same sources left its stamp (hil_scripts.sim.warm)."""
     from hil_scripts.sim.warm import warm_cores
-    t = warm_cores()
+    t = warm_cores(if_stale=True)
     if t > 3.0:
         print(f"tcu-hil run: compiled the plant and TCU cores in {t:.0f} s (cached for later runs)", flush=True)
