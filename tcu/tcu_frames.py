@@ -296,7 +296,7 @@ class TcuCanIO:
             "ValveSaturated": int(saturated),
             "Fault_SecOC": int(any(sec.values())),
             "LoopOverruns": min(int(loop_overruns), 65535),
-            "LoopTimeMax": min(max(float(loop_time_max_us), 0.0), 65535.0),
+            "LoopTimeMax": min(max(float(loop_time_max_us), 0.0), 32767.0),  # the DBC signal saturates there
         }
         # the shift schedule's signals: a TCU on a bus with the driver's frame; without it (the
         # single-shift run of before DRIVER_Demand) 0, so that its frames stay those it sent

@@ -153,6 +153,29 @@ def test_value_tables(db):
     assert ctrl == {"sf", "ofb", "ofb_int"}
 
 
+@pytest.mark.parametrize("profile", ["classic-1m", "classic-500k", "fd-secoc"])
+def test_every_value_name_and_enum_value_fits_its_signal(profile):
+    """A value table entry outside its signal's [minimum, maximum] cannot go on the wire: the
+    codec clips it to the maximum, another name (ShiftReason held_lift_foot, 8, in a 3-bit
+    signal went out as held_fault, 7). The TCU's enums for TCU_Status each have their name."""
+    from dbc.messages import is_diagnostic
+    from dbc.profiles import get_profile
+    from tcu.phases import ShiftPhase, ShiftReason, ShiftType
+    db = get_profile(profile).database()
+    for m in db.messages:
+        if is_diagnostic(m):
+            continue
+        for s in m.signals:
+            for value, name in (s.choices or {}).items():
+                assert s.minimum <= value <= s.maximum, f"{profile} {m.name}.{s.name} {name}={value}: " \
+                                                        f"outside [{s.minimum}, {s.maximum}]"
+    status = db.get_message_by_name("TCU_Status")
+    for sig, enum in (("ShiftReason", ShiftReason), ("ShiftType", ShiftType), ("ShiftPhase", ShiftPhase)):
+        choices = {v: str(n) for v, n in status.get_signal_by_name(sig).choices.items()}
+        for e in enum:
+            assert choices.get(int(e)) == e.name.lower(), f"{profile} TCU_Status.{sig}: {e.name}={int(e)}"
+
+
 def test_load_dbc_errors_name_the_file(tmp_path):
     missing = tmp_path / "none.dbc"
     with pytest.raises(ValueError, match="none.dbc.*expected an existing file"):
