@@ -72,6 +72,50 @@ class _Spec:
     user_keys: frozenset = field(default=frozenset())
     secoc: SecOCSpec | None = None
     brs: bool = False
+    packer: _Packer | None = None
+
+
+class _Packer(NamedTuple):
+    """A message's payload from physical values: cantools' own bit layout (the compiled
+    bitstruct formats of its codec) with the linear scaling done here. Message.encode's
+    per-call dispatch, checks and copies were a third of a node's encode time, and a node
+    encodes 2-4 frames a millisecond (tests/test_dbc_codec.py: the same bytes as cantools)."""
+
+    signals: tuple  # (name, offset, scale, is_float, conversion), in cantools' order
+    big: Any
+    little: Any
+    length: int
+
+    @staticmethod
+    def of(message: Message) -> _Packer | None:
+        """None where Message.encode must do it (a multiplexed or container message, or a
+        cantools whose codec is not laid out as this expects)."""
+        codecs = getattr(message, "_codecs", None)
+        try:
+            if codecs is None or message.is_container or codecs["multiplexers"]:
+                return None
+            formats = codecs["formats"]
+            sigs = tuple((sg.name, sg.conversion.offset, sg.conversion.scale, bool(sg.conversion.is_float),
+                          sg.conversion) for sg in codecs["signals"])
+            return _Packer(sigs, formats.big_endian.pack, formats.little_endian.pack, message.length)
+        except (KeyError, AttributeError, TypeError):
+            return None
+
+    def pack(self, values: Mapping[str, Any]) -> bytes | None:
+        """The payload, as Message.encode(values, scaling=True, padding=False, strict=False)
+        gives it; None for a value only cantools can map (e.g. a NamedSignalValue)."""
+        raw: dict[str, Any] = {}
+        for name, offset, scale, is_float, conversion in self.signals:
+            v = values[name]
+            if type(v) is str:
+                raw[name] = conversion.choice_to_number(v)
+            elif isinstance(v, (int, float)):
+                r = (v - offset) / scale
+                raw[name] = r if is_float else round(r)
+            else:
+                return None
+        packed = int.from_bytes(self.big(raw), "big") | int.from_bytes(self.little(raw), "little")
+        return packed.to_bytes(self.length, "big")
 
 
 class Codec:
@@ -109,7 +153,8 @@ class Codec:
             fields_ = tuple((n, lo, hi, choices.get(n)) for n, (lo, hi) in limits.items())
             sec = secoc_spec_of(message)
             brs = bitrate_switch_of(message)
-            spec = _Spec(message, data_id, limits, e2e, choices, fields_, frozenset(limits), sec, brs)
+            spec = _Spec(message, data_id, limits, e2e, choices, fields_, frozenset(limits), sec, brs,
+                         _Packer.of(message))
             if sec is not None:
                 # a frame later than the timeout is not fresh (dbc.secoc's late check)
                 self.secoc_verifiers[message.name] = SecOCVerifier(sec, auth, max_late_steps=timeout_periods)
@@ -193,7 +238,9 @@ class Codec:
             data[spec.e2e_signals[1]] = protector.counter
         try:
             # Ranges were enforced above; strict=False skips cantools' second range check.
-            payload = spec.message.encode(data, scaling=True, padding=False, strict=False)
+            payload = spec.packer.pack(data) if spec.packer is not None else None
+            if payload is None:
+                payload = spec.message.encode(data, scaling=True, padding=False, strict=False)
         except Exception as exc:  # e.g. an unknown choice name
             raise ValueError(f"message {name}: cannot encode: {exc}") from exc
         sec = spec.secoc

@@ -155,3 +155,36 @@ def test_timeout_through_codec():
 def test_frame_is_classic_11bit():
     f = Codec().frame("PLANT_Speeds", some_values("PLANT_Speeds"))
     assert f.arbitration_id == 0xA0 and not f.is_extended_id and not f.is_fd and f.dlc == 8
+
+
+def _every_message_of_every_profile():
+    from dbc.profiles import get_profile, profile_names
+    return [(p, m) for p in profile_names() for m in get_profile(p).database().messages
+            if not is_diagnostic(m)]
+
+
+@pytest.mark.parametrize("profile,message", _every_message_of_every_profile(),
+                         ids=lambda x: x if isinstance(x, str) else x.name)
+@settings(max_examples=150, deadline=None)
+@given(data=st.data())
+def test_the_fast_packer_gives_cantools_bytes(profile, message, data):
+    """dbc.codec packs a payload with cantools' bit layout but its own scaling: the same bytes
+    as Message.encode, for every message of every profile, over each signal's whole range,
+    value names included (E2E and SecOC fields as raw numbers)."""
+    from dbc.codec import _Packer
+    packer = _Packer.of(message)
+    assert packer is not None, f"{message.name}: no fast packer"
+    values = {}
+    for s in message.signals:
+        lo, hi = (s.minimum, s.maximum) if s.minimum is not None and s.maximum is not None else (None, None)
+        if lo is None:  # E2E / SecOC fields: the raw range
+            raw = data.draw(st.integers(0, 2 ** s.length - 1))
+            values[s.name] = raw * s.scale + s.offset
+        elif s.choices and data.draw(st.booleans()):
+            values[s.name] = str(data.draw(st.sampled_from(sorted(s.choices.values(), key=str))))
+        elif s.is_float or not (s.scale == 1 and s.offset == 0):
+            values[s.name] = data.draw(st.floats(lo, hi, allow_nan=False))
+        else:
+            values[s.name] = data.draw(st.integers(int(lo), int(hi)))
+    want = message.encode(values, scaling=True, padding=False, strict=False)
+    assert packer.pack(values) == want, values
