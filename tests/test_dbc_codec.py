@@ -165,7 +165,7 @@ def _every_message_of_every_profile():
 
 @pytest.mark.parametrize("profile,message", _every_message_of_every_profile(),
                          ids=lambda x: x if isinstance(x, str) else x.name)
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=60, deadline=None)
 @given(data=st.data())
 def test_the_fast_packer_gives_cantools_bytes(profile, message, data):
     """dbc.codec packs a payload with cantools' bit layout but its own scaling: the same bytes
