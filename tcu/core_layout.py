@@ -52,7 +52,7 @@ _CONST_FLOATS = (
     # the shift schedule (tcu.shift_schedule.schedule_constants)
     "sc_min_gear_s", "sc_hunt_s", "sc_hunt_band", "sc_kick_pct", "sc_kick_rate", "sc_kick_release", "sc_kick_vmax",
     "sc_rate_tau", "sc_rate_alpha", "sc_power_on", "dn_gain", "sc_lift_rate", "po_ref_T", "po_fill_margin", "dn_band", "dn_wf_alpha",
-    "po_fill_ramp", "po_bite", "po_fill_max",
+    "po_fill_ramp", "po_bite", "po_fill_max", "sc_coast_lead", "sc_coast_margin", "sc_v_tau", "sc_v_alpha",
 )
 _CONST_INTS = ("adapt", "kind", "integral", "delay", "window", "predict", "without_flare", "handover_engine",
                "osc_reversals", "predict_age")
@@ -65,7 +65,7 @@ _STATE_FLOATS = (
     "theta", "zm", "sxx", "sxy",
     "chi", "x2d", "e1", "e2", "x2_bar", "x2d_t", "x2d_dot", "chi_t", "u_raw", "u_t",
     "y_t", "y_wt", "y_x1", "y_t0", "y_wt0", "y_x10",
-    "sc_pf", "sc_gear_t0", "sc_last_pedal", "sc_start_pedal",
+    "sc_pf", "sc_gear_t0", "sc_last_pedal", "sc_start_pedal", "sc_vf",
 )
 _STATE_INTS = ("gear", "target_gear", "phase", "shift_aborted", "lock_count", "engaged", "has_prev",
                "initialized", "frozen", "saturated", "uh_pos", "sh_start", "sh_count", "osc_sign", "osc_rev",

@@ -27,7 +27,11 @@ with), and the guards real TCUs have:
   that it is typed by where the pedal comes to rest: a driver who lifts off at 35 km/h in 1st
   gets the power-off upshift, not a power-on one started on the way down;
 - no upshift with the selector in P, R or N; the driver's demand invalid or missing: no
-  request at all (the gear is held, reason held_fault).
+  request at all (the gear is held, reason held_fault);
+- the coast downshift before the stop: off the pedal (below ``power_on_pedal_min_pct``) the
+  down line's speed rises by ``coast_downshift_lead_s`` times the deceleration (vehicle speed
+  against its lag over ``decel_filter_s``), at most ``coast_downshift_margin_kmh`` below the
+  up line, so that a braked car has 1st in before it stops.
 
 The pedal's rate is the difference between the pedal and its first-order lag
 (``pedal_rate_filter_s``) over that time constant: a ramp of r %/s reads r once the lag has
@@ -89,6 +93,12 @@ class ShiftSchedule:
     power_off_fill_ramp_kpa_per_s: float = 400.0
     power_off_bite_slip_rad_s: float = 30.0
     power_off_fill_max_s: float = 0.4
+    # the coast downshift's point rises with the deceleration (the speed the shift loses), so
+    # that 1st is in before the car stops: the down line plus this lead times the
+    # deceleration, at most coast_downshift_margin_kmh below the up line (0: the down line)
+    coast_downshift_lead_s: float = 0.35
+    coast_downshift_margin_kmh: float = 1.0
+    decel_filter_s: float = 0.1  # the deceleration: vehicle speed against its lag over this
 
     def line_speeds_kmh(self, cal: Calibration) -> list[tuple[float, float, float]]:
         """(pedal, up line, down line) at every breakpoint of either line."""
@@ -109,7 +119,9 @@ BOUNDS = {"downshift_pedal_pct": (0.0, 100.0), "downshift_speed_kmh": (0.0, 300.
            "liftfoot_rate_pct_per_s": (1.0, 1e5), "power_off_fill_margin_kpa": (0.0, 500.0),
            "downshift_release_band_kpa": (0.0, 1000.0), "downshift_sync_filter_s": (0.001, 1.0),
            "power_off_ref_duration_s": (0.05, 5.0), "power_off_fill_ramp_kpa_per_s": (0.0, 1e5),
-           "power_off_bite_slip_rad_s": (0.0, 500.0), "power_off_fill_max_s": (0.0, 5.0)}
+           "power_off_bite_slip_rad_s": (0.0, 500.0), "power_off_fill_max_s": (0.0, 5.0),
+           "coast_downshift_lead_s": (0.0, 5.0), "coast_downshift_margin_kmh": (0.0, 100.0),
+           "decel_filter_s": (0.005, 5.0)}
 
 
 def _err(source, msg) -> CalibrationError:
@@ -185,7 +197,9 @@ def schedule_constants(sched: ShiftSchedule, sample_s: float) -> dict:
         po_fill_margin=sched.power_off_fill_margin_kpa, dn_band=sched.downshift_release_band_kpa,
         dn_wf_alpha=1.0 - math.exp(-sample_s / sched.downshift_sync_filter_s),
         po_fill_ramp=sched.power_off_fill_ramp_kpa_per_s, po_bite=sched.power_off_bite_slip_rad_s,
-        po_fill_max=sched.power_off_fill_max_s,
+        po_fill_max=sched.power_off_fill_max_s, sc_coast_lead=sched.coast_downshift_lead_s,
+        sc_coast_margin=sched.coast_downshift_margin_kmh, sc_v_tau=sched.decel_filter_s,
+        sc_v_alpha=1.0 - math.exp(-sample_s / sched.decel_filter_s),
     )
 
 
@@ -204,9 +218,17 @@ def decide(c, s, t, pedal, v_kmh, selector, ok, running, up_kmh, down_kmh):
     runs every sample, whatever else."""
     if s.sc_init == 0:
         s.sc_pf = pedal
+        s.sc_vf = v_kmh
         s.sc_init = 1
     s.sc_pf = s.sc_pf + c.sc_rate_alpha * (pedal - s.sc_pf)
     rate = (pedal - s.sc_pf) / c.sc_rate_tau
+    s.sc_vf = s.sc_vf + c.sc_v_alpha * (v_kmh - s.sc_vf)
+    if pedal < c.sc_power_on:  # coasting: 2->1 earlier the harder the car brakes
+        decel = (s.sc_vf - v_kmh) / c.sc_v_tau  # km/h per s
+        if decel > 0.0:
+            raised = down_kmh + c.sc_coast_lead * decel
+            cap = up_kmh - c.sc_coast_margin
+            down_kmh = raised if raised < cap else (cap if cap > down_kmh else down_kmh)
     if pedal >= c.sc_kick_pct and rate >= c.sc_kick_rate and s.gear == 2 and not running:
         s.sc_kick = 1
     elif pedal < c.sc_kick_pct - c.sc_kick_release:

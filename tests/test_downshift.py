@@ -61,7 +61,9 @@ def test_a_braked_stop_downshifts_to_1st_near_standstill(stop):
     rig, r = stop
     (j, k, typ), = downshifts(r)
     assert typ == ShiftType.COAST_DOWN and r[k, 1] == 1 and r[k - 1, 2] == ShiftPhase.LOCKUP
-    assert 6.0 <= r[j, 9] <= 8.5  # at the down line for a closed pedal (8 km/h), within a step of braking
+    # at the down line for a closed pedal (8 km/h) raised by the deceleration: 0.35 s x 1.1 m/s^2
+    # (3.96 km/h/s) = 1.39 km/h, so 9.4 km/h, within a step of braking (measured 9.45; 7.9 before)
+    assert 9.0 <= r[j, 9] <= 9.9
     assert (r[k:, 1] == 1).all() and r[-1, 8] == 1.0  # 1st from there on, and the plant's brake A locked
     assert r[k, 0] - r[j, 0] < 1.0  # the whole shift within 1 s
     inertia = r[j:k][r[j:k, 2] == ShiftPhase.INERTIA]

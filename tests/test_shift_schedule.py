@@ -111,6 +111,35 @@ def test_hysteresis_between_the_lines():
 
 
 # --- the guards ---------------------------------------------------------------------------------
+def _braking(s, v0_kmh, decel_kmh_s, pedal=0.0):
+    """Speed falling from v0 at a steady deceleration, 1 ms a step, until 2->1 is asked for;
+    the speed there (None: not before 1 km/h)."""
+    v = v0_kmh
+    while v > 1.0:
+        req, _ = s.step(pedal, v)
+        if req == 1:
+            return v
+        v -= decel_kmh_s * T
+    return None
+
+
+def test_the_coast_downshift_comes_earlier_the_harder_the_car_brakes():
+    """Off the pedal the down line (8 km/h) rises by coast_downshift_lead_s (0.35 s) times the
+    deceleration, at most coast_downshift_margin_kmh (1) below the up line (15 km/h at 0 %):
+    at 2 km/h/s about 8.7, at 12 (15 bar) about 12.2, at 40 capped at 14. Tolerance: the
+    deceleration's first-order estimate (0.1 s) has settled within 0.05 km/h by then."""
+    assert _braking(Schedule(gear=2), 20.0, 2.0) == pytest.approx(8.0 + 0.35 * 2.0, abs=0.05)
+    assert _braking(Schedule(gear=2), 20.0, 12.0) == pytest.approx(8.0 + 0.35 * 12.0, abs=0.05)
+    assert _braking(Schedule(gear=2), 20.0, 40.0) == pytest.approx(14.0, abs=0.05)
+    # rolling at a steady speed, or with the pedal pressed: the down line as it is
+    assert _braking(Schedule(gear=2), 20.0, 0.001) == pytest.approx(8.0, abs=0.01)
+    pressed = _braking(Schedule(gear=2), 20.0, 12.0, pedal=20.0)
+    assert pressed == pytest.approx(11.0, abs=0.05)  # the down line at 20 %, not raised
+    # off: lead 0
+    off = dataclasses.replace(SCHED, coast_downshift_lead_s=0.0)
+    assert _braking(Schedule(off, gear=2), 20.0, 12.0) == pytest.approx(8.0, abs=0.02)
+
+
 def test_no_request_while_a_shift_runs():
     s = Schedule(gear=1)
     s.a.s["target_gear"][0] = 2

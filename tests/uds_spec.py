@@ -103,6 +103,9 @@ DIDS: dict[int, DidSpec] = {d.did: d for d in (
     DidSpec(0x0230, "power_off_fill_ramp_kpa_per_s", 4, "cal", 0.0, 1e5),
     DidSpec(0x0231, "power_off_bite_slip_rad_s", 4, "cal", 0.0, 500.0),
     DidSpec(0x0232, "power_off_fill_max_s", 4, "cal", 0.0, 5.0),
+    DidSpec(0x0233, "coast_downshift_lead_s", 4, "cal", 0.0, 5.0),
+    DidSpec(0x0234, "coast_downshift_margin_kmh", 4, "cal", 0.0, 100.0),
+    DidSpec(0x0235, "decel_filter_s", 4, "cal", 0.005, 5.0),
 )}
 CAL_DIDS = tuple(d for d in DIDS if DIDS[d].kind == "cal")
 # docs/diagnostics.md 0x2E and docs/shift-schedule.md: a table's breakpoints strictly

@@ -145,7 +145,8 @@ DIDS: tuple[Did, ...] = (
         (0x022C, "power_off_ref_duration_s", "s"), (0x022D, "power_off_fill_margin_kpa", "kPa"),
         (0x022E, "downshift_release_band_kpa", "kPa"), (0x022F, "downshift_sync_filter_s", "s"),
         (0x0230, "power_off_fill_ramp_kpa_per_s", "kPa/s"), (0x0231, "power_off_bite_slip_rad_s", "rad/s"),
-        (0x0232, "power_off_fill_max_s", "s"))),
+        (0x0232, "power_off_fill_max_s", "s"), (0x0233, "coast_downshift_lead_s", "s"),
+        (0x0234, "coast_downshift_margin_kmh", "km/h"), (0x0235, "decel_filter_s", "s"))),
 )
 BY_ID = {d.did: d for d in DIDS}
 BY_NAME = {d.name: d for d in DIDS}
