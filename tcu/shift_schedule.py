@@ -226,9 +226,7 @@ def decide(c, s, t, pedal, v_kmh, selector, ok, running, up_kmh, down_kmh):
     if pedal < c.sc_power_on:  # coasting: 2->1 earlier the harder the car brakes
         decel = (s.sc_vf - v_kmh) / c.sc_v_tau  # km/h per s
         if decel > 0.0:
-            raised = down_kmh + c.sc_coast_lead * decel
-            cap = up_kmh - c.sc_coast_margin
-            down_kmh = raised if raised < cap else (cap if cap > down_kmh else down_kmh)
+            down_kmh = max(down_kmh, min(down_kmh + c.sc_coast_lead * decel, up_kmh - c.sc_coast_margin))
     if pedal >= c.sc_kick_pct and rate >= c.sc_kick_rate and s.gear == 2 and not running:
         s.sc_kick = 1
     elif pedal < c.sc_kick_pct - c.sc_kick_release:
