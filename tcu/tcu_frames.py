@@ -115,6 +115,10 @@ class TcuCanIO:
         self.time_name = carrier("SimTime", db)
         self.status_ticks = period_ticks(STATUS, db)
         self.debug_ticks = period_ticks(DEBUG, db)
+        # the loop figures saturate at their signals' DBC maxima (not clipped and counted as errors)
+        status = db.get_message_by_name(STATUS)
+        self.overruns_max = int(status.get_signal_by_name("LoopOverruns").maximum)
+        self.loop_time_max_us = float(status.get_signal_by_name("LoopTimeMax").maximum)
         self.secured = codec.secured(VALVE_CMD)
         self._speeds_verifier = codec.secoc_verifiers.get(SPEEDS)
         self._speeds_counter = counter_signal(SPEEDS)
@@ -295,8 +299,8 @@ class TcuCanIO:
             "ShiftInhibit": int(o[_O.shift_inhibit] or phase == ShiftPhase.ABORT_RETURN),
             "ValveSaturated": int(saturated),
             "Fault_SecOC": int(any(sec.values())),
-            "LoopOverruns": min(int(loop_overruns), 65535),
-            "LoopTimeMax": min(max(float(loop_time_max_us), 0.0), 32767.0),  # the DBC signal saturates there
+            "LoopOverruns": min(int(loop_overruns), self.overruns_max),
+            "LoopTimeMax": min(max(float(loop_time_max_us), 0.0), self.loop_time_max_us),
         }
         # the shift schedule's signals: a TCU on a bus with the driver's frame; without it (the
         # single-shift run of before DRIVER_Demand) 0, so that its frames stay those it sent
