@@ -131,8 +131,12 @@ def test_the_coast_downshift_comes_earlier_the_harder_the_car_brakes():
     assert _braking(Schedule(gear=2), 20.0, 2.0) == pytest.approx(8.0 + 0.35 * 2.0, abs=0.05)
     assert _braking(Schedule(gear=2), 20.0, 12.0) == pytest.approx(8.0 + 0.35 * 12.0, abs=0.05)
     assert _braking(Schedule(gear=2), 20.0, 40.0) == pytest.approx(14.0, abs=0.05)
-    # rolling at a steady speed, or with the pedal pressed: the down line as it is
-    assert _braking(Schedule(gear=2), 20.0, 0.001) == pytest.approx(8.0, abs=0.01)
+    # rolling at a steady speed just above the down line: nothing asked for, and just below it
+    # the request (the line as it is, not raised); 1 s is ten times the deceleration's lag
+    s = Schedule(gear=2)
+    assert set(s.hold(1.0, 0.0, 8.05)) == {(2, ShiftReason.NONE)}
+    assert s.step(0.0, 7.99)[0] == 1
+    # with the pedal pressed: the down line as it is
     pressed = _braking(Schedule(gear=2), 20.0, 12.0, pedal=20.0)
     assert pressed == pytest.approx(11.0, abs=0.05)  # the down line at 20 %, not raised
     # off: lead 0
