@@ -14,10 +14,15 @@ import runpy
 import sys
 
 
+def block() -> None:
+    """Make python-can see no MF4 support in this process (call before ``import can``)."""
+    sys.modules.setdefault("asammdf", None)
+
+
 def main() -> None:
     if len(sys.argv) < 2:
         raise SystemExit("usage: python -m hil_scripts.launch.without_mf4 MODULE [ARGS...]")
-    sys.modules.setdefault("asammdf", None)
+    block()
     module = sys.argv.pop(1)
     runpy.run_module(module, run_name="__main__", alter_sys=True)
 
