@@ -90,9 +90,9 @@ class ShiftSchedule:
     power_off_ref_duration_s: float = 0.6
     # after the fill time, B's hold rises at this rate until B bites (the slip this far below
     # its highest since the fast fill), at most until power_off_fill_max_s; at fill_s: no wait
-    power_off_fill_ramp_kpa_per_s: float = 400.0
+    power_off_fill_ramp_kpa_per_s: float = 200.0
     power_off_bite_slip_rad_s: float = 30.0
-    power_off_fill_max_s: float = 0.4
+    power_off_fill_max_s: float = 0.65
     # the coast downshift's point rises with the deceleration (the speed the shift loses), so
     # that 1st is in before the car stops: the down line plus this lead times the
     # deceleration, at most coast_downshift_margin_kmh below the up line (0: the down line)

@@ -122,9 +122,11 @@ def test_a_speed_timeout_in_each_phase_of_the_power_off_upshift(lift, phase, lan
 def test_the_fill_waits_for_a_weak_valves_b_to_bite():
     """Sweep case 169 of seed 1 (tests/data/sweep_power_off_weak_valve_seed1.toml): valve B at
     0.85 of its gain, a 1.09 spring. B's hold at the fill time is short of its true kiss point.
-    The fill holds on, its hold rising, until B bites or power_off_fill_max_s (measured: the
-    0.4 s limit, 6.67 rad/s, a pass). The same case with the fill ended at its fill time (the
-    fixed fill): 38.27 rad/s, B still stroking when the law asked for torque."""
+    The fill holds on, its hold rising, until B bites or power_off_fill_max_s (measured: B bit
+    at 0.617 s of the 0.65 s limit, 7.13 rad/s, a pass; with the earlier 0.4 s limit and 400
+    kPa/s, 6.67, and with 0.55 s and 400 kPa/s, 10.97: B bit all at once on a hold that had
+    risen too far). The same case with the fill ended at its fill time (the fixed fill):
+    38.27 rad/s, B still stroking when the law asked for torque."""
     from hil_scripts.envelope.shift_types import SHIFTS, options_for
     from hil_scripts.envelope.sweep import SWEEP_OPTIONS
     from hil_scripts.envelope.verdict import verdict
@@ -142,7 +144,7 @@ def test_the_fill_waits_for_a_weak_valves_b_to_bite():
 
     waits, fill_s = run(None)
     assert verdict(waits, sweep.criteria) == [], waits
-    assert fill_s > load_calibration().shift.fill_s + 0.1  # it waited (measured 0.40 s against 0.15)
+    assert fill_s > load_calibration().shift.fill_s + 0.1  # it waited (measured 0.617 s against 0.15)
     fixed, fixed_fill_s = run(dataclasses.replace(SCHED, power_off_fill_max_s=0.0))
     assert fixed_fill_s == pytest.approx(load_calibration().shift.fill_s, abs=2e-3)
     assert fixed["max_abs_slip_error_rad_s"] > 20.0, fixed  # measured 38.27
