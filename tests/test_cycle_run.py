@@ -87,6 +87,26 @@ def test_a_short_cycle_in_lockstep_runs_to_its_end_and_replays_identically(tmp_p
     res = replay(read_trace(out / "trace.log"), load_calibration(), ControllerKind.OFB_INT, load_database()).report()
     assert res["identical"], res["first_divergence_by_signal_s"]
     assert res["valve_cmd_frames_identical"] == res["valve_cmd_frames_compared"] > 15000
+    # the review of its trace, given the cycle, finds the run's cycle figures (the trace has the
+    # vehicle's speed at 0.005 m/s, the pedal and the TCU's status at 10 ms: tolerances below)
+    from hil_scripts.results.review import review
+    from plant_emulator.cycle import load_cycle
+    rev, _ = review(out / "trace.log", tmp_path / "review", cycle=load_cycle(cycle))
+    summary_schema.check(rev, "review")
+    rc = rev["cycle"]
+    for k in ("name", "duration_s", "distance_km", "completed", "all_shifts_completed", "gear_changes",
+              "gear_changes_by_type", "hunting_events", "downshifts_held"):
+        assert rc[k] == cy[k], (k, rc[k], cy[k])
+    for k in ("rms", "max"):  # a step of the speed signal and of the step the maximum falls on
+        assert rc["speed_error_kmh"][k] == pytest.approx(cy["speed_error_kmh"][k], abs=0.03), k
+    assert rc["driven_km"] == pytest.approx(cy["driven_km"], abs=0.001)
+    assert rc["time_in_gear_s"].keys() == cy["time_in_gear_s"].keys()
+    for g, v in cy["time_in_gear_s"].items():  # the status frame's 10 ms, twice at most
+        assert rc["time_in_gear_s"][g] == pytest.approx(v, abs=0.03), g
+    for kind, row in cy["by_type"].items():
+        assert (rc["by_type"][kind]["n"], rc["by_type"][kind]["completed"]) == (row["n"], row["completed"])
+        assert rc["by_type"][kind]["max_abs_slip_error_rad_s"] == pytest.approx(row["max_abs_slip_error_rad_s"], abs=0.02)
+    assert rev["figures"][0] == "cycle.png" and (tmp_path / "review" / "cycle.png").stat().st_size > 20_000
 
 
 def test_a_bad_cycle_file_is_one_line_before_any_node_starts(tmp_path):

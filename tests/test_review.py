@@ -201,3 +201,15 @@ def test_bad_input_one_line(content, suffix, expect, tmp_path, capsys):
     if content is None:
         with pytest.raises(ValueError):
             main(["--debug", "review", str(path), "--out", str(tmp_path / "o")])
+
+
+def test_a_bad_cycle_is_one_line_and_a_cycle_the_trace_does_not_reach_is_not_completed(golden_log, tmp_path, capsys):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("time_s,speed_kmh\n0,0\n1,-5\n")
+    rc = main(["review", str(golden_log), "--out", str(tmp_path / "o"), "--cycle", str(bad)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "line 3: expected speed_kmh a number in [0, 250], got '-5'" in err[0], err
+    # the golden trace is a 4 s drive-away: the urban cycle's 116 s are not reached, exit code 1
+    rc = main(["review", str(golden_log), "--out", str(tmp_path / "u"), "--cycle", "urban", "--no-plots"])
+    cy = json.loads((tmp_path / "u" / "summary.json").read_text())["cycle"]
+    assert rc == 1 and cy["name"] == "urban" and not cy["completed"] and cy["gear_changes_by_type"] == {"none": 1}

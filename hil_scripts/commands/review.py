@@ -5,6 +5,11 @@ formats python-can reads; decodes with the DBC; finds each shift and its phases;
 DIR/summary.json (the run-summary schema, mode "review"), DIR/shift_<n>.png per shift and
 DIR/report.md (numbers and figures together). A damaged trace is reviewed as far as it goes,
 the damage reported. Exit code 0 when every shift in the trace completed, 1 otherwise.
+
+--cycle NAME|FILE: the drive cycle the run drove. The trace has the vehicle's speed, not the
+speed trace it followed; given the cycle, the review adds the run's cycle figures (summary.json
+`cycle`, DIR/cycle.png), and its exit code is a cycle run's: 0 when the trace reaches the
+cycle's end and every shift completed (or was called off).
 """
 from __future__ import annotations
 
@@ -13,6 +18,7 @@ from pathlib import Path
 
 from dbc.profiles import add_profile_argument
 
+from hil_scripts.results.cycle import cycle_line
 from hil_scripts.results.format import fmt
 from hil_scripts.results.report import resolution_text
 from hil_scripts.results.review import review
@@ -35,12 +41,21 @@ def add_parser(sub):
     p.add_argument("--secoc-key", type=Path, metavar="FILE",
                    help="SecOC key file: verify every MAC and freshness value in the trace (without it, "
                         "secured frames are E2E-checked only and the report says so)")
+    p.add_argument("--cycle", metavar="NAME|FILE",
+                   help="the drive cycle the run drove (a shipped one, urban or nedc, or its CSV file): adds "
+                        "the cycle's figures (speed-trace error, time in gear, gear changes, hunting) and "
+                        "cycle.png; the trace has the vehicle's speed, not the one asked for")
+    p.add_argument("--shift-schedule", type=Path, metavar="FILE",
+                   help="the shift schedule the run used, for the hunting guard's window (default: the shipped one)")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
+    from plant_emulator.cycle import load_cycle
+    cycle = load_cycle(args.cycle) if args.cycle is not None else None  # a bad file: one line, before the trace
     summary, _ = review(args.trace, args.out, dbc=args.dbc, calibration=args.calibration, plots=not args.no_plots,
-                        bus_profile=args.bus_profile, secoc_key=args.secoc_key)
+                        bus_profile=args.bus_profile, secoc_key=args.secoc_key, cycle=cycle,
+                        shift_schedule=args.shift_schedule)
     d = summary["trace"]["damage"]
     print(f"review of {' '.join(map(str, args.trace))}: {summary['trace']['frames']} frames, {summary['n_shifts']} shift(s)"
           + (f"; DAMAGED: {d['bad_lines']} bad lines" + (", last line cut" if d['truncated_last_line'] else "")
@@ -60,5 +75,10 @@ def run(args) -> int:
             print(f"  SecOC: {ok} frames verified, {bad} rejected")
         else:
             print(f"  SecOC: not verified: {sc['note']}")
+    cy = summary.get("cycle")
+    if cy:
+        print("  " + cycle_line(cy))
     print(f"  E2E rejections {rej}; written to {args.out}/report.md, summary.json")
+    if cy:  # as a cycle run's exit code
+        return 0 if cy["completed"] and cy["all_shifts_completed"] else 1
     return 0 if summary["shifts"] and all(sh["shift_completed"] for sh in summary["shifts"]) else 1

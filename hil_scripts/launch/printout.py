@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from hil_scripts.results.cycle import cycle_line
 from hil_scripts.results.format import fmt as _fmt
 from hil_scripts.uds.commands import format_result
 from hil_scripts.xcp import run_hook as xcp_run
@@ -33,12 +34,8 @@ def print_summary(s: dict, out: Path) -> None:
         sc = lp.get("sensor_to_command_us") or {}
         print(f"  sensor->command       p50 {sc.get('p50')} p99 {sc.get('p99')} max {sc.get('max')} us")
         print(f"  timeouts              {frame_timeouts(s) or 'none'}")
-    cy = s.get("cycle")
-    if cy:
-        se = cy["speed_error_kmh"]
-        print(f"  cycle {cy['name']:<15} {cy['duration_s']:g} s, {cy['driven_km']} km; speed error RMS "
-              f"{_fmt(se['rms'], 2)} max {_fmt(se['max'], 2)} km/h; gear changes {cy['gear_changes_by_type'] or 0}; "
-              f"hunting {cy['hunting_events']}; downshifts held {cy['downshifts_held']}")
+    if s.get("cycle"):
+        print("  " + cycle_line(s["cycle"]))
     rej = sum(r.get("e2e_rejected", 0) for n, r in s["frames"].items() if not n.startswith("_"))
     print(f"  E2E rejected frames   {rej}")
     if s.get("bus_profile") not in (None, "classic-1m"):

@@ -166,7 +166,7 @@ def build_summary(out: Path, a: RunConfig, bus_desc: str, wall_s: float, *, kill
     loop["plant"] = pstats.get("loop")
     summary["loop"] = loop
     if rec is not None and a.drive_cycle is not None:
-        from hil_scripts.results.cycle import cycle_figures
+        from hil_scripts.results.cycle import all_shifts_completed, by_type, cycle_figures
         from tcu.shift_schedule import load_shift_schedule
         sched = load_shift_schedule(a.shift_schedule)
         cy = summary["cycle"] = cycle_figures(a.drive_cycle, tcu, plant, sched.hunting_window_s,
@@ -174,9 +174,7 @@ def build_summary(out: Path, a: RunConfig, bus_desc: str, wall_s: float, *, kill
         # ran to the cycle's end (not a node's early end), every shift it started complete
         cy["completed"] = bool(tstats.get("end_reason") == "max duration"
                                and float(tcu["t_s"][-1]) >= a.duration_s - 2e-3)
-        # a shift the driver called off (back in its gear, no abort) is an answer, not a failure
-        cy["all_shifts_completed"] = all(sh["shift_completed"] or sh.get("shift_called_off")
-                                         for sh in summary["shifts"])
+        cy["all_shifts_completed"] = all_shifts_completed(summary["shifts"])
         cy["by_type"] = by_type(summary["shifts"])
     summary["frames"] = frames_table(tstats.get("frames", {}), pstats.get("frames", {}), rcounts)
     if rec is not None:
@@ -210,23 +208,6 @@ def build_summary(out: Path, a: RunConfig, bus_desc: str, wall_s: float, *, kill
         summary["faults"] = [{"kind": "trace-unreadable", "message": str(exc), "first_detected_s": None,
                               "flag": None, "recovered_s": None}]
     return summary, rec
-
-
-def by_type(shifts: list[dict]) -> dict:
-    """Per shift type: how many, how many completed or called off, and the worst of each figure."""
-    out: dict[str, dict] = {}
-    for sh in shifts:
-        row = out.setdefault(sh.get("type") or "unknown", {"n": 0, "completed": 0, "called_off": 0})
-        row["n"] += 1
-        row["completed"] += int(sh["shift_completed"])
-        row["called_off"] += int(bool(sh.get("shift_called_off")))
-        for key, worst in (("max_abs_slip_error_rad_s", max), ("inertia_phase_s", max),
-                           ("lockup_jerk_max_m_s3", max), ("clutch_b_energy_kj", max),
-                           ("max_turbine_flare_rad_s", max), ("min_output_torque_nm", min)):
-            v = sh.get(key)
-            if v is not None:
-                row[key] = v if key not in row else worst(row[key], v)
-    return out
 
 
 def _deenergized_after(tcu: dict, plant: dict) -> int:

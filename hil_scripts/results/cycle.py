@@ -1,6 +1,7 @@
 """A drive cycle's figures (summary.json ``cycle``, docs/summary.md) from the two nodes' per-step
-logs: how well the vehicle followed the trace, the time in each gear, the gear changes by
-shift type, hunting, and the downshifts the schedule asked for that the TCU held."""
+logs, or from the same columns read off a trace (`tcu-hil review --cycle`): how well the vehicle
+followed the trace, the time in each gear, the gear changes by shift type, hunting, and the
+downshifts the schedule asked for that the TCU held."""
 from __future__ import annotations
 
 from collections import Counter
@@ -8,6 +9,7 @@ from collections import Counter
 import numpy as np
 
 from dbc.messages import SAMPLE_S
+from hil_scripts.results.format import fmt
 from tcu.phases import ShiftPhase, ShiftType
 
 _IDLE = int(ShiftPhase.IDLE)
@@ -41,7 +43,11 @@ def cycle_figures(cycle, tcu: dict, plant: dict, hunting_window_s: float, huntin
         e = s0 + int(np.argmax(~active[s0:])) if (~active[s0:]).any() else len(gear)
         if e < len(gear) and gear[e] != gear[max(s0 - 1, 0)]:
             p0 = float(np.interp(ts[s0], t, pedal)) if pedal is not None else 0.0
-            changes.append((float(ts[e]), int(gear[max(s0 - 1, 0)]), int(gear[e]), _type_name(shift_type[s0]), p0))
+            # typed as the shift ran: its first type reported (a trace's status frame, 10 ms,
+            # may still say none at the shift's first step)
+            typed = shift_type[s0:e][shift_type[s0:e] != 0]
+            changes.append((float(ts[e]), int(gear[max(s0 - 1, 0)]), int(gear[e]),
+                            _type_name(typed[0] if len(typed) else 0), p0))
     hunting = sum(1 for a, b in zip(changes, changes[1:])
                   if b[2] == a[1] and b[0] - a[0] < hunting_window_s and abs(b[4] - a[4]) < hunting_band_pct)
     # between shifts, the schedule asking for a gear below the one engaged: a downshift held
@@ -60,3 +66,33 @@ def cycle_figures(cycle, tcu: dict, plant: dict, hunting_window_s: float, huntin
         "hunting_events": hunting,
         "downshifts_held": held_onsets,
     }
+
+
+def by_type(shifts: list[dict]) -> dict:
+    """Per shift type: how many, how many completed or called off, and the worst of each figure."""
+    out: dict[str, dict] = {}
+    for sh in shifts:
+        row = out.setdefault(sh.get("type") or "unknown", {"n": 0, "completed": 0, "called_off": 0})
+        row["n"] += 1
+        row["completed"] += int(sh["shift_completed"])
+        row["called_off"] += int(bool(sh.get("shift_called_off")))
+        for key, worst in (("max_abs_slip_error_rad_s", max), ("inertia_phase_s", max),
+                           ("lockup_jerk_max_m_s3", max), ("clutch_b_energy_kj", max),
+                           ("max_turbine_flare_rad_s", max), ("min_output_torque_nm", min)):
+            v = sh.get(key)
+            if v is not None:
+                row[key] = v if key not in row else worst(row[key], v)
+    return out
+
+
+def all_shifts_completed(shifts: list[dict]) -> bool:
+    """Every shift started reached its gear, or the driver called it off (an answer, not a failure)."""
+    return all(sh["shift_completed"] or sh.get("shift_called_off") for sh in shifts)
+
+
+def cycle_line(cy: dict) -> str:
+    """The cycle's one line in the printout of a run or a review."""
+    se = cy["speed_error_kmh"]
+    return (f"cycle {cy['name']:<15} {cy['duration_s']:g} s, {cy['driven_km']} km; speed error RMS "
+            f"{fmt(se['rms'], 2)} max {fmt(se['max'], 2)} km/h; gear changes {cy['gear_changes_by_type'] or 0}; "
+            f"hunting {cy['hunting_events']}; downshifts held {cy['downshifts_held']}")

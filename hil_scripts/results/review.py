@@ -11,6 +11,7 @@ from dbc.profiles import get_profile
 from dbc.secoc import load_key
 from tcu.calibration import load_calibration
 
+from hil_scripts.results.cycle import all_shifts_completed, by_type, cycle_figures
 from hil_scripts.results.metrics import DEFINITIONS, summarize
 from hil_scripts.results.plots import plot_shift
 from hil_scripts.results.report import report_markdown
@@ -18,7 +19,7 @@ from hil_scripts.trace.decode import decode_trace, detect_profile
 from hil_scripts.trace.faults_seen import faults_seen
 from hil_scripts.trace.isotp import diagnostic_exchanges
 from hil_scripts.trace.reader import read_trace
-from hil_scripts.trace.record import build_record, controller_of
+from hil_scripts.trace.record import build_record, controller_of, cycle_logs
 from hil_scripts.xcp.review import review_trace
 from hil_scripts.trace.stats import bus_load_stats, e2e_stats, fault_stats, message_stats
 
@@ -48,8 +49,11 @@ def _load_db(path: Path | None):
 
 
 def review(trace_path: Path | list[Path], out: Path, *, dbc: Path | None = None, calibration=None, plots=True,
-           bus_profile: str | None = None, secoc_key: Path | None = None):
-    """Review one trace; returns (summary, record). Writes summary.json, report.md, PNGs."""
+           bus_profile: str | None = None, secoc_key: Path | None = None, cycle=None, shift_schedule=None):
+    """Review one trace; returns (summary, record). Writes summary.json, report.md, PNGs.
+    ``cycle`` (plant_emulator.cycle.DriveCycle): the speed trace the run drove, for the cycle
+    figures (the trace has the vehicle's speed, not the speed it was asked for);
+    ``shift_schedule``: the schedule file whose hunting guard they count by (default: shipped)."""
     cal = load_calibration(calibration)
     key = load_key(secoc_key) if secoc_key is not None else None
     trace = read_trace(trace_path)
@@ -80,10 +84,16 @@ def review(trace_path: Path | list[Path], out: Path, *, dbc: Path | None = None,
     summary["diagnostic_exchanges"] = diagnostic_exchanges(trace.frames, dec.t0 or 0.0)
     summary["xcp_exchanges"] = review_trace(trace.frames, cal, profile)  # by command and outcome, DAQ decoded
     summary["derived"] = {"clutch_b_energy": rec.meta["clutch_b_energy_from"], "phases": rec.meta["phase_notes"]}
+    if cycle is not None:
+        summary["cycle"], cycle_plant = _cycle(cycle, dec, rec, summary["shifts"], shift_schedule)
     summary["calibration"] = cal.source
     summary["definitions"] = REVIEW_DEFINITIONS
     out.mkdir(parents=True, exist_ok=True)
     figures = []
+    if plots and cycle is not None:
+        from hil_scripts.results.plots import plot_cycle
+        plot_cycle(cycle, cycle_plant, summary["shifts"], out / "cycle.png", f"review of {trace_path.name}: {cycle.name}")
+        figures.append("cycle.png")
     if plots:
         shifts = summary["shifts"] or [None]
         for i, sh in enumerate(shifts):
@@ -96,6 +106,19 @@ def review(trace_path: Path | list[Path], out: Path, *, dbc: Path | None = None,
     (out / "summary.json").write_text(json.dumps(_clean(summary), indent=2) + "\n")
     (out / "report.md").write_text(report_markdown(summary))
     return summary, rec
+
+
+def _cycle(cycle, dec, rec, shifts: list[dict], shift_schedule) -> tuple[dict, dict]:
+    """The cycle figures from the trace, as a run makes them from its nodes' logs."""
+    from tcu.shift_schedule import load_shift_schedule
+    sched = load_shift_schedule(shift_schedule)
+    tcu, plant = cycle_logs(dec, rec)
+    cy = cycle_figures(cycle, tcu, plant, sched.hunting_window_s, sched.hunting_pedal_band_pct)
+    # the trace reaches the cycle's end (to its last 1 ms step)
+    cy["completed"] = bool(len(tcu["t_s"]) and float(tcu["t_s"][-1]) >= cycle.duration_s - 2e-3)
+    cy["all_shifts_completed"] = all_shifts_completed(shifts)
+    cy["by_type"] = by_type(shifts)
+    return cy, plant
 
 
 def secoc_stats(dec, verified: bool) -> dict:

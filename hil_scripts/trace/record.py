@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from dbc.messages import SAMPLE_S
 from tcu.phases import ControllerKind, ShiftPhase
 
 from hil_scripts.results.record import COLUMNS, RunRecord
@@ -237,3 +238,19 @@ def controller_of(dec: Decoded) -> str | None:
         return ControllerKind(int(log.signals["Controller"][0])).label
     except ValueError:
         return None
+
+
+def cycle_logs(dec: Decoded, rec: RunRecord) -> tuple[dict, dict]:
+    """The TCU's and the plant's per-step columns that the cycle figures use
+    (hil_scripts.results.cycle.cycle_figures), as a trace has them: one row per plant step with
+    a vehicle speed (PLANT_Time, 1 ms), the driver's pedal and brake (DRIVER_Demand, 10 ms) and
+    the TCU's shift type and requested gear (TCU_Status, 10 ms) held between their frames."""
+    ok = np.isfinite(rec["vehicle_speed_m_s"])
+    t = rec["t_s"][ok]
+    held = lambda m, s: np.nan_to_num(_held(dec, m, s)[ok])  # noqa: E731  (0 before its first frame)
+    plant = {"step": np.round(t / SAMPLE_S), "vehicle_speed_m_s": rec["vehicle_speed_m_s"][ok],
+             "pedal_pct": held("DRIVER_Demand", "AccelPedal"),
+             "brake_pressure_bar": held("DRIVER_Demand", "BrakePressure")}
+    tcu = {"t_s": t, "gear": rec["gear"][ok], "phase": rec["phase"][ok],
+           "shift_type": held("TCU_Status", "ShiftType"), "requested_gear": held("TCU_Status", "RequestedGear")}
+    return tcu, plant
