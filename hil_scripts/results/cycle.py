@@ -9,8 +9,9 @@ from collections import Counter
 import numpy as np
 
 from dbc.messages import SAMPLE_S
-from hil_scripts.results.format import fmt
 from tcu.phases import ShiftPhase, ShiftType
+
+from hil_scripts.results.format import fmt
 
 _IDLE = int(ShiftPhase.IDLE)
 
@@ -45,7 +46,8 @@ def cycle_figures(cycle, tcu: dict, plant: dict, hunting_window_s: float, huntin
             p0 = float(np.interp(ts[s0], t, pedal)) if pedal is not None else 0.0
             # typed as the shift ran: its first type reported (a trace's status frame, 10 ms,
             # may still say none at the shift's first step)
-            typed = shift_type[s0:e][shift_type[s0:e] != 0]
+            ran = shift_type[s0:e]
+            typed = ran[ran != 0]
             changes.append((float(ts[e]), int(gear[max(s0 - 1, 0)]), int(gear[e]),
                             _type_name(typed[0] if len(typed) else 0), p0))
     hunting = sum(1 for a, b in zip(changes, changes[1:])
