@@ -82,7 +82,7 @@ class ShiftSchedule:
     # its release: the torque phase ends once B's modelled pressure is this close to the pressure
     # that carries the turbine torque; 1st gear's slip in its reference is low-passed over this
     downshift_release_band_kpa: float = 20.0
-    downshift_sync_filter_s: float = 0.02
+    downshift_sync_filter_s: float = 0.1
     liftfoot_rate_pct_per_s: float = 100.0  # an upshift waits while the pedal falls faster than this
     # the power-off upshift (docs/controller.md): clutch B's hold above its kiss point in the
     # fill, and the inertia phase's no-lurch reference's duration
