@@ -67,7 +67,7 @@ def test_a_braked_stop_downshifts_to_1st_near_standstill(stop):
     assert (r[k:, 1] == 1).all() and r[-1, 8] == 1.0  # 1st from there on, and the plant's brake A locked
     assert r[k, 0] - r[j, 0] < 1.0  # the whole shift within 1 s
     inertia = r[j:k][r[j:k, 2] == ShiftPhase.INERTIA]
-    assert np.abs(inertia[:, 4]).max() <= 4.0  # the bound is 10 (measured 2.25; 6.3 before the low-pass)
+    assert np.abs(inertia[:, 4]).max() <= 4.0  # the bound is 10 (measured 1.43; 2.25 with the 20 ms sync filter; 6.3 before the low-pass)
     # no tie-up: brake A carries no torque while clutch B still holds 2nd
     tie = r[j:k][(r[j:k, 7] == 1.0)]
     assert np.abs(tie[:, 6]).max() < 5.0
@@ -82,8 +82,8 @@ def test_the_floored_pedal_in_2nd_gives_a_power_on_downshift_and_back_up():
     assert 15.9 <= r[j, 0] <= 16.6  # as the trace steepens
     assert r[k, 0] - r[j, 0] < 1.0
     inertia = r[j:k][r[j:k, 2] == ShiftPhase.INERTIA]
-    # the 10 rad/s: measured 8.7 (15.0 before the release waited for B's pressure and
-    # the reference's 1st-gear slip was low-passed, docs/controller.md)
+    # the 10 rad/s: measured 8.02 (8.7 with the 20 ms sync filter; 15.0 before the release
+    # waited for B's pressure and the reference's 1st-gear slip was low-passed, docs/controller.md)
     assert np.abs(inertia[:, 4]).max() < 10.0
     assert r[-1, 1] == 2  # and up again under power once 1st has pulled to the up line
 
