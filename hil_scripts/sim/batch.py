@@ -18,7 +18,7 @@ from hil_scripts.sim.closed_loop import SAMPLE_S, SimOptions, run_cases
 from hil_scripts.results.metrics import summarize
 
 # Cases per call of the compiled driver: bounds the memory of the records (a case's three
-# records are ~1 MB in float32) while giving each thread enough cases to balance. The sweep
+# records are ~2 MB: the driver records in float64) while giving each thread enough cases to balance. The sweep
 # sends chunks of this size as its tasks (hil_scripts.envelope.cases), one call each.
 CHUNK_CASES = 50
 

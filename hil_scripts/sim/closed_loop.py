@@ -274,7 +274,10 @@ def run_cases(params_list: list[PlantParams], cal: Calibration | list[Calibratio
         ring = max(1, int(round(options.record_pre_s / SAMPLE_S)))
         cap = ring + int(round(options.record_cap_s / SAMPLE_S))
     rows = n * nk
-    rec = np.zeros((rows, cap, _NC), dtype=dtype)
+    # Recorded in float64 always, and rounded to ``dtype`` when read out below: the same
+    # values as a float32 record (numba's store rounds as astype does), but one compiled
+    # specialization of the driver instead of two (each ~35 s to compile on a fresh clone).
+    rec = np.zeros((rows, cap, _NC))
     cnt, launched = np.zeros(rows, np.int64), np.zeros(rows, np.int64)
     done, cut = np.full(rows, -1, np.int64), np.zeros(rows, np.bool_)
     X = np.zeros((rows, len(tcore.INPUT_FIELDS)))
@@ -291,7 +294,8 @@ def run_cases(params_list: list[PlantParams], cal: Calibration | list[Calibratio
         row = []
         for j, kind in enumerate(kinds):
             r = c * nk + j
-            data = rec[r, :cnt[r]].astype(np.float64)
+            data = rec[r, :cnt[r]]
+            data = data.astype(dtype).astype(np.float64) if dtype != np.float64 else data.copy()
             cols = {name: data[:, q] for q, name in enumerate(RECORD_COLUMNS)}
             meta = {"scenario": params_list[c].name, "controller": kind.label, "mode": "offline",
                     "calibration": cals[c].source}
@@ -311,7 +315,6 @@ def simulate(params: PlantParams, cal: Calibration, controller: ControllerKind |
 def warm_up() -> None:
     """Compile (or load from the cache) the driver and the cores it calls."""
     from plant_emulator.params import PlantParams
-    for dtype in (np.float64, np.float32):
-        run_cases([PlantParams()], Calibration(), ["ofb-int"], SimOptions(max_duration_s=0.002), dtype)
-        run_cases([PlantParams()], Calibration(), ["ofb-int"],
-                  SimOptions(max_duration_s=0.002, record_pre_s=0.001, record_cap_s=0.001), dtype)
+    run_cases([PlantParams()], Calibration(), ["ofb-int"], SimOptions(max_duration_s=0.002))
+    run_cases([PlantParams()], Calibration(), ["ofb-int"],
+              SimOptions(max_duration_s=0.002, record_pre_s=0.001, record_cap_s=0.001))
