@@ -43,7 +43,6 @@ import sys
 
 from hil_scripts.launch.bus_choice import choose_bus, netns_refusal, run_in_netns
 from hil_scripts.launch.config import RunConfig, add_run_arguments
-from hil_scripts.launch.supervisor import HilRun
 
 
 def add_parser(sub):
@@ -74,6 +73,9 @@ def run_config(cfg: RunConfig) -> int:
     where = ", in a private network namespace" if cfg.inside_netns else ""
     print(f"tcu-hil run: bus: {bus.description}{where}", flush=True)
     os.environ.update(bus.env)
+    # imported here: the launcher that only re-executes in a namespace (above) does without
+    # the supervisor's and the summary's imports (0.8 s of every run's start)
+    from hil_scripts.launch.supervisor import HilRun
     return HilRun(cfg, bus).execute()
 
 

@@ -58,4 +58,7 @@ def print_summary(s: dict, out: Path) -> None:
     nvm = dg.get("nvm")
     files = s.get("trace_files") or ["no trace"]
     trace = ", ".join(files) if len(files) <= 3 else f"{files[0]} ... {files[-1]} ({len(files)} files)"
-    print(f"  written to {out}/: {trace}, summary.json, shift.png" + (f"; DTC memory {nvm}" if nvm else ""))
+    plots = sorted(p.name for p in Path(out).glob("*.png"))  # none with --no-plots; a cycle's several
+    plots = ", ".join(plots) if len(plots) <= 3 else f"{plots[0]} ... ({len(plots)} plots)"
+    print(f"  written to {out}/: {trace}, summary.json" + (f", {plots}" if plots else "")
+          + (f"; DTC memory {nvm}" if nvm else ""))

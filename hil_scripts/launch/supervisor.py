@@ -311,7 +311,9 @@ class HilRun:
                 if time.monotonic() - t_go > limit:
                     raise ProcessFailed(f"run did not finish within {limit:.0f} s wall time of its start")
                 time.sleep(0.02)
-            time.sleep(0.3)  # let the last frames reach the recorder
+            # The TCU has exited, so its frames are in the kernel's queues; loopback delivery
+            # (a softirq, most often inside the send) may lag by microseconds, not more.
+            time.sleep(0.05)
         except KeyboardInterrupt:
             interrupted = True
         finally:
@@ -319,7 +321,7 @@ class HilRun:
             try:
                 for name in ("tester", xcp_run.PROCESS, "injector", "tcu", "plant", "monitor"):
                     rcs[name] = None if self._expected_dead(name) else self._stop(name)
-                time.sleep(0.2)
+                time.sleep(0.05)  # the senders have exited: what they sent is queued (as above)
                 rcs["recorder"] = self._stop("recorder", RECORDER_STOP_S)
                 for name in self.lost:
                     rcs[name] = None  # said when it died
