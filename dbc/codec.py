@@ -277,15 +277,21 @@ class Codec:
         return can.Message(arbitration_id=spec.message.frame_id, data=data, is_extended_id=False, is_fd=False)
 
     # --- decode -------------------------------------------------------------------------
-    def decode(self, arbitration_id: int, data: bytes, now_s: float) -> Decoded | None:
-        """Decode one received 11-bit frame at time now_s; None if unknown or malformed."""
+    def decode(self, arbitration_id: int, data: bytes, now_s: float, values: bool = True) -> Decoded | None:
+        """Decode one received 11-bit frame at time now_s; None if unknown or malformed.
+        ``values=False``: the same checks and counts, but ``signals`` None: a listener that
+        needs only some frames' values (the monitor) decodes those with ``signals_of``."""
         t0 = perf_counter_ns()
         try:
-            return self._decode(arbitration_id, data, now_s)
+            return self._decode(arbitration_id, data, now_s, values)
         finally:
             self.spent_ns += perf_counter_ns() - t0
 
-    def _decode(self, arbitration_id: int, data: bytes, now_s: float) -> Decoded | None:
+    def signals_of(self, name: str, data: bytes) -> dict[str, Any]:
+        """The physical values of a frame of message ``name`` that decode(values=False) passed."""
+        return self._specs[name].message.decode(bytes(data), decode_choices=self.decode_choices, scaling=True)
+
+    def _decode(self, arbitration_id: int, data: bytes, now_s: float, want_values: bool = True) -> Decoded | None:
         spec = self._by_id.get(arbitration_id)
         if spec is None:
             self.unknown_frames += 1
@@ -296,7 +302,7 @@ class Codec:
             return None
         data = bytes(data)
         try:
-            values = message.decode(data, decode_choices=self.decode_choices, scaling=True)
+            values = message.decode(data, decode_choices=self.decode_choices, scaling=True) if want_values else None
         except Exception:  # never let bus input raise in the loop
             self.malformed_frames += 1
             return None
@@ -310,7 +316,7 @@ class Codec:
         verdict = monitor.check(e2e_data, now_s) if monitor is not None else None
         return Decoded(message.name, values, verdict, sec, fv)
 
-    def decode_frame(self, frame: can.Message, now_s: float) -> Decoded | None:
+    def decode_frame(self, frame: can.Message, now_s: float, values: bool = True) -> Decoded | None:
         """Like decode() for a python-can frame; extended, remote and error frames are not
         ours, and neither is an FD frame of a classic message or a classic frame of an FD one."""
         if frame.is_extended_id:
@@ -323,7 +329,7 @@ class Codec:
         if frame.is_remote_frame or frame.is_error_frame:
             self.malformed_frames += 1
             return None
-        return self.decode(frame.arbitration_id, frame.data, now_s)
+        return self.decode(frame.arbitration_id, frame.data, now_s, values)
 
     # --- E2E state ----------------------------------------------------------------------
     def is_timed_out(self, name: str, now_s: float) -> bool:

@@ -8,6 +8,11 @@ the E2E/SecOC counters, each message's frame rate against its DBC period and its
 
   tcu-hil monitor --interface socketcan --channel vcan0      then open http://127.0.0.1:5006/
   tcu-hil run --monitor                                      the same beside a run (docs/monitor.md)
+  tcu-hil monitor --follow runs/x/trace.log                  a candump -L log as it grows
+
+With --follow it reads a candump -L log as it is written (a recorder's journal, or
+`candump -L vcan0 > f.log`) instead of the bus: `tcu-hil run --monitor` does so, so that its
+monitor adds no socket to the bus. The bus options then serve only the DTC read.
 """
 from __future__ import annotations
 
@@ -34,6 +39,8 @@ def add_parser(sub):
     p.add_argument("--stats", type=Path, help="write the monitor's frame counts and CPU use here at the end (.json)")
     p.add_argument("--beside-realtime", action="store_true",
                    help="pin to the plant's CPU, off the TCU's, at nice 19 (as tcu-hil run does beside a realtime run)")
+    p.add_argument("--follow", type=Path, metavar="FILE",
+                   help="read this candump -L log as it grows instead of the bus (e.g. a run's trace.log)")
     p.add_argument("--listen-fd", type=int, help=argparse.SUPPRESS)  # a socket bound by tcu-hil run
     p.add_argument("--ready-file", type=Path, help=argparse.SUPPRESS)
     add_profile_arguments(p)
@@ -55,8 +62,12 @@ def run(args) -> int:
     profile = get_profile(args.bus_profile)
     key = node_secoc_key(args) if args.secoc_key is not None else None  # without: E2E only, as a review
     sock = socket.socket(fileno=args.listen_fd) if args.listen_fd is not None else bind(f"{args.address}:{args.port}")
-    bus, desc = open_bus(args, profile=profile)
-    enlarge_receive_buffer(bus, 32 << 20)  # as the recorder's: a lockstep run outpaces a starved monitor
+    if args.follow is not None:
+        from hil_scripts.monitor.follow import JournalFollower
+        bus, desc = JournalFollower(args.follow), f"candump -L log {args.follow}, followed"
+    else:
+        bus, desc = open_bus(args, profile=profile)
+        enlarge_receive_buffer(bus, 32 << 20)  # as the recorder's: a lockstep run outpaces a starved monitor
     view = BusView(profile, secoc_key=key, window_s=args.window)
     state = MonitorState(view, desc, allow_uds=args.allow_uds, bus_options=args)
 

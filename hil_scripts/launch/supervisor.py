@@ -245,12 +245,16 @@ class HilRun:
             self._spawn("recorder", "hil_scripts.nodes.recorder",
                         ["--out", str(out / "trace.log"), "--counts", str(nodes / "recorder.json"),
                          "--timestamps", "virtual" if lock else "wall", "--batch-s", "0.002", *prof,
-                         "--trace-format", ",".join(a.trace_formats), *(["--rotate", a.rotate] if a.rotate else [])],
+                         "--trace-format", ",".join(a.trace_formats), *(["--rotate", a.rotate] if a.rotate else []),
+                         *([] if lock or a.no_rt else ["--beside-realtime"])],
                         mf4="mf4" in a.trace_formats)
             if a.monitor is not None:
                 fd = int(os.environ[MONITOR_FD_ENV])
+                # it follows the recorder's journal: a socket of its own on the bus would cost
+                # every sender a copy of each frame (hil_scripts.monitor.follow)
                 self._spawn("monitor", "hil_scripts.cli", [
                     "monitor", "--listen-fd", str(fd), "--stats", str(nodes / "monitor.json"), *prof, *key,
+                    "--follow", str(out / "trace.log"),
                     *(["--allow-uds"] if a.monitor_uds else []),
                     *([] if lock or a.no_rt else ["--beside-realtime"])], pass_fds=(fd,))
             node_specs = [sp for sp in specs if sp.sender == "INJECTOR"]

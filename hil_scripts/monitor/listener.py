@@ -3,7 +3,9 @@ set through the nodes' own codec (dbc.codec.Codec: E2E and, with a key, SecOC ch
 receiver checks them), into the decimating buffer and the counters the page shows. It never
 sends. Frames are stamped with the run's time (SimTime, as the recorder's virtual clock
 stamps a lockstep trace), so a lockstep run, which steps faster than real time, plots on its
-own time axis. Pure apart from ``time.process_time`` in ``tick`` (the monitor's CPU use)."""
+own time axis. Every frame is counted and checked (E2E, SecOC); the values of a plotted
+message are decoded from its last valid frame in each bucket of the chart. Pure apart from
+``time.process_time`` in ``tick`` (the monitor's CPU use)."""
 from __future__ import annotations
 
 import math
@@ -80,6 +82,11 @@ class BusView(can.Listener):
         self.frames: Counter[int] = Counter()
         self.bus_s: Counter[int] = Counter()  # seconds of bus time per ID
         self.t_s = math.nan  # the run's time of the last frame
+        # Each plotted message's last valid frame in the current bucket, decoded when the
+        # bucket is over: a row holds the values at the bucket's last frame of each message,
+        # so decoding every frame (5 a millisecond) was 5-20x the work for the same rows.
+        self._pending: dict[str, tuple[float, bytes]] = {}
+        self._bucket: int | None = None
         self.restarts = 0
         self.table: list[dict] = []  # per message, made by tick()
         self.cpu_percent: float | None = None  # over the last tick
@@ -96,9 +103,14 @@ class BusView(can.Listener):
     def on_message_received(self, msg: can.Message) -> None:
         t = self.clock.stamp(msg)
         if t < self.t_s - RESTART_S:
+            self._pending.clear()  # the other run's
             self.buffer.restart()
             self.restarts += 1
         self.t_s = t
+        bucket = math.floor(t / self.buffer.bucket_s)
+        if bucket != self._bucket:
+            self._flush()
+            self._bucket = bucket
         fid = msg.arbitration_id
         self.frames[fid] += 1
         bt = self.bus_time_s.get(fid)
@@ -106,17 +118,34 @@ class BusView(can.Listener):
             bt = self.bus_time_s[fid] = self._bus_time(len(msg.data), bool(msg.is_fd)) \
                 if len(msg.data) <= 8 or msg.is_fd else 0.0
         self.bus_s[fid] += bt
-        dec = self.codec.decode_frame(msg, t)
+        dec = self.codec.decode_frame(msg, t, values=False)
         if dec is None or not dec.valid:
             return  # counted by the codec (unknown, malformed, E2E or SecOC rejected)
-        wanted = self.wanted.get(dec.name)
-        if wanted:
-            self.buffer.add(t, {s: float(dec.signals[s]) for s in wanted})
-        for s in self.flag_names.get(dec.name, ()):
-            v = dec.signals[s]
-            f = self.flags[s]
-            f["value"] = v
-            f["frames_set"] += bool(v)
+        if dec.name in self.wanted:
+            self._pending[dec.name] = (t, msg.data)
+        flags = self.flag_names.get(dec.name)
+        if flags:  # counted frame by frame
+            values = self._values(dec.name, msg.data)
+            for s in flags if values is not None else ():
+                v = values[s]
+                f = self.flags[s]
+                f["value"] = v
+                f["frames_set"] += bool(v)
+
+    def _values(self, name: str, data) -> dict | None:
+        try:
+            return self.codec.signals_of(name, data)
+        except Exception:  # a payload cantools cannot decode: counted as the codec counts it
+            self.codec.malformed_frames += 1
+            return None
+
+    def _flush(self) -> None:
+        """The bucket's last frame of each plotted message into the buffer, in time order."""
+        for name, (t, data) in sorted(self._pending.items(), key=lambda item: item[1][0]):
+            values = self._values(name, data)
+            if values is not None:
+                self.buffer.add(t, {s: float(values[s]) for s in self.wanted[name]})
+        self._pending.clear()
 
     def tick(self, wall_s: float) -> None:
         """Once a second or so: frame rates (per second of the run's time, against the DBC's

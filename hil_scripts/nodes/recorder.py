@@ -39,7 +39,7 @@ from can.io.logger import BaseRotatingLogger
 from dbc.bus import add_bus_arguments, open_bus
 from dbc.messages import carrier, simtime_goes_on
 from dbc.profiles import add_profile_argument, get_profile
-from dbc.node.hardening import enlarge_receive_buffer, harden
+from dbc.node.hardening import allowed_cpu, enlarge_receive_buffer, harden
 from dbc.node.polling import Drain
 from dbc.node.shell import StopFlag, run_node
 
@@ -61,6 +61,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="one file per part, e.g. 50MB or 10min (of the frames' timestamps): NAME_0001.log, ...")
     p.add_argument("--ready-file", type=Path, help="create this file once the bus is open")
     p.add_argument("--rt", action="store_true", help="request SCHED_FIFO 50 (below the TCU and plant)")
+    p.add_argument("--beside-realtime", action="store_true",
+                   help="pin to the plant's CPU, off the TCU's, at normal priority (tcu-hil run's realtime runs)")
     p.add_argument("--batch-s", type=float, default=0.0,
                    help="read the queue every this many seconds instead of on each frame (0: on each frame)")
     p.add_argument("--debug", action="store_true")
@@ -349,6 +351,14 @@ def _main(args, _wrap_bus=None) -> int:
     rcvbuf = enlarge_receive_buffer(bus, 32 << 20)
     if args.rt:
         harden(PROG, fifo_priority=50, lock_memory=False, dma_latency=False)
+    elif args.beside_realtime:
+        # Off the TCU's CPU: unpinned, the scheduler put the recorder there half the time,
+        # and more with a monitor on the plant's CPU; the TCU's sends ran ~15 µs a tick slower
+        # then (BENCHMARKS.md). On the plant's CPU the SCHED_FIFO plant preempts it, and at
+        # nice 10 it leaves ksoftirqd (nice 0), which delivers the plant's frames when the
+        # softirq budget is spent, ~90 % of the CPU when both want it.
+        harden(PROG, fifo_priority=None, cpu=allowed_cpu(0), lock_memory=False, dma_latency=False)
+        os.nice(10)
     print(f"{PROG}: bus {desc}; receive buffer {rcvbuf} B; writing {args.out}"
           f" ({', '.join(args.trace_format)})", file=sys.stderr, flush=True)
     db = profile.database()

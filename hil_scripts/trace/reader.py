@@ -159,6 +159,23 @@ def iter_candump(path: Path, damage: Damage, lines: _Lines | None = None, gz: bo
         damage.truncated_last_line = True
 
 
+def parse_lines(numbered: list[tuple[int, str]], damage: Damage) -> list[can.Message]:
+    """The good frames of candump -L lines ``(line number, text)``, a bad line counted in
+    `damage`: what iter_candump does to a file, for lines that come another way (a journal
+    followed as it grows, hil_scripts.monitor.follow)."""
+    batch = []
+    for n, raw in numbered:
+        text = raw.strip()
+        if not text:
+            continue
+        why = _check_line(text)
+        if why is not None:
+            damage.add(n, why, text)
+        else:
+            batch.append((n, text))
+    return _parse(batch, damage)
+
+
 def _parse(batch: list[tuple[int, str]], damage: Damage) -> list[can.Message]:
     """python-can's parser over checked lines, a batch at a time (one reader per line costs
     5x more); a batch it refuses is parsed again line by line, to find the bad ones."""
