@@ -76,15 +76,20 @@ class _Spec:
 
 
 class _Packer(NamedTuple):
-    """A message's payload from physical values: cantools' own bit layout (the compiled
-    bitstruct formats of its codec) with the linear scaling done here. Message.encode's
-    per-call dispatch, checks and copies were a third of a node's encode time, and a node
-    encodes 2-4 frames a millisecond (tests/test_dbc_codec.py: the same bytes as cantools)."""
+    """A message's payload from physical values, and back: cantools' own bit layout with the
+    linear scaling done here. Message.encode's per-call dispatch, checks and copies were a
+    third of a node's encode time, and a node encodes 2-4 frames a millisecond. A message
+    whose signals are all little-endian integers (every message of the shipped profiles) is
+    packed and unpacked with shifts of one integer; any other through the compiled bitstruct
+    formats of cantools' codec (tests/test_dbc_codec.py: the same bytes and values as
+    cantools)."""
 
     signals: tuple  # (name, offset, scale, is_float, conversion), in cantools' order
     big: Any
     little: Any
     length: int
+    # little-endian integer signals: (name, offset, scale, conversion, start, mask, sign, lo, hi)
+    layout: tuple | None = None
 
     @staticmethod
     def of(message: Message) -> _Packer | None:
@@ -97,13 +102,35 @@ class _Packer(NamedTuple):
             formats = codecs["formats"]
             sigs = tuple((sg.name, sg.conversion.offset, sg.conversion.scale, bool(sg.conversion.is_float),
                           sg.conversion) for sg in codecs["signals"])
-            return _Packer(sigs, formats.big_endian.pack, formats.little_endian.pack, message.length)
+            layout = None
+            if all(sg.byte_order == "little_endian" and not sg.conversion.is_float for sg in codecs["signals"]):
+                layout = tuple((sg.name, sg.conversion.offset, sg.conversion.scale, sg.conversion, sg.start,
+                                (1 << sg.length) - 1, (1 << (sg.length - 1)) if sg.is_signed else 0,
+                                -(1 << (sg.length - 1)) if sg.is_signed else 0,
+                                (1 << (sg.length - 1)) - 1 if sg.is_signed else (1 << sg.length) - 1)
+                               for sg in codecs["signals"])
+            return _Packer(sigs, formats.big_endian.pack, formats.little_endian.pack, message.length, layout)
         except (KeyError, AttributeError, TypeError):
             return None
 
     def pack(self, values: Mapping[str, Any]) -> bytes | None:
         """The payload, as Message.encode(values, scaling=True, padding=False, strict=False)
         gives it; None for a value only cantools can map (e.g. a NamedSignalValue)."""
+        if self.layout is not None:
+            acc = 0
+            for name, offset, scale, conversion, start, mask, _sign, lo, hi in self.layout:
+                v = values[name]
+                if type(v) is str:
+                    r = conversion.choice_to_number(v)
+                elif isinstance(v, (int, float)):
+                    r = round((v - offset) / scale)
+                else:
+                    return None
+                if not lo <= r <= hi:
+                    break  # does not fit its bits: cantools' formats below refuse it as before
+                acc |= (r & mask) << start
+            else:
+                return acc.to_bytes(self.length, "little")
         raw: dict[str, Any] = {}
         for name, offset, scale, is_float, conversion in self.signals:
             v = values[name]
@@ -116,6 +143,18 @@ class _Packer(NamedTuple):
                 return None
         packed = int.from_bytes(self.big(raw), "big") | int.from_bytes(self.little(raw), "little")
         return packed.to_bytes(self.length, "big")
+
+    def unpack(self, data: bytes, decode_choices: bool) -> dict[str, Any]:
+        """Message.decode(data, decode_choices, scaling=True) of a little-endian integer
+        message (``layout``), for data of the message's length."""
+        x = int.from_bytes(data, "little")
+        out = {}
+        for name, _offset, _scale, conversion, start, mask, sign, _lo, _hi in self.layout:
+            r = (x >> start) & mask
+            if r & sign:
+                r -= mask + 1
+            out[name] = conversion.raw_to_scaled(r, decode_choices)
+        return out
 
 
 class Codec:
@@ -289,7 +328,10 @@ class Codec:
 
     def signals_of(self, name: str, data: bytes) -> dict[str, Any]:
         """The physical values of a frame of message ``name`` that decode(values=False) passed."""
-        return self._specs[name].message.decode(bytes(data), decode_choices=self.decode_choices, scaling=True)
+        spec = self._specs[name]
+        if spec.packer is not None and spec.packer.layout is not None and len(data) == spec.message.length:
+            return spec.packer.unpack(bytes(data), self.decode_choices)
+        return spec.message.decode(bytes(data), decode_choices=self.decode_choices, scaling=True)
 
     def _decode(self, arbitration_id: int, data: bytes, now_s: float, want_values: bool = True) -> Decoded | None:
         spec = self._by_id.get(arbitration_id)
@@ -302,7 +344,10 @@ class Codec:
             return None
         data = bytes(data)
         try:
-            values = message.decode(data, decode_choices=self.decode_choices, scaling=True) if want_values else None
+            packer = spec.packer
+            values = None if not want_values else packer.unpack(data, self.decode_choices) \
+                if packer is not None and packer.layout is not None else \
+                message.decode(data, decode_choices=self.decode_choices, scaling=True)
         except Exception:  # never let bus input raise in the loop
             self.malformed_frames += 1
             return None

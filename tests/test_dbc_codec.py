@@ -188,3 +188,21 @@ def test_the_fast_packer_gives_cantools_bytes(profile, message, data):
             values[s.name] = data.draw(st.integers(int(lo), int(hi)))
     want = message.encode(values, scaling=True, padding=False, strict=False)
     assert packer.pack(values) == want, values
+
+
+@pytest.mark.parametrize("profile,message", _every_message_of_every_profile(),
+                         ids=lambda x: x if isinstance(x, str) else x.name)
+@settings(max_examples=60, deadline=None)
+@given(data=st.data())
+def test_the_fast_unpacker_gives_cantools_values(profile, message, data):
+    """dbc.codec unpacks a little-endian integer message with shifts: the same values, of the
+    same types, as Message.decode, for any payload, with and without value names."""
+    from dbc.codec import _Packer
+    packer = _Packer.of(message)
+    assert packer is not None and packer.layout is not None, f"{message.name}: no fast unpacker"
+    payload = data.draw(st.binary(min_size=message.length, max_size=message.length))
+    for choices in (False, True):
+        want = message.decode(payload, decode_choices=choices, scaling=True)
+        got = packer.unpack(payload, choices)
+        assert list(got) == list(want) and all(type(got[k]) is type(want[k]) and got[k] == want[k] for k in want), \
+            (payload.hex(), got, want)
