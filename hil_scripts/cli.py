@@ -40,10 +40,12 @@ def main(argv: list[str] | None = None) -> int:
     entry = argv is None  # this process is the command (not a caller's function call)
     argv = sys.argv[1:] if argv is None else list(argv)
     command = requested_subcommand(argv)
-    if entry and command == "run" and not any("mf4" in a for a in argv):
-        # a run's launcher reads and writes no MF4 unless its trace is: spare python-can's
-        # import of asammdf and pandas (0.5-0.6 s); any "mf4" in argv keeps it, to be safe.
-        # Only as the process's own entry: a caller's process may want MF4 later.
+    if entry and not any("mf4" in a.lower() for a in argv):
+        # No command reads or writes MF4 unless an argument names one (a trace, an --out,
+        # --trace-format mf4; python-can picks a trace's format by its suffix, and a run
+        # starts its MF4 writers as processes of their own): spare python-can's import of
+        # asammdf and pandas (0.5-0.6 s). Only as the process's own entry: a caller's
+        # process may want MF4 later.
         from hil_scripts.launch.without_mf4 import block
         block()
     parser = build_parser(command)
