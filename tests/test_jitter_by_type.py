@@ -1,7 +1,8 @@
 """Bus jitter against each shift type the driver's inputs give (issue 21): one control frame
-held 1 or 2 ms (PLANT_Speeds, TCU_ValveCmd, DRIVER_Demand), walked every 5 ms through the
-inertia phase of a power-off upshift, a coast downshift and a power-on (kickdown) downshift,
-in lockstep. The power-on upshift has its own walk, over the whole run, in
+held 1 or 2 ms (PLANT_Speeds, TCU_ValveCmd, DRIVER_Demand), walked through the inertia
+phase of a power-off upshift, a coast downshift and a power-on (kickdown) downshift, in
+lockstep: every 15 ms in the suite, every 5 ms with ``-m long`` (.ci/run runs it after the
+README's test command; three times the CPU). The power-on upshift has its own walk, over the whole run, in
 tests/test_late_frame.py.
 
 Each manoeuvre is a scripted pedal and brake (tests/uds_rig.PedalScript), the TCU taking the
@@ -48,9 +49,15 @@ def make(kind):
     return lambda: Rig(plant=PedalScript(knots), driver=True, max_duration_s=until_s, after_shift_s=-1)
 
 
-@pytest.fixture(scope="module", params=sorted(MANOEUVRES), ids=lambda k: ShiftType(k).name.lower())
+SUITE_EVERY_MS, LONG_EVERY_MS = 15, 5  # the walk's spacing
+
+
+@pytest.fixture(scope="module", params=[
+    p for k in sorted(MANOEUVRES) for p in (
+        pytest.param((k, SUITE_EVERY_MS), id=ShiftType(k).name.lower()),
+        pytest.param((k, LONG_EVERY_MS), id=f"{ShiftType(k).name.lower()}-every-5ms", marks=pytest.mark.long))])
 def walked(request):
-    kind = request.param
+    kind, every_ms = request.param
     undisturbed = make(kind)().run()
     typ, phase = undisturbed.rows("shift_type"), undisturbed.rows("phase")
     first = int(np.argmax(typ == kind))
@@ -58,15 +65,15 @@ def walked(request):
     inertia = np.flatnonzero((phase == INERTIA) & (np.arange(len(phase)) >= first))
     i0 = int(inertia[0])
     i1 = i0 + int(np.argmax(phase[i0:] != INERTIA))
-    base, points = walk("", KINDS, range(i0, i1 + 1, 5), make=make(kind), from_row=first)
-    return kind, base, points, first, (i0, i1)
+    base, points = walk("", KINDS, range(i0, i1 + 1, every_ms), make=make(kind), from_row=first)
+    return kind, base, points, first, (i0, i1), every_ms
 
 
 def test_jitter_walk(walked):
-    kind, base, points, first, (i0, i1) = walked
+    kind, base, points, first, (i0, i1), every_ms = walked
     e0 = run_max_slip_error(base, first)
     name = ShiftType(kind).name.lower()
-    assert len(points) == len(KINDS) * len(range(i0, i1 + 1, 5))
+    assert len(points) == len(KINDS) * len(range(i0, i1 + 1, every_ms))
     worst, first_cmd = {}, []
     for p in points:
         where = f"{name}: {p.kind} at {p.fault.at_s:.3f} s"

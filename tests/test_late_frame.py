@@ -22,6 +22,10 @@ What each run must show:
 * a fault that touches the inertia phase moves the max slip error by at most 0.3 rad/s,
   except a command lost or late at the inertia phase's first sample (test below).
 
+The suite's walk puts the faults every 15 ms through the inertia phase; the walk of every
+5 ms (``-m long``, which .ci/run runs after the README's test command) is the issue's, and
+costs three times as much CPU.
+
 The runs go through tests/lockstep_rig.py: the TCU node and the plant's lockstep handshake in
 one process, each fault run forked from the undisturbed run just before its fault and ended
 when it is back in the undisturbed state bit for bit (or its inertia phase is over).
@@ -64,15 +68,23 @@ INERTIA_TOLERANCE_RAD_S = 0.3
 IDLE = int(ShiftPhase.IDLE)
 
 
-@pytest.fixture(scope="module", params=sorted(LOCKSTEP))
+SUITE_EVERY_MS, LONG_EVERY_MS = 15, 5  # the fault walk's spacing through the inertia phase
+
+
+def walk_steps(n: int, i0: int, i1: int, every_ms: int) -> set[int]:
+    return set(range(100, n, 100)) | set(range(i0, i1 + 1, every_ms))
+
+
+@pytest.fixture(scope="module", params=[
+    p for s in sorted(LOCKSTEP) for p in (pytest.param((s, SUITE_EVERY_MS), id=s),
+                                          pytest.param((s, LONG_EVERY_MS), id=f"{s}-every-5ms", marks=pytest.mark.long))])
 def walked(request):
-    scenario = request.param
+    scenario, every_ms = request.param
     phase = Rig(scenario).run().rows("phase")
     inertia = np.flatnonzero(phase == INERTIA)
     i0, i1 = int(inertia[0]), int(inertia[-1]) + 1
-    steps = set(range(100, len(phase), 100)) | set(range(i0, i1 + 1, 5))
-    base, points = walk(scenario, KINDS, steps)
-    return scenario, base, points, (i0, i1)
+    base, points = walk(scenario, KINDS, walk_steps(len(phase), i0, i1, every_ms))
+    return scenario, base, points, (i0, i1), every_ms
 
 
 def touched(p) -> range:
@@ -86,11 +98,11 @@ def first_command_touched(p, i0: int) -> bool:
 
 
 def test_walk(walked):
-    scenario, base, points, (i0, i1) = walked
+    scenario, base, points, (i0, i1), every_ms = walked
     e0 = run_max_slip_error(base)
     assert round(e0, 3) == LOCKSTEP[scenario]
     phase = base.rows("phase")
-    assert len(points) == len(KINDS) * len(set(range(100, len(phase), 100)) | set(range(i0, i1 + 1, 5)))
+    assert len(points) == len(KINDS) * len(walk_steps(len(phase), i0, i1, every_ms))
     worst = {}
     for p in points:
         where = f"{scenario}: {p.kind} at {p.fault.at_s:.3f} s"
@@ -119,7 +131,7 @@ def test_command_late_at_the_inertia_start(walked, request):
     command there is a one-sample dip to 0 A (the observer's open-loop estimate against the
     law's start, docs/timing.md), and the calibration was tuned with it; the plant that does
     not get it ends nominal 1.05 rad/s higher, light 0.39 (heavy 0.06)."""
-    scenario, base, points, (i0, i1) = walked
+    scenario, base, points, (i0, i1), _ = walked
     if scenario != "heavy":
         request.applymarker(pytest.mark.xfail(strict=True, reason="issue 24, open: the first inertia command"))
     e0 = run_max_slip_error(base)

@@ -2,7 +2,7 @@
 frame appended, or None when no complete line is new. ``tcu-hil run --monitor`` hands its
 monitor the recorder's journal this way instead of a socket on the bus: every socket on a
 udp_multicast bus costs every sender a copy of each frame in its own send (the kernel
-delivers to each member there), which made the plant's send ~12 µs a tick slower at p50
+delivers to each member there), which made the plant's send ~15 µs a tick slower at p50
 with a monitor on the bus (BENCHMARKS.md). The recorder flushes the journal every 2 ms
 batch, so the page lags the bus by a few milliseconds more.
 
