@@ -62,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ready-file", type=Path, help="create this file once the bus is open")
     p.add_argument("--rt", action="store_true", help="request SCHED_FIFO 50 (below the TCU and plant)")
     p.add_argument("--beside-realtime", action="store_true",
-                   help="pin to the plant's CPU, off the TCU's, at normal priority (tcu-hil run's realtime runs)")
+                   help="pin to the plant's CPU, off the TCU's, at nice 10 (tcu-hil run's realtime runs)")
     p.add_argument("--batch-s", type=float, default=0.0,
                    help="read the queue every this many seconds instead of on each frame (0: on each frame)")
     p.add_argument("--debug", action="store_true")
