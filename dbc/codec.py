@@ -328,10 +328,13 @@ class Codec:
 
     def signals_of(self, name: str, data: bytes) -> dict[str, Any]:
         """The physical values of a frame of message ``name`` that decode(values=False) passed."""
-        spec = self._specs[name]
-        if spec.packer is not None and spec.packer.layout is not None and len(data) == spec.message.length:
-            return spec.packer.unpack(bytes(data), self.decode_choices)
-        return spec.message.decode(bytes(data), decode_choices=self.decode_choices, scaling=True)
+        return self._values(self._specs[name], bytes(data))
+
+    def _values(self, spec: _Spec, data: bytes) -> dict[str, Any]:
+        packer = spec.packer
+        if packer is not None and packer.layout is not None and len(data) == spec.message.length:
+            return packer.unpack(data, self.decode_choices)
+        return spec.message.decode(data, decode_choices=self.decode_choices, scaling=True)
 
     def _decode(self, arbitration_id: int, data: bytes, now_s: float, want_values: bool = True) -> Decoded | None:
         spec = self._by_id.get(arbitration_id)
@@ -344,10 +347,7 @@ class Codec:
             return None
         data = bytes(data)
         try:
-            packer = spec.packer
-            values = None if not want_values else packer.unpack(data, self.decode_choices) \
-                if packer is not None and packer.layout is not None else \
-                message.decode(data, decode_choices=self.decode_choices, scaling=True)
+            values = self._values(spec, data) if want_values else None
         except Exception:  # never let bus input raise in the loop
             self.malformed_frames += 1
             return None
