@@ -141,12 +141,8 @@ def iter_candump(path: Path, damage: Damage, lines: _Lines | None = None, gz: bo
         with f:
             for lines.n, raw in enumerate(f, 1):
                 last_raw = raw
-                text = raw.strip()
-                if not text:
-                    continue
-                why = _check_line(text)
-                if why is not None:
-                    damage.add(lines.n, why, text)
+                text = _checked(lines.n, raw, damage)
+                if text is None:
                     continue
                 batch.append((lines.n, text))
                 if len(batch) >= _BATCH:
@@ -163,17 +159,20 @@ def parse_lines(numbered: list[tuple[int, str]], damage: Damage) -> list[can.Mes
     """The good frames of candump -L lines ``(line number, text)``, a bad line counted in
     `damage`: what iter_candump does to a file, for lines that come another way (a journal
     followed as it grows, hil_scripts.monitor.follow)."""
-    batch = []
-    for n, raw in numbered:
-        text = raw.strip()
-        if not text:
-            continue
-        why = _check_line(text)
-        if why is not None:
-            damage.add(n, why, text)
-        else:
-            batch.append((n, text))
-    return _parse(batch, damage)
+    return _parse([(n, text) for n, raw in numbered if (text := _checked(n, raw, damage)) is not None], damage)
+
+
+def _checked(n: int, raw: str, damage: Damage) -> str | None:
+    """Line n stripped, if it may be a frame; None for an empty line and for a bad one
+    (counted in `damage`)."""
+    text = raw.strip()
+    if not text:
+        return None
+    why = _check_line(text)
+    if why is not None:
+        damage.add(n, why, text)
+        return None
+    return text
 
 
 def _parse(batch: list[tuple[int, str]], damage: Damage) -> list[can.Message]:
