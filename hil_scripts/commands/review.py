@@ -18,7 +18,7 @@ from pathlib import Path
 
 from dbc.profiles import add_profile_argument
 
-from hil_scripts.results.cycle import cycle_line
+from hil_scripts.results.cycle import cycle_exit_code, cycle_line
 from hil_scripts.results.format import fmt
 from hil_scripts.results.report import resolution_text
 from hil_scripts.results.review import review
@@ -80,5 +80,5 @@ def run(args) -> int:
         print("  " + cycle_line(cy))
     print(f"  E2E rejections {rej}; written to {args.out}/report.md, summary.json")
     if cy:  # as a cycle run's exit code
-        return 0 if cy["completed"] and cy["all_shifts_completed"] else 1
+        return cycle_exit_code(cy)
     return 0 if summary["shifts"] and all(sh["shift_completed"] for sh in summary["shifts"]) else 1

@@ -32,6 +32,7 @@ from hil_scripts.launch.bus_choice import BusChoice
 from hil_scripts.launch.config import RunConfig
 from hil_scripts.launch.summary import write_results
 from hil_scripts.nodes.recorder import finish_journal
+from hil_scripts.results.cycle import cycle_exit_code
 from hil_scripts.xcp import run_hook as xcp_run
 
 # The listening socket of `--monitor`, bound by the outermost launcher (on the host's
@@ -351,7 +352,7 @@ class HilRun:
         # A cycle: 0 when it ran to its end and every shift it started completed.
         cy = summary.get("cycle")
         if a.cycle is not None:
-            return 0 if cy and cy["completed"] and cy["all_shifts_completed"] else 1
+            return cycle_exit_code(cy)
         return 0 if summary["shift_completed"] else 1
 
 

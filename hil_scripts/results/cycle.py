@@ -92,6 +92,12 @@ def all_shifts_completed(shifts: list[dict]) -> bool:
     return all(sh["shift_completed"] or sh.get("shift_called_off") for sh in shifts)
 
 
+def cycle_exit_code(cy: dict | None) -> int:
+    """A cycle run's exit code, from its figures: 0 when it ran to the cycle's end and every
+    shift it started completed (or was called off), 1 otherwise (run and review alike)."""
+    return 0 if cy and cy["completed"] and cy["all_shifts_completed"] else 1
+
+
 def cycle_line(cy: dict) -> str:
     """The cycle's one line in the printout of a run or a review."""
     se = cy["speed_error_kmh"]
